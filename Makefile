@@ -1,0 +1,42 @@
+# reclaimer-gateway: the two set-up commands are `make demo` and `make test`.
+# Both create .venv with the machine's python3 if it is missing and install what they need.
+
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+.PHONY: demo test lint bench hil venv clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test,dev,plot]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(PY) -m gateway demo $(DEMO_ARGS)
+
+test: $(STAMP)
+	$(PY) -m pytest -q -m "not hil" $(PYTEST_ARGS)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check gateway drivers tests bench
+	$(VENV)/bin/ruff format --check gateway drivers tests bench
+	$(VENV)/bin/mypy
+
+bench: $(STAMP)
+	mkdir -p logs/bench
+	for f in bench/[a-z]*.py; do \
+		name=$$(basename $$f .py); \
+		echo "== bench $$name"; \
+		$(PY) -m bench.$$name || exit 1; \
+	done
+
+hil: $(STAMP)
+	$(PY) -m pytest -q -m hil $(PYTEST_ARGS)
+
+clean:
+	rm -rf $(VENV) build *.egg-info .mypy_cache .ruff_cache .pytest_cache

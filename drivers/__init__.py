@@ -1,0 +1,1 @@
+"""Pure CAN codecs over ``config/reclaimer.dbc``: no I/O, no clocks."""

@@ -1,0 +1,129 @@
+"""All the codecs of one configuration, built once from the DBC.
+
+:func:`build_codecs` is what the gateway, the simulated plant and the tools call. The result
+also routes a frame to its codec by COB-ID (:meth:`Codecs.decode`), which is how the receive
+path and the ``decode`` view turn any frame into a reading or an :class:`Invalid`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol
+
+import can
+import cantools.database
+
+from drivers.common import Invalid, load_dbc
+from drivers.encoder import EncoderCodec, EncoderReading
+from drivers.heartbeat import Heartbeat, HeartbeatCodec
+from drivers.loadcell import LoadCellCodec, LoadCellReading
+from drivers.plc import (
+    GatewayStatus,
+    GatewayStatus2,
+    GatewayStatusCodec,
+    PlcCommand,
+    PlcCommandCodec,
+)
+from drivers.valve import ValveCommand, ValveCommandCodec, ValveStatus, ValveStatusCodec
+
+if TYPE_CHECKING:
+    from gateway.config import GatewayConfig
+
+Reading = (
+    EncoderReading
+    | LoadCellReading
+    | ValveCommand
+    | ValveStatus
+    | PlcCommand
+    | GatewayStatus
+    | GatewayStatus2
+    | Heartbeat
+)
+"""Every frozen reading a codec can produce."""
+
+
+class _Decoder(Protocol):
+    def decode(self, msg: can.Message) -> Reading | Invalid: ...
+
+
+@dataclass(frozen=True)
+class Codecs:
+    """The codecs of every device on the bus, with their frame ids.
+
+    Attributes:
+        encoder, loadcell, valve_command, valve_status, plc_command, gateway_status: the codecs.
+        heartbeat: heartbeat codec per node name (gateway, encoder, loadcell, valve, plc).
+        routes: frame id -> (device name, codec); every id the gateway knows.
+    """
+
+    db: cantools.database.can.Database
+    encoder: EncoderCodec
+    loadcell: LoadCellCodec
+    valve_command: ValveCommandCodec
+    valve_status: ValveStatusCodec
+    plc_command: PlcCommandCodec
+    gateway_status: GatewayStatusCodec
+    heartbeat: dict[str, HeartbeatCodec]
+    routes: dict[int, tuple[str, _Decoder]] = field(default_factory=dict)
+
+    def decode(self, msg: can.Message) -> tuple[str, Reading | Invalid]:
+        """Route ``msg`` by id and decode it: ``(device name, reading or Invalid)``.
+
+        Unknown ids give ``("unknown", Invalid)``. Never raises.
+        """
+        route = None if msg.is_extended_id else self.routes.get(msg.arbitration_id)
+        if route is None:
+            kind = "extended " if msg.is_extended_id else ""
+            return "unknown", Invalid(
+                float(msg.timestamp),
+                msg.arbitration_id,
+                f"unknown {kind}id 0x{msg.arbitration_id:X}",
+            )
+        name, codec = route
+        return name, codec.decode(msg)
+
+    def filters(self) -> list[dict[str, int | bool]]:
+        """python-can ``can_filters`` matching exactly the ids in :attr:`routes`."""
+        return [
+            {"can_id": fid, "can_mask": 0x7FF, "extended": False} for fid in sorted(self.routes)
+        ]
+
+
+def build_codecs_from_db(
+    db: cantools.database.can.Database, nodes: dict[str, int], counts_per_turn: int
+) -> Codecs:
+    """Codecs for a loaded DBC, node ids by device name and the encoder resolution."""
+    heartbeat = {name: HeartbeatCodec(db, name, node) for name, node in nodes.items()}
+    codecs = Codecs(
+        db=db,
+        encoder=EncoderCodec(db, nodes["encoder"], counts_per_turn),
+        loadcell=LoadCellCodec(db, nodes["loadcell"]),
+        valve_command=ValveCommandCodec(db, nodes["valve"]),
+        valve_status=ValveStatusCodec(db, nodes["valve"]),
+        plc_command=PlcCommandCodec(db, nodes["plc"]),
+        gateway_status=GatewayStatusCodec(db, nodes["gateway"]),
+        heartbeat=heartbeat,
+    )
+    routes: dict[int, tuple[str, _Decoder]] = {
+        codecs.encoder.frame_id: ("encoder", codecs.encoder),
+        codecs.loadcell.frame_id: ("loadcell", codecs.loadcell),
+        codecs.valve_command.frame_id: ("valve_command", codecs.valve_command),
+        codecs.valve_status.frame_id: ("valve", codecs.valve_status),
+        codecs.plc_command.frame_id: ("plc", codecs.plc_command),
+        codecs.gateway_status.frame_id: ("gateway_status", codecs.gateway_status),
+        codecs.gateway_status.frame_id2: ("gateway_status", codecs.gateway_status),
+    }
+    for name, hb in heartbeat.items():
+        routes[hb.frame_id] = (f"heartbeat.{name}", hb)
+    codecs.routes.update(routes)
+    return codecs
+
+
+def build_codecs(cfg: GatewayConfig) -> Codecs:
+    """All codecs for a configuration (its DBC, node ids and encoder resolution).
+
+    Raises:
+        DriverError: the DBC cannot be loaded or lacks a message or signal.
+    """
+    db = load_dbc(str(cfg.dbc_path))
+    return build_codecs_from_db(db, cfg.nodes.by_name(), cfg.plant.encoder_counts_per_turn)

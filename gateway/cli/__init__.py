@@ -1,0 +1,1 @@
+"""The ``reclaimer-gateway`` command line: one module per subcommand, imported lazily."""

@@ -1,0 +1,27 @@
+"""``reclaimer-gateway check-config FILE``: validate a config and print it in full."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
+
+HELP = "validate a config file; print the effective config (defaults included) or its errors"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments: the config file (positional or --config)."""
+    add_config_argument(parser, positional=True)
+    parser.add_argument("--config", "-c", dest="config_opt", default=None, help=argparse.SUPPRESS)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print the effective config and return 0, or its problems and return 2."""
+    path = args.config_opt or args.config
+    cfg = load_or_report(path)
+    if cfg is None:
+        return EXIT_BAD_INPUT
+    sys.stdout.write(f"# effective config of {path or 'the shipped config/reclaimer.yaml'}\n")
+    sys.stdout.write(cfg.to_yaml())
+    return 0

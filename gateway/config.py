@@ -1,0 +1,656 @@
+"""The one strict configuration schema of the gateway.
+
+Every section is a frozen pydantic v2 model with ``extra="forbid"``: unknown keys are errors,
+units are part of every field name and every field has a description and bounds. Cross-field
+rules (soft limits inside the hard limits, the delay fitting the loop, distinct node ids) are
+checked after the fields themselves.
+
+:func:`load_config` is the only entry point that reads a file. It raises
+:class:`~gateway.errors.ConfigError` whose ``problems`` are ``"yaml.path: message"`` lines, one
+per problem, for a missing or unreadable file, a YAML syntax error (with its line), unknown keys,
+wrong types, out-of-range values and broken cross-field rules.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated, Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
+
+from gateway.errors import ConfigError
+from gateway.sim.config import SimConfig
+
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "reclaimer.yaml"
+"""The shipped configuration: the simulated reclaimer, the default everywhere."""
+
+#: The longest delay line the loop will allocate, in ticks (delay_s * rate_hz).
+MAX_DELAY_TICKS = 20_000
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+NodeId = Annotated[int, Field(ge=1, le=127)]
+
+
+class BusConfig(_Section):
+    """The CAN bus the gateway and its devices share."""
+
+    interface: str = Field(
+        "virtual",
+        min_length=1,
+        max_length=32,
+        pattern=r"^[a-z0-9_]+$",
+        description="python-can interface name, e.g. 'socketcan' on a real machine, 'virtual' "
+        "for the in-process simulated bus",
+    )
+    channel: str = Field(
+        "reclaimer0",
+        min_length=1,
+        max_length=64,
+        description="python-can channel, e.g. 'can0' for socketcan",
+    )
+    bitrate_bit_s: int = Field(
+        500_000, ge=10_000, le=1_000_000, description="nominal (arbitration) bit rate in bit/s"
+    )
+    fd: bool = Field(False, description="open the bus in CAN FD mode")
+    data_bitrate_bit_s: int | None = Field(
+        None,
+        ge=1_000_000,
+        le=8_000_000,
+        description="CAN FD data-phase bit rate in bit/s; only with fd: true",
+    )
+    receive_buffer_bytes: int = Field(
+        1 << 20,
+        ge=4096,
+        le=64 << 20,
+        description="SO_RCVBUF to request on the raw socket, in bytes (socketcan only); the "
+        "kernel drops frames silently when this fills",
+    )
+
+
+class NodesConfig(_Section):
+    """CANopen node ids; every COB-ID is the function code plus one of these."""
+
+    gateway_id: NodeId = Field(1, description="node id of this gateway (1..127)")
+    encoder_id: NodeId = Field(16, description="node id of the slew encoder (1..127)")
+    loadcell_id: NodeId = Field(32, description="node id of the belt-scale transmitter (1..127)")
+    valve_id: NodeId = Field(48, description="node id of the servo-valve amplifier (1..127)")
+    plc_id: NodeId = Field(64, description="node id of the PLC / operator panel (1..127)")
+
+    def by_name(self) -> dict[str, int]:
+        """Node ids keyed by device name (gateway, encoder, loadcell, valve, plc)."""
+        return {
+            "gateway": self.gateway_id,
+            "encoder": self.encoder_id,
+            "loadcell": self.loadcell_id,
+            "valve": self.valve_id,
+            "plc": self.plc_id,
+        }
+
+
+class DbcConfig(_Section):
+    """Where the frame layouts live."""
+
+    path: str = Field(
+        "reclaimer.dbc",
+        min_length=1,
+        max_length=4096,
+        description="DBC file with the frame layouts, relative to the config file",
+    )
+
+
+class RealtimeConfig(_Section):
+    """Realtime options of the control thread. Each is off by default."""
+
+    sched_fifo_priority: int | None = Field(
+        None, ge=1, le=99, description="SCHED_FIFO priority (1..99) of the loop; null = off"
+    )
+    cpu_affinity: tuple[Annotated[int, Field(ge=0, le=1023)], ...] | None = Field(
+        None, min_length=1, max_length=64, description="CPUs the process is pinned to; null = off"
+    )
+    lock_memory: bool = Field(False, description="mlockall(MCL_CURRENT|MCL_FUTURE) at start")
+    freeze_gc: bool = Field(False, description="gc.freeze() and gc.disable() while the loop runs")
+    switch_interval_s: float | None = Field(
+        None,
+        gt=0.0,
+        le=0.1,
+        description="sys.setswitchinterval while the loop runs, in s (CPython's default is "
+        "0.005); null = leave it",
+    )
+
+
+class LoopConfig(_Section):
+    """The deterministic control loop."""
+
+    rate_hz: float = Field(50.0, ge=1.0, le=1000.0, description="loop rate in Hz")
+    realtime: RealtimeConfig = Field(
+        default_factory=RealtimeConfig, description="realtime options, each off by default"
+    )
+
+    @property
+    def period_s(self) -> float:
+        """Loop period in s."""
+        return 1.0 / self.rate_hz
+
+
+class ArxConfig(_Section):
+    """Identified discrete boom model (paper Eq 6):
+    omega(k) = -a1 omega(k-1) - a0 omega(k-2) + b0 i(k-1), i in mA, omega in deg/s."""
+
+    sample_rate_hz: float = Field(
+        15.0, ge=1.0, le=1000.0, description="sample rate the ARX model was identified at, Hz"
+    )
+    a1: float = Field(-0.2592, ge=-2.0, le=2.0, description="ARX coefficient a1' (dimensionless)")
+    a0: float = Field(0.2166, ge=-1.0, le=1.0, description="ARX coefficient a0' (dimensionless)")
+    b0: float = Field(
+        0.1429,
+        gt=0.0,
+        le=100.0,
+        description="ARX input coefficient b0', in deg/s per mA (per sample)",
+    )
+
+    @model_validator(mode="after")
+    def _stable(self) -> ArxConfig:
+        # Schur-Cohn conditions for z^2 + a1 z + a0: |a0| < 1 and |a1| < 1 + a0.
+        if not (abs(self.a0) < 1.0 and abs(self.a1) < 1.0 + self.a0):
+            raise ValueError(
+                "plant.arx: the model 1 + a1 z^-1 + a0 z^-2 must be stable "
+                "(|a0| < 1 and |a1| < 1 + a0)"
+            )
+        return self
+
+
+class PlantConfig(_Section):
+    """The nominal plant model the controller is designed on."""
+
+    arx: ArxConfig = Field(default_factory=ArxConfig, description="identified boom ARX model")
+    delay_s: float = Field(
+        7.8, gt=0.0, le=60.0, description="nominal transport delay cut -> load cell, in s"
+    )
+    boom_length_m: float = Field(50.0, gt=5.0, le=150.0, description="boom length L, in m")
+    advance_m: float = Field(
+        0.5, gt=0.0, le=5.0, description="travel advance d1 per slew reversal, in m"
+    )
+    bench_height_m: float = Field(
+        2.5, gt=0.0, le=20.0, description="nominal bench height h' of one cut, in m"
+    )
+    density_t_m3: float = Field(
+        2.2, gt=0.1, le=8.0, description="nominal bulk density rho of the material, in t/m^3"
+    )
+    arc_min_deg: float = Field(
+        -60.0, ge=-170.0, le=170.0, description="hard (mechanical) slew stop, low side, in deg"
+    )
+    arc_max_deg: float = Field(
+        60.0, ge=-170.0, le=170.0, description="hard (mechanical) slew stop, high side, in deg"
+    )
+    encoder_counts_per_turn: int = Field(
+        1 << 18,
+        ge=1 << 10,
+        le=1 << 28,
+        description="slew encoder resolution in counts per revolution",
+    )
+
+    @model_validator(mode="after")
+    def _arc(self) -> PlantConfig:
+        if self.arc_max_deg - self.arc_min_deg < 10.0:
+            raise ValueError("plant.arc_max_deg: must exceed plant.arc_min_deg by >= 10 deg")
+        if self.advance_m >= self.boom_length_m:
+            raise ValueError("plant.advance_m: must be < plant.boom_length_m")
+        return self
+
+
+class PredictorKind(StrEnum):
+    """Dead-time compensator structure."""
+
+    SMITH = "smith"
+    FILTERED_SMITH = "filtered_smith"
+
+
+class SequencerConfig(_Section):
+    """Slew direction sequencing: decelerate, reverse, hold while the travel drive advances."""
+
+    decel_zone_deg: float = Field(
+        3.0, gt=0.0, le=30.0, description="start decelerating this far before a soft limit, deg"
+    )
+    reversal_speed_deg_s: float = Field(
+        0.05,
+        ge=0.0,
+        le=2.0,
+        description="reverse once the slew speed magnitude is below this, in deg/s",
+    )
+    advance_pause_s: float = Field(
+        5.0,
+        ge=0.0,
+        le=120.0,
+        description="hold at each reversal while the travel drive advances, s",
+    )
+
+
+class ControllerConfig(_Section):
+    """Robust Smith predictor with a PID primary controller (paper Eqs 14, 31).
+
+    Gains act on the reclaiming-rate error in t/h and give valve current in mA."""
+
+    kp_ma_per_t_h: float = Field(
+        0.0005, ge=0.0, le=1.0, description="proportional gain, mA per t/h"
+    )
+    ki_ma_per_t_h_s: float = Field(
+        0.0012, gt=0.0, le=1.0, description="integral gain, mA per (t/h * s)"
+    )
+    kd_ma_s_per_t_h: float = Field(
+        0.0, ge=0.0, le=1.0, description="derivative gain, mA * s per t/h"
+    )
+    derivative_filter_s: float = Field(
+        0.1, gt=0.0, le=10.0, description="time constant of the derivative filter, in s"
+    )
+    setpoint_weight: float = Field(
+        1.0, ge=0.0, le=1.0, description="set-point weight b on the proportional term (0..1)"
+    )
+    antiwindup_tracking_s: float = Field(
+        1.0, gt=0.0, le=100.0, description="back-calculation tracking time constant, in s"
+    )
+    setpoint_ramp_t_h_s: float = Field(
+        50.0, gt=0.0, le=10_000.0, description="maximum set-point rate of change, in t/h per s"
+    )
+    current_limit_ma: float = Field(
+        10.0, gt=0.0, le=32.0, description="magnitude limit of the valve current command, mA"
+    )
+    current_slew_ma_s: float = Field(
+        20.0, gt=0.0, le=10_000.0, description="maximum rate of change of the command, mA/s"
+    )
+    predictor: PredictorKind = Field(
+        PredictorKind.SMITH, description="'smith' or 'filtered_smith' (Normey-Rico)"
+    )
+    prediction_filter_s: float = Field(
+        2.0,
+        gt=0.0,
+        le=60.0,
+        description="time constant of the prediction-error filter (filtered_smith only), s",
+    )
+    setpoint_t_h: float = Field(
+        2000.0, ge=0.0, le=13_000.0, description="reclaim-rate set-point at start, in t/h"
+    )
+    sequencer: SequencerConfig = Field(
+        default_factory=SequencerConfig, description="slew direction sequencing"
+    )
+
+
+class PlcLossAction(StrEnum):
+    """What the gateway does when the PLC heartbeat is lost."""
+
+    TRIP = "trip"
+    STANDBY = "standby"
+    CONTINUE = "continue"
+
+
+class SafetyConfig(_Section):
+    """Interlock thresholds. Each trip has its own code (see gateway.safety)."""
+
+    soft_limit_min_deg: float = Field(
+        -55.0, ge=-170.0, le=170.0, description="slew soft limit, low side, in deg"
+    )
+    soft_limit_max_deg: float = Field(
+        55.0, ge=-170.0, le=170.0, description="slew soft limit, high side, in deg"
+    )
+    overspeed_deg_s: float = Field(
+        1.5, gt=0.0, le=20.0, description="slew speed magnitude that trips, in deg/s"
+    )
+    encoder_stale_s: float = Field(
+        0.1, gt=0.0, le=10.0, description="encoder frame age that trips, in s"
+    )
+    loadcell_stale_s: float = Field(
+        0.5, gt=0.0, le=10.0, description="load-cell frame age that trips, in s"
+    )
+    valve_stale_s: float = Field(
+        0.2, gt=0.0, le=10.0, description="valve-status frame age that trips, in s"
+    )
+    plc_stale_s: float = Field(
+        1.0, gt=0.0, le=30.0, description="PLC command frame age treated as lost, in s"
+    )
+    heartbeat_timeout_s: float = Field(
+        1.0, gt=0.0, le=30.0, description="heartbeat age that counts as lost, per node, in s"
+    )
+    plc_loss_action: PlcLossAction = Field(
+        PlcLossAction.TRIP, description="on PLC heartbeat loss: 'trip', 'standby' or 'continue'"
+    )
+    encoder_frozen_s: float = Field(
+        1.0, gt=0.0, le=30.0, description="encoder unchanged this long while moving trips, s"
+    )
+    encoder_frozen_current_ma: float = Field(
+        1.0,
+        gt=0.0,
+        le=32.0,
+        description="commanded current magnitude above which the encoder must move, mA",
+    )
+    valve_following_error_ma: float = Field(
+        1.0, gt=0.0, le=32.0, description="|set-point - actual| current that counts as error, mA"
+    )
+    valve_following_s: float = Field(
+        0.5, gt=0.0, le=10.0, description="following error this long trips, in s"
+    )
+    loadcell_max_t_h: float = Field(
+        8000.0, gt=0.0, le=80_000.0, description="measured rate above this is out of range, t/h"
+    )
+    loadcell_min_t_h: float = Field(
+        -200.0, ge=-80_000.0, le=0.0, description="measured rate below this is out of range, t/h"
+    )
+    overrun_streak_ticks: int = Field(
+        5, ge=1, le=10_000, description="consecutive loop overruns that trip"
+    )
+    invalid_frames_trip: int = Field(
+        3,
+        ge=1,
+        le=1000,
+        description="consecutive invalid encoder or load-cell frames that trip",
+    )
+    send_failure_streak_ticks: int = Field(
+        5, ge=1, le=10_000, description="consecutive ticks without a sent valve command that trip"
+    )
+
+    @model_validator(mode="after")
+    def _order(self) -> SafetyConfig:
+        if self.soft_limit_min_deg >= self.soft_limit_max_deg:
+            raise ValueError("safety.soft_limit_max_deg: must be > safety.soft_limit_min_deg")
+        return self
+
+
+class WriteErrorAction(StrEnum):
+    """What the gateway does when the recording cannot be written."""
+
+    KEEP_CONTROLLING = "keep_controlling"
+    TRIP = "trip"
+
+
+class RecordingConfig(_Section):
+    """The MCAP flight recorder."""
+
+    enabled: bool = Field(True, description="record every frame and tick to MCAP")
+    directory: str = Field(
+        "../logs",
+        min_length=1,
+        max_length=4096,
+        description="directory of the recordings, relative to the config file",
+    )
+    rotate_size_mb: float = Field(
+        256.0, gt=0.01, le=100_000.0, description="start a new file beyond this size, in MB"
+    )
+    rotate_duration_s: float = Field(
+        3600.0, ge=1.0, le=7 * 86400.0, description="start a new file after this long, in s"
+    )
+    retention_total_mb: float = Field(
+        10_000.0, gt=0.1, le=10_000_000.0, description="delete oldest files beyond this total, MB"
+    )
+    flush_interval_s: float = Field(
+        1.0, gt=0.0, le=1.0, description="close a chunk at least this often, in s (crash loss)"
+    )
+    queue_depth: int = Field(
+        65536, ge=64, le=10_000_000, description="bounded queue between loop and writer, records"
+    )
+    on_write_error: WriteErrorAction = Field(
+        WriteErrorAction.KEEP_CONTROLLING,
+        description="on disk-full or write error: 'keep_controlling' or 'trip'",
+    )
+
+
+class GatewayConfig(_Section):
+    """The whole configuration file."""
+
+    bus: BusConfig = Field(default_factory=BusConfig, description="the CAN bus")
+    nodes: NodesConfig = Field(default_factory=NodesConfig, description="CANopen node ids")
+    dbc: DbcConfig = Field(default_factory=DbcConfig, description="frame layouts")
+    loop: LoopConfig = Field(default_factory=LoopConfig, description="control loop")
+    plant: PlantConfig = Field(default_factory=PlantConfig, description="nominal plant model")
+    controller: ControllerConfig = Field(
+        default_factory=ControllerConfig, description="Smith predictor and PID primary"
+    )
+    safety: SafetyConfig = Field(default_factory=SafetyConfig, description="interlocks")
+    recording: RecordingConfig = Field(default_factory=RecordingConfig, description="MCAP recorder")
+    sim: SimConfig = Field(default_factory=SimConfig, description="simulated reclaimer")
+
+    _base_dir: Path = PrivateAttr(default_factory=lambda: DEFAULT_CONFIG_PATH.parent)
+
+    @model_validator(mode="after")
+    def _cross_field(self) -> GatewayConfig:
+        problems: list[str] = []
+        p, s = self.plant, self.safety
+        if s.soft_limit_min_deg <= p.arc_min_deg:
+            problems.append(
+                f"safety.soft_limit_min_deg: must lie inside the hard limits "
+                f"(> plant.arc_min_deg = {p.arc_min_deg:g})"
+            )
+        if s.soft_limit_max_deg >= p.arc_max_deg:
+            problems.append(
+                f"safety.soft_limit_max_deg: must lie inside the hard limits "
+                f"(< plant.arc_max_deg = {p.arc_max_deg:g})"
+            )
+        ticks = p.delay_s * self.loop.rate_hz
+        if ticks < 1.0:
+            problems.append(
+                f"plant.delay_s: must be at least one loop period "
+                f"({self.loop.period_s:g} s at loop.rate_hz = {self.loop.rate_hz:g})"
+            )
+        if ticks > MAX_DELAY_TICKS:
+            problems.append(
+                f"plant.delay_s: {p.delay_s:g} s at loop.rate_hz = {self.loop.rate_hz:g} needs "
+                f"{math.ceil(ticks)} ticks of delay line, more than {MAX_DELAY_TICKS}"
+            )
+        if self.loop.rate_hz > 0 and p.arx.sample_rate_hz > 20.0 * self.loop.rate_hz:
+            problems.append(
+                "plant.arx.sample_rate_hz: more than 20x loop.rate_hz cannot be resampled"
+            )
+        ids = self.nodes.by_name()
+        seen: dict[int, str] = {}
+        for name, node in ids.items():
+            if node in seen:
+                problems.append(f"nodes.{name}_id: {node} is already used by nodes.{seen[node]}_id")
+            seen.setdefault(node, name)
+        if self.bus.data_bitrate_bit_s is not None and not self.bus.fd:
+            problems.append("bus.data_bitrate_bit_s: only allowed with bus.fd: true")
+        c = self.controller
+        if c.setpoint_t_h > s.loadcell_max_t_h:
+            problems.append(
+                f"controller.setpoint_t_h: must be <= safety.loadcell_max_t_h "
+                f"({s.loadcell_max_t_h:g})"
+            )
+        if s.encoder_frozen_current_ma >= c.current_limit_ma:
+            problems.append(
+                "safety.encoder_frozen_current_ma: must be < controller.current_limit_ma"
+            )
+        if c.sequencer.decel_zone_deg >= (s.soft_limit_max_deg - s.soft_limit_min_deg) / 2:
+            problems.append(
+                "controller.sequencer.decel_zone_deg: must be < half the soft-limit arc"
+            )
+        if problems:
+            raise ValueError("\n".join(problems))
+        return self
+
+    @property
+    def base_dir(self) -> Path:
+        """Directory of the config file; relative paths in the config resolve against it."""
+        return self._base_dir
+
+    @property
+    def dbc_path(self) -> Path:
+        """Absolute path of the DBC file."""
+        return (self._base_dir / self.dbc.path).resolve()
+
+    @property
+    def recording_dir(self) -> Path:
+        """Absolute path of the recording directory."""
+        return (self._base_dir / self.recording.directory).resolve()
+
+    def with_base_dir(self, base_dir: Path) -> GatewayConfig:
+        """The same config with relative paths resolving against ``base_dir``."""
+        copy = self.model_copy()
+        copy._base_dir = Path(base_dir).resolve()
+        return copy
+
+    def to_yaml(self) -> str:
+        """The effective config, defaults included, as YAML."""
+        return yaml.safe_dump(
+            self.model_dump(mode="json"), sort_keys=False, default_flow_style=False
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading and error formatting
+
+
+def _format_loc(loc: tuple[int | str, ...]) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out or "(top level)"
+
+
+def _describe(err: Any) -> list[str]:
+    """Turn one pydantic error into ``path: message`` lines."""
+    kind: str = err["type"]
+    ctx: dict[str, Any] = err.get("ctx") or {}
+    path = _format_loc(tuple(err["loc"]))
+    value = err.get("input")
+    if kind == "value_error":
+        text = str(ctx.get("error", err["msg"]))
+        lines = text.splitlines()
+        if all(": " in line and not line.startswith(" ") for line in lines):
+            return lines  # cross-field messages carry their own YAML paths
+        return [f"{path}: {text}"]
+    messages = {
+        "extra_forbidden": "unknown key",
+        "missing": "required key is missing",
+        "greater_than": "must be > {gt}",
+        "greater_than_equal": "must be >= {ge}",
+        "less_than": "must be < {lt}",
+        "less_than_equal": "must be <= {le}",
+        "int_type": "must be an integer",
+        "int_parsing": "must be an integer",
+        "int_from_float": "must be an integer",
+        "float_type": "must be a number",
+        "float_parsing": "must be a number",
+        "finite_number": "must be a finite number",
+        "bool_type": "must be true or false",
+        "bool_parsing": "must be true or false",
+        "string_type": "must be a string",
+        "string_too_short": "must have at least {min_length} character(s)",
+        "string_too_long": "must have at most {max_length} characters",
+        "string_pattern_mismatch": "must match {pattern}",
+        "enum": "must be one of {expected}",
+        "literal_error": "must be one of {expected}",
+        "model_type": "must be a mapping of keys",
+        "model_attributes_type": "must be a mapping of keys",
+        "dict_type": "must be a mapping of keys",
+        "tuple_type": "must be a list",
+        "list_type": "must be a list",
+        "too_short": "must have at least {min_length} item(s)",
+        "too_long": "must have at most {max_length} items",
+    }
+    template = messages.get(kind)
+    if template is None:
+        message = err["msg"]
+    else:
+        try:
+            message = template.format(**ctx)
+        except (KeyError, IndexError):
+            message = err["msg"]
+    if kind not in ("extra_forbidden", "missing", "model_type", "model_attributes_type"):
+        shown = repr(value)
+        if len(shown) > 40:
+            shown = shown[:37] + "..."
+        message += f" (got {shown})"
+    return [f"{path}: {message}"]
+
+
+def validation_problems(exc: ValidationError) -> list[str]:
+    """One ``yaml.path: message`` line per problem in a pydantic ValidationError."""
+    lines: list[str] = []
+    for err in exc.errors(include_url=False):
+        lines.extend(_describe(err))
+    return lines
+
+
+def parse_config(data: Any, base_dir: Path | None = None) -> GatewayConfig:
+    """Validate an already-parsed YAML document.
+
+    Args:
+        data: the document (a mapping, or None for an empty file meaning all defaults).
+        base_dir: directory that relative paths resolve against (the config file's folder).
+
+    Raises:
+        ConfigError: with one line per problem.
+    """
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(
+            [f"(top level): must be a mapping of sections (got {type(data).__name__})"]
+        )
+    for key in data:
+        if not isinstance(key, str):
+            raise ConfigError([f"{key!r}: keys must be strings"])
+    try:
+        cfg = GatewayConfig.model_validate(data)
+    except ValidationError as e:
+        raise ConfigError(validation_problems(e)) from e
+    return cfg.with_base_dir(base_dir if base_dir is not None else DEFAULT_CONFIG_PATH.parent)
+
+
+def load_config(path: str | Path | None = None) -> GatewayConfig:
+    """Read and validate a YAML config file (default: the shipped ``config/reclaimer.yaml``).
+
+    Raises:
+        ConfigError: the file is missing, unreadable, not YAML, or violates the schema.
+    """
+    file = Path(path) if path is not None else DEFAULT_CONFIG_PATH
+    try:
+        text = file.read_text(encoding="utf-8")
+    except FileNotFoundError as e:
+        raise ConfigError([f"{file}: no such file"]) from e
+    except IsADirectoryError as e:
+        raise ConfigError([f"{file}: is a directory, not a config file"]) from e
+    except PermissionError as e:
+        raise ConfigError([f"{file}: permission denied"]) from e
+    except UnicodeDecodeError as e:
+        raise ConfigError([f"{file}: not UTF-8 text ({e.reason} at byte {e.start})"]) from e
+    except OSError as e:
+        raise ConfigError([f"{file}: cannot read ({e.strerror})"]) from e
+    try:
+        data = yaml.safe_load(text)
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else "?"
+        raise ConfigError([f"{file}: YAML syntax error at {where}: {e.problem}"]) from e
+    except yaml.YAMLError as e:
+        raise ConfigError([f"{file}: YAML error: {e}"]) from e
+    return parse_config(data, base_dir=file.resolve().parent)
+
+
+__all__ = [
+    "DEFAULT_CONFIG_PATH",
+    "ArxConfig",
+    "BusConfig",
+    "ControllerConfig",
+    "DbcConfig",
+    "GatewayConfig",
+    "LoopConfig",
+    "NodesConfig",
+    "PlantConfig",
+    "PlcLossAction",
+    "PredictorKind",
+    "RealtimeConfig",
+    "RecordingConfig",
+    "SafetyConfig",
+    "SequencerConfig",
+    "WriteErrorAction",
+    "load_config",
+    "parse_config",
+    "validation_problems",
+]
