@@ -1,0 +1,96 @@
+"""Latest-value slots and the per-tick snapshot the loop reads.
+
+The receive path (:mod:`gateway.receiver`) fills one :class:`Slot` per device, stamped with
+its receive time on the loop's clock. Once per tick the loop takes one consistent
+:class:`Snapshot`; inside the loop, errors are values here (a stale slot, an invalid frame),
+never exceptions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Generic, TypeVar
+
+from drivers.common import Invalid
+from drivers.encoder import EncoderReading
+from drivers.heartbeat import Heartbeat
+from drivers.loadcell import LoadCellReading
+from drivers.plc import PlcCommand
+from drivers.valve import ValveStatus
+
+R = TypeVar("R")
+
+
+@dataclass(frozen=True, slots=True)
+class Slot(Generic[R]):
+    """The latest frame of one device.
+
+    Attributes:
+        value: the latest valid reading, or None before the first.
+        rx_s: receive time of ``value``, in s on the loop clock, or None.
+        invalid: the latest invalid frame, if it came after ``value``.
+        invalid_streak: invalid frames received since the last valid one.
+        count: valid frames received in all.
+    """
+
+    value: R | None = None
+    rx_s: float | None = None
+    invalid: Invalid | None = None
+    invalid_streak: int = 0
+    count: int = 0
+
+    def age_s(self, now_s: float) -> float:
+        """Seconds since the latest valid frame (infinite if none)."""
+        return float("inf") if self.rx_s is None else now_s - self.rx_s
+
+    def updated(self, value: R, rx_s: float) -> Slot[R]:
+        """This slot after a valid frame."""
+        return Slot(value, rx_s, None, 0, self.count + 1)
+
+    def invalidated(self, invalid: Invalid) -> Slot[R]:
+        """This slot after an invalid frame."""
+        return Slot(self.value, self.rx_s, invalid, self.invalid_streak + 1, self.count)
+
+
+HEARTBEAT_NODES = ("encoder", "loadcell", "valve", "plc")
+"""Nodes whose heartbeat the gateway supervises."""
+
+
+@dataclass(frozen=True, slots=True)
+class BusHealth:
+    """Counters of the receive path (cumulative since start).
+
+    Attributes:
+        frames: frames received.
+        unknown: frames with ids we do not know (filtered out on socketcan).
+        foreign_commands: frames on the gateway's own valve-command COB-ID (another master).
+        error_frames: CAN error frames.
+        rx_overflows: frames the kernel dropped (SO_RXQ_OVFL), where the interface reports it.
+        bus_off: the controller reports bus-off / the bus is unusable.
+        receiver_failure: why the receive path died, or None while it runs.
+    """
+
+    frames: int = 0
+    unknown: int = 0
+    foreign_commands: int = 0
+    error_frames: int = 0
+    rx_overflows: int = 0
+    bus_off: bool = False
+    receiver_failure: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Snapshot:
+    """One consistent view of every slot, taken once per tick.
+
+    Attributes:
+        now_s: the loop clock when the snapshot was taken, in s.
+    """
+
+    now_s: float
+    encoder: Slot[EncoderReading] = field(default_factory=Slot)
+    loadcell: Slot[LoadCellReading] = field(default_factory=Slot)
+    valve: Slot[ValveStatus] = field(default_factory=Slot)
+    plc: Slot[PlcCommand] = field(default_factory=Slot)
+    heartbeats: dict[str, Slot[Heartbeat]] = field(default_factory=dict)
+    health: BusHealth = field(default_factory=BusHealth)

@@ -1,0 +1,204 @@
+"""The one receive path: frames in, latest-value slots out, stamped with their receive time.
+
+:class:`Receiver` routes each frame through the codecs into its device's :class:`Slot` under a
+lock; the loop takes one consistent :class:`Snapshot` per tick. It runs two ways:
+
+- in a :class:`ReceiveThread` against a live bus (real time), whose failure is never silent:
+  it is logged, recorded in the snapshot's health and trips the gateway;
+- synchronously with :meth:`Receiver.drain` in simulated time (tests, benchmarks, the
+  faster-than-real-time demo).
+
+On socketcan the kernel's receive-queue overflow counter (SO_RXQ_OVFL) is enabled and read
+with each frame (:mod:`gateway.socketcan_rx`); python-can's own receive path cannot carry it.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Any
+
+import can
+
+from drivers.codecs import Codecs
+from drivers.common import Invalid
+from drivers.encoder import EncoderReading
+from drivers.heartbeat import Heartbeat
+from drivers.loadcell import LoadCellReading
+from drivers.plc import PlcCommand
+from drivers.valve import ValveStatus
+from gateway.inputs import HEARTBEAT_NODES, BusHealth, Slot, Snapshot
+
+log = logging.getLogger(__name__)
+
+FrameListener = Callable[[can.Message, str], None]
+"""Called with every received frame and its device name (e.g. the recorder's enqueue)."""
+
+
+class Receiver:
+    """Latest-value slots for every device, filled from frames.
+
+    Args:
+        codecs: the configuration's codecs.
+        now_s: the loop clock in s; every slot is stamped with it on receipt.
+        listener: optional callback for every frame (must not block).
+    """
+
+    def __init__(
+        self, codecs: Codecs, now_s: Callable[[], float], listener: FrameListener | None = None
+    ) -> None:
+        self._codecs = codecs
+        self._now_s = now_s
+        self._listener = listener
+        self._lock = threading.Lock()
+        self._encoder: Slot[EncoderReading] = Slot()
+        self._loadcell: Slot[LoadCellReading] = Slot()
+        self._valve: Slot[ValveStatus] = Slot()
+        self._plc: Slot[PlcCommand] = Slot()
+        self._heartbeats: dict[str, Slot[Heartbeat]] = {n: Slot() for n in HEARTBEAT_NODES}
+        self._health = BusHealth()
+        self._hb_route = {f"heartbeat.{n}": n for n in HEARTBEAT_NODES}
+
+    def ingest(self, msg: can.Message) -> None:
+        """Route one frame into its slot. Never raises on a frame's content."""
+        now = self._now_s()
+        if msg.is_error_frame:
+            with self._lock:
+                self._health = replace(
+                    self._health,
+                    frames=self._health.frames + 1,
+                    error_frames=self._health.error_frames + 1,
+                )
+            self._notify(msg, "error")
+            return
+        name, reading = self._codecs.decode(msg)
+        with self._lock:
+            h = self._health
+            h = replace(h, frames=h.frames + 1)
+            if name == "unknown":
+                h = replace(h, unknown=h.unknown + 1)
+            elif name == "valve_command":
+                # Our own socket never receives our own frames: this is another master.
+                h = replace(h, foreign_commands=h.foreign_commands + 1)
+            elif name == "encoder":
+                self._encoder = _apply(self._encoder, reading, EncoderReading, now)
+            elif name == "loadcell":
+                self._loadcell = _apply(self._loadcell, reading, LoadCellReading, now)
+            elif name == "valve":
+                self._valve = _apply(self._valve, reading, ValveStatus, now)
+            elif name == "plc":
+                self._plc = _apply(self._plc, reading, PlcCommand, now)
+            elif name in self._hb_route:
+                node = self._hb_route[name]
+                self._heartbeats[node] = _apply(self._heartbeats[node], reading, Heartbeat, now)
+            self._health = h
+        self._notify(msg, name)
+
+    def _notify(self, msg: can.Message, name: str) -> None:
+        if self._listener is not None:
+            try:
+                self._listener(msg, name)
+            except Exception:  # a listener never takes the receive path down
+                log.exception("frame listener failed")
+
+    def add_overflows(self, dropped: int) -> None:
+        """Account for frames the kernel dropped before we could read them."""
+        if dropped > 0:
+            with self._lock:
+                self._health = replace(
+                    self._health, rx_overflows=self._health.rx_overflows + dropped
+                )
+
+    def set_bus_off(self, bus_off: bool) -> None:
+        """Record the controller's bus-off state."""
+        with self._lock:
+            self._health = replace(self._health, bus_off=bus_off)
+
+    def mark_failed(self, reason: str) -> None:
+        """The receive path has died; the next snapshot says why (and safety trips)."""
+        with self._lock:
+            self._health = replace(self._health, receiver_failure=reason)
+
+    def snapshot(self) -> Snapshot:
+        """One consistent view of every slot, stamped with the loop clock."""
+        now = self._now_s()
+        with self._lock:
+            return Snapshot(
+                now_s=now,
+                encoder=self._encoder,
+                loadcell=self._loadcell,
+                valve=self._valve,
+                plc=self._plc,
+                heartbeats=dict(self._heartbeats),
+                health=self._health,
+            )
+
+    def drain(self, bus: can.BusABC, max_frames: int = 100_000) -> int:
+        """Read every frame waiting on ``bus`` without blocking (simulated-time mode).
+
+        Returns the number of frames read.
+        """
+        n = 0
+        while n < max_frames:
+            msg = bus.recv(timeout=0.0)
+            if msg is None:
+                break
+            self.ingest(msg)
+            n += 1
+        return n
+
+
+def _apply(slot: Slot[Any], reading: object, kind: type, now: float) -> Slot[Any]:
+    if isinstance(reading, Invalid):
+        return slot.invalidated(reading)
+    if isinstance(reading, kind):
+        return slot.updated(reading, now)
+    return slot
+
+
+class ReceiveThread(threading.Thread):
+    """Receives from a live bus into a :class:`Receiver` until stopped or failed.
+
+    Any exception ends the thread, is logged and is recorded with
+    :meth:`Receiver.mark_failed` so the loop trips; nothing is swallowed silently.
+    """
+
+    def __init__(self, bus: can.BusABC, receiver: Receiver, poll_s: float = 0.05) -> None:
+        super().__init__(name="can-rx", daemon=True)
+        self._bus = bus
+        self._receiver = receiver
+        self._poll_s = poll_s
+        self._stop_event = threading.Event()
+        self.failure: BaseException | None = None
+
+    def stop(self) -> None:
+        """Ask the thread to finish (within one poll interval)."""
+        self._stop_event.set()
+
+    def run(self) -> None:
+        from gateway import socketcan_rx
+
+        sock = socketcan_rx.raw_socket_of(self._bus)
+        overflow = sock is not None and socketcan_rx.enable_overflow_counter(sock)
+        last_drops = 0
+        try:
+            while not self._stop_event.is_set():
+                if overflow and sock is not None:
+                    msg, drops = socketcan_rx.recv(sock, self._poll_s)
+                    if drops is not None:
+                        self._receiver.add_overflows((drops - last_drops) & 0xFFFFFFFF)
+                        last_drops = drops
+                else:
+                    msg = self._bus.recv(timeout=self._poll_s)
+                if msg is not None:
+                    self._receiver.ingest(msg)
+                state = getattr(self._bus, "state", None)
+                if state is not None and state == can.BusState.ERROR:
+                    self._receiver.set_bus_off(True)
+        except Exception as e:
+            self.failure = e
+            reason = f"{type(e).__name__}: {e}"
+            log.error("CAN receive thread failed: %s", reason, exc_info=True)
+            self._receiver.mark_failed(reason)

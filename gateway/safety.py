@@ -1,0 +1,523 @@
+"""Safety: an Enum-keyed state machine and its interlocks, evaluated every tick, never blocking.
+
+States: INIT -> STANDBY -> AUTO / MANUAL -> TRIPPED -> STANDBY (after a reset), plus ESTOP.
+Only AUTO and MANUAL command the valve; every other state reads but sends the safe command
+(zero current, then disable).
+
+Each interlock has its own :class:`TripCode` and a threshold in ``safety:`` of the config. A
+trip takes effect in the tick that detects it, latches, and clears only on an explicit reset
+(the PLC's fault-reset bit, rising edge) once its cause is gone. Every trip, reset, refused
+reset and state change is a :class:`SafetyEvent` with its cause and values.
+
+Mode requests from the PLC are acted on when they change (edges): after start-up and after a
+reset the PLC must request STOP before AUTO or MANUAL is entered, so a gateway never starts
+moving the boom on its own.
+
+:func:`step` is pure: ``step(state, inputs) -> (state, output)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from enum import Enum, IntEnum
+from typing import TYPE_CHECKING
+
+from drivers.plc import PlcMode
+
+if TYPE_CHECKING:
+    from gateway.config import GatewayConfig, SafetyConfig
+    from gateway.inputs import Snapshot
+
+
+class State(IntEnum):
+    """Gateway state; the values are the DBC's GATEWAY_STATUS.State."""
+
+    INIT = 0
+    STANDBY = 1
+    AUTO = 2
+    MANUAL = 3
+    TRIPPED = 4
+    ESTOP = 5
+
+
+COMMANDING = frozenset({State.AUTO, State.MANUAL})
+"""The only states that send a non-safe valve command."""
+
+
+class TripCode(IntEnum):
+    """Why the gateway tripped; the values are the DBC's GATEWAY_STATUS.TripCode."""
+
+    NONE = 0
+    ENCODER_STALE = 1
+    LOADCELL_STALE = 2
+    VALVE_STALE = 3
+    PLC_STALE = 4
+    HEARTBEAT_ENCODER = 5
+    HEARTBEAT_LOADCELL = 6
+    HEARTBEAT_VALVE = 7
+    HEARTBEAT_PLC = 8
+    ENCODER_INVALID = 9
+    LOADCELL_INVALID = 10
+    ENCODER_FROZEN = 11
+    SOFT_LIMIT = 12
+    OVERSPEED = 13
+    LOADCELL_OVERLOAD = 14
+    LOADCELL_FAULT = 15
+    VALVE_FAULT = 16
+    VALVE_FOLLOWING = 17
+    EMERGENCY_STOP = 18
+    OVERRUN_STREAK = 19
+    FOREIGN_MASTER = 20
+    BUS_ERROR = 21
+    RECEIVE_FAILURE = 22
+    SEND_FAILURE = 23
+    RECORDING_FAILURE = 24
+
+
+PLC_LOSS = frozenset({TripCode.PLC_STALE, TripCode.HEARTBEAT_PLC})
+"""Causes handled by ``safety.plc_loss_action`` rather than always tripping."""
+
+
+class Trigger(Enum):
+    """What moves the state machine."""
+
+    READY = "ready"
+    REQ_STOP = "req_stop"
+    REQ_AUTO = "req_auto"
+    REQ_MANUAL = "req_manual"
+    TRIP = "trip"
+    ESTOP = "estop"
+    RESET = "reset"
+    PLC_LOST = "plc_lost"
+
+
+_ALL = tuple(State)
+TRANSITIONS: dict[tuple[State, Trigger], State] = {
+    (State.INIT, Trigger.READY): State.STANDBY,
+    (State.STANDBY, Trigger.REQ_AUTO): State.AUTO,
+    (State.STANDBY, Trigger.REQ_MANUAL): State.MANUAL,
+    (State.AUTO, Trigger.REQ_STOP): State.STANDBY,
+    (State.AUTO, Trigger.REQ_MANUAL): State.MANUAL,
+    (State.MANUAL, Trigger.REQ_STOP): State.STANDBY,
+    (State.MANUAL, Trigger.REQ_AUTO): State.AUTO,
+    (State.AUTO, Trigger.PLC_LOST): State.STANDBY,
+    (State.MANUAL, Trigger.PLC_LOST): State.STANDBY,
+    (State.TRIPPED, Trigger.RESET): State.STANDBY,
+    (State.ESTOP, Trigger.RESET): State.STANDBY,
+    **{(s, Trigger.TRIP): State.TRIPPED for s in _ALL if s not in (State.ESTOP, State.INIT)},
+    **{(s, Trigger.ESTOP): State.ESTOP for s in _ALL},
+}
+"""The whole state machine: (state, trigger) -> next state. Pairs not listed are ignored."""
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyEvent:
+    """A trip, reset, refused reset or state change.
+
+    Attributes:
+        time_s: loop clock, in s.
+        kind: "trip", "reset", "reset_refused", "transition", "plc_lost" or "alarm".
+        code: the trip code concerned (NONE for plain transitions).
+        from_state, to_state: the state before and after.
+        detail: the cause in words, with its values.
+    """
+
+    time_s: float
+    kind: str
+    code: TripCode
+    from_state: State
+    to_state: State
+    detail: str
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyInputs:
+    """What safety looks at in one tick, besides the snapshot.
+
+    Attributes:
+        snapshot: the tick's consistent view of the receive slots.
+        commanded_current_ma: the valve current sent in the previous tick, in mA.
+        commanded_enable: whether the previous tick's command enabled the valve.
+        overrun_streak: consecutive loop overruns up to this tick.
+        send_failure_streak: consecutive ticks whose command could not be sent.
+        recording_failed: the recorder failed and ``on_write_error`` is ``trip``.
+        reset_request: an explicit reset from outside the PLC (daemon API, tests).
+    """
+
+    snapshot: Snapshot
+    commanded_current_ma: float = 0.0
+    commanded_enable: bool = False
+    overrun_streak: int = 0
+    send_failure_streak: int = 0
+    recording_failed: bool = False
+    reset_request: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyState:
+    """Everything safety remembers between ticks.
+
+    Attributes:
+        state: the current state.
+        latched: latched trip codes with the detail of their first detection.
+        armed: the PLC has requested STOP since the last start-up or reset.
+        last_mode: the PLC's previous mode request (for edges).
+        last_reset_bit: the PLC's previous fault-reset bit (for edges).
+        encoder_angle_deg / encoder_changed_s: last encoder angle and when it last changed.
+        following_since_s: since when the valve has not followed its set-point, or None.
+        foreign_seen / error_frames_seen: receive counters already accounted for.
+        safe_ticks: ticks spent in a non-commanding state (zero current first, then disable).
+    """
+
+    state: State = State.INIT
+    latched: tuple[tuple[TripCode, str], ...] = ()
+    armed: bool = False
+    last_mode: PlcMode | None = None
+    last_reset_bit: bool = False
+    encoder_angle_deg: float | None = None
+    encoder_changed_s: float = 0.0
+    following_since_s: float | None = None
+    foreign_seen: int = 0
+    error_frames_seen: int = 0
+    safe_ticks: int = 0
+
+    @property
+    def latched_codes(self) -> frozenset[TripCode]:
+        """The latched trip codes."""
+        return frozenset(code for code, _ in self.latched)
+
+    @property
+    def trip_code(self) -> TripCode:
+        """The first latched trip (what the status frame reports), NONE if none."""
+        return self.latched[0][0] if self.latched else TripCode.NONE
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyOutput:
+    """What the rest of the tick may do.
+
+    Attributes:
+        state: the state after this tick.
+        commanding: the valve may receive a non-safe command this tick.
+        enable_valve: in the safe state, whether the valve stays enabled this tick (the first
+            safe tick sends zero current while still enabled, later ones disable it).
+        trip_code: the active trip, NONE if none.
+        events: what happened this tick.
+        alarms: non-tripping conditions to show (e.g. PLC lost with action 'continue').
+        setpoint_t_h: the PLC's rate set-point, if a valid PLC command is present.
+        manual_current_ma: the PLC's manual current, if present.
+    """
+
+    state: State
+    commanding: bool
+    enable_valve: bool
+    trip_code: TripCode
+    events: tuple[SafetyEvent, ...] = ()
+    alarms: tuple[str, ...] = ()
+    setpoint_t_h: float | None = None
+    manual_current_ma: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """The thresholds safety needs, gathered from the config once."""
+
+    cfg: SafetyConfig
+    arc_min_deg: float
+    arc_max_deg: float
+    invalid_streak: int = 3
+    send_failure_streak: int = 5
+    heartbeat_nodes: tuple[str, ...] = field(default=("encoder", "loadcell", "valve", "plc"))
+
+    @classmethod
+    def from_config(cls, cfg: GatewayConfig) -> Limits:
+        """Limits for a whole gateway config."""
+        return cls(
+            cfg=cfg.safety,
+            arc_min_deg=cfg.plant.arc_min_deg,
+            arc_max_deg=cfg.plant.arc_max_deg,
+            invalid_streak=cfg.safety.invalid_frames_trip,
+            send_failure_streak=cfg.safety.send_failure_streak_ticks,
+        )
+
+
+_HEARTBEAT_CODE = {
+    "encoder": TripCode.HEARTBEAT_ENCODER,
+    "loadcell": TripCode.HEARTBEAT_LOADCELL,
+    "valve": TripCode.HEARTBEAT_VALVE,
+    "plc": TripCode.HEARTBEAT_PLC,
+}
+
+
+def _causes(
+    st: SafetyState, inp: SafetyInputs, lim: Limits
+) -> tuple[dict[TripCode, str], SafetyState]:
+    """Every interlock whose cause is present now, with its detail, and the updated memory."""
+    s = lim.cfg
+    snap = inp.snapshot
+    now = snap.now_s
+    out: dict[TripCode, str] = {}
+
+    def stale(code: TripCode, name: str, age: float, limit: float) -> None:
+        if age > limit:
+            shown = "never received" if math.isinf(age) else f"{age:.3f} s old"
+            out[code] = f"{name} {shown} (limit {limit:g} s)"
+
+    stale(TripCode.ENCODER_STALE, "encoder", snap.encoder.age_s(now), s.encoder_stale_s)
+    stale(TripCode.LOADCELL_STALE, "load cell", snap.loadcell.age_s(now), s.loadcell_stale_s)
+    stale(TripCode.VALVE_STALE, "valve status", snap.valve.age_s(now), s.valve_stale_s)
+    stale(TripCode.PLC_STALE, "PLC command", snap.plc.age_s(now), s.plc_stale_s)
+    for node in lim.heartbeat_nodes:
+        slot = snap.heartbeats.get(node)
+        age = float("inf") if slot is None else slot.age_s(now)
+        stale(_HEARTBEAT_CODE[node], f"{node} heartbeat", age, s.heartbeat_timeout_s)
+
+    # Invalid frames: a streak of them, or a valid value that cannot be physical.
+    enc, lc = snap.encoder, snap.loadcell
+    if enc.invalid_streak >= lim.invalid_streak and enc.invalid is not None:
+        out[TripCode.ENCODER_INVALID] = (
+            f"{enc.invalid_streak} invalid encoder frames: {enc.invalid.reason}"
+        )
+    margin = 5.0
+    if enc.value is not None and not (
+        lim.arc_min_deg - margin <= enc.value.angle_deg <= lim.arc_max_deg + margin
+    ):
+        out[TripCode.ENCODER_INVALID] = (
+            f"encoder angle {enc.value.angle_deg:.3f} deg outside the mechanical arc "
+            f"[{lim.arc_min_deg:g}, {lim.arc_max_deg:g}] +- {margin:g} deg"
+        )
+    if lc.invalid_streak >= lim.invalid_streak and lc.invalid is not None:
+        out[TripCode.LOADCELL_INVALID] = (
+            f"{lc.invalid_streak} invalid load-cell frames: {lc.invalid.reason}"
+        )
+    if lc.value is not None:
+        q = lc.value.mass_flow_t_h
+        if not (s.loadcell_min_t_h <= q <= s.loadcell_max_t_h):
+            out[TripCode.LOADCELL_INVALID] = (
+                f"measured rate {q:.1f} t/h outside [{s.loadcell_min_t_h:g}, "
+                f"{s.loadcell_max_t_h:g}] t/h"
+            )
+        if lc.value.overload:
+            out[TripCode.LOADCELL_OVERLOAD] = f"load cell reports overload at {q:.1f} t/h"
+        if lc.value.sensor_fault or lc.value.calibrating:
+            what = "sensor fault" if lc.value.sensor_fault else "calibration in progress"
+            out[TripCode.LOADCELL_FAULT] = f"load cell reports {what}"
+
+    # Motion: soft limits (only when moving outward), overspeed, frozen encoder.
+    if enc.value is not None:
+        theta, omega = enc.value.angle_deg, enc.value.speed_deg_s
+        cmd = inp.commanded_current_ma
+        outward_hi = omega > 0.01 or cmd > 0.0
+        outward_lo = omega < -0.01 or cmd < 0.0
+        if theta > s.soft_limit_max_deg and outward_hi:
+            out[TripCode.SOFT_LIMIT] = (
+                f"angle {theta:.3f} deg beyond soft limit {s.soft_limit_max_deg:g} deg, moving "
+                f"outward ({omega:.3f} deg/s, {cmd:.3f} mA)"
+            )
+        if theta < s.soft_limit_min_deg and outward_lo:
+            out[TripCode.SOFT_LIMIT] = (
+                f"angle {theta:.3f} deg beyond soft limit {s.soft_limit_min_deg:g} deg, moving "
+                f"outward ({omega:.3f} deg/s, {cmd:.3f} mA)"
+            )
+        if abs(omega) > s.overspeed_deg_s:
+            out[TripCode.OVERSPEED] = (
+                f"slew speed {omega:.3f} deg/s beyond {s.overspeed_deg_s:g} deg/s"
+            )
+        if st.encoder_angle_deg is None or theta != st.encoder_angle_deg:
+            st = replace(st, encoder_angle_deg=theta, encoder_changed_s=now)
+        elif (
+            st.state in COMMANDING
+            and abs(cmd) > s.encoder_frozen_current_ma
+            and now - st.encoder_changed_s > s.encoder_frozen_s
+        ):
+            out[TripCode.ENCODER_FROZEN] = (
+                f"encoder frozen at {theta:.4f} deg for {now - st.encoder_changed_s:.2f} s "
+                f"while {cmd:.3f} mA is commanded"
+            )
+        if abs(cmd) <= s.encoder_frozen_current_ma:
+            st = replace(st, encoder_changed_s=now)
+
+    # Valve amplifier: its own fault, or not following the set-point while we command.
+    valve = snap.valve.value
+    if valve is not None:
+        if valve.fault:
+            out[TripCode.VALVE_FAULT] = "valve amplifier reports a fault"
+        error = abs(inp.commanded_current_ma - valve.current_ma) if inp.commanded_enable else 0.0
+        not_enabled = inp.commanded_enable and not valve.enabled
+        if error > s.valve_following_error_ma or not_enabled:
+            since = st.following_since_s if st.following_since_s is not None else now
+            st = replace(st, following_since_s=since)
+            if now - since >= s.valve_following_s:
+                why = (
+                    "does not report enabled"
+                    if not_enabled
+                    else f"follows {valve.current_ma:.3f} mA for {inp.commanded_current_ma:.3f} mA"
+                )
+                out[TripCode.VALVE_FOLLOWING] = f"valve {why} for {now - since:.2f} s"
+        else:
+            st = replace(st, following_since_s=None)
+
+    plc = snap.plc.value
+    if plc is not None and plc.emergency_stop:
+        out[TripCode.EMERGENCY_STOP] = "emergency stop from the PLC"
+
+    if inp.overrun_streak >= s.overrun_streak_ticks:
+        out[TripCode.OVERRUN_STREAK] = (
+            f"{inp.overrun_streak} consecutive loop overruns (limit {s.overrun_streak_ticks})"
+        )
+    health = snap.health
+    if health.foreign_commands > st.foreign_seen:
+        out[TripCode.FOREIGN_MASTER] = (
+            f"{health.foreign_commands - st.foreign_seen} frame(s) from another master on the "
+            "gateway's valve-command COB-ID"
+        )
+    if health.bus_off or health.error_frames > st.error_frames_seen:
+        out[TripCode.BUS_ERROR] = (
+            "bus-off" if health.bus_off else f"{health.error_frames} error frame(s) on the bus"
+        )
+    st = replace(st, foreign_seen=health.foreign_commands, error_frames_seen=health.error_frames)
+    if health.receiver_failure is not None:
+        out[TripCode.RECEIVE_FAILURE] = f"receive path failed: {health.receiver_failure}"
+    if inp.send_failure_streak >= lim.send_failure_streak:
+        out[TripCode.SEND_FAILURE] = (
+            f"valve command not sent for {inp.send_failure_streak} consecutive ticks"
+        )
+    if inp.recording_failed:
+        out[TripCode.RECORDING_FAILURE] = "recording failed and on_write_error is 'trip'"
+    return out, st
+
+
+# Causes that can only be judged once every device has been heard from.
+_STARTUP_GRACE = frozenset(
+    {
+        TripCode.ENCODER_STALE,
+        TripCode.LOADCELL_STALE,
+        TripCode.VALVE_STALE,
+        TripCode.PLC_STALE,
+        TripCode.HEARTBEAT_ENCODER,
+        TripCode.HEARTBEAT_LOADCELL,
+        TripCode.HEARTBEAT_VALVE,
+        TripCode.HEARTBEAT_PLC,
+    }
+)
+
+
+def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, SafetyOutput]:
+    """Evaluate every interlock and advance the state machine by one tick. Never blocks.
+
+    Args:
+        st: safety's memory from the previous tick.
+        inp: this tick's snapshot and loop facts.
+        lim: thresholds from the config.
+    """
+    now = inp.snapshot.now_s
+    causes, st = _causes(st, inp, lim)
+    events: list[SafetyEvent] = []
+    alarms: list[str] = []
+    state = st.state
+
+    def fire(trigger: Trigger, kind: str, code: TripCode, detail: str) -> None:
+        nonlocal state
+        target = TRANSITIONS.get((state, trigger))
+        if target is None:
+            return
+        events.append(SafetyEvent(now, kind, code, state, target, detail))
+        state = target
+
+    plc = inp.snapshot.plc.value
+    reset_bit = bool(plc.fault_reset) if plc is not None else False
+    reset = inp.reset_request or (reset_bit and not st.last_reset_bit)
+
+    # Latch new trips (PLC loss only when its action says trip).
+    plc_action = lim.cfg.plc_loss_action.value
+    latched = dict(st.latched)
+    new_trips: list[tuple[TripCode, str]] = []
+    for code, detail in causes.items():
+        if state == State.INIT and code in _STARTUP_GRACE:
+            continue
+        if code in PLC_LOSS and plc_action != "trip":
+            continue
+        if code not in latched:
+            latched[code] = detail
+            new_trips.append((code, detail))
+
+    if TripCode.EMERGENCY_STOP in causes:
+        fire(Trigger.ESTOP, "trip", TripCode.EMERGENCY_STOP, causes[TripCode.EMERGENCY_STOP])
+    for code, detail in new_trips:
+        if code == TripCode.EMERGENCY_STOP:
+            continue
+        before = state
+        fire(Trigger.TRIP, "trip", code, detail)
+        if state == before:  # already tripped (or INIT/ESTOP): still an event, with its cause
+            events.append(SafetyEvent(now, "trip", code, state, state, detail))
+
+    # PLC loss with a non-tripping action.
+    plc_lost = [c for c in causes if c in PLC_LOSS]
+    if plc_lost and plc_action != "trip" and state != State.INIT:
+        detail = "; ".join(causes[c] for c in plc_lost)
+        if plc_action == "standby":
+            fire(Trigger.PLC_LOST, "plc_lost", plc_lost[0], detail)
+        else:
+            alarms.append(f"PLC lost, continuing: {detail}")
+
+    if reset:
+        remaining = {c: d for c, d in latched.items() if c in causes}
+        cleared = [c for c in latched if c not in causes]
+        latched = remaining
+        if remaining:
+            events.append(
+                SafetyEvent(
+                    now,
+                    "reset_refused",
+                    next(iter(remaining)),
+                    state,
+                    state,
+                    "causes still present: "
+                    + "; ".join(f"{c.name}: {d}" for c, d in remaining.items()),
+                )
+            )
+        elif state in (State.TRIPPED, State.ESTOP):
+            cleared_names = ", ".join(c.name for c in cleared) or "none"
+            fire(Trigger.RESET, "reset", TripCode.NONE, f"cleared {cleared_names}")
+
+    # INIT ends once every device has been heard from and nothing is wrong.
+    blocking = [c for c in causes if not (c in PLC_LOSS and plc_action != "trip")]
+    if state == State.INIT and not latched and not blocking:
+        fire(Trigger.READY, "transition", TripCode.NONE, "all devices present and healthy")
+
+    # Mode requests, edge-triggered; AUTO/MANUAL need a STOP first after start-up or reset.
+    mode = plc.mode if plc is not None else None
+    armed = st.armed and state not in (State.INIT, State.TRIPPED, State.ESTOP)
+    entered_standby = state == State.STANDBY and st.state != State.STANDBY
+    if entered_standby:
+        armed = False
+    if mode is not None and state not in (State.INIT, State.TRIPPED, State.ESTOP):
+        if mode == PlcMode.STOP:
+            armed = True
+            fire(Trigger.REQ_STOP, "transition", TripCode.NONE, "PLC requests STOP")
+        elif (mode != st.last_mode or state == State.STANDBY) and armed and not latched:
+            trig = Trigger.REQ_AUTO if mode == PlcMode.AUTO else Trigger.REQ_MANUAL
+            fire(trig, "transition", TripCode.NONE, f"PLC requests {mode.name}")
+
+    commanding = state in COMMANDING and not latched
+    safe_ticks = 0 if commanding else st.safe_ticks + 1
+    new_state = replace(
+        st,
+        state=state,
+        latched=tuple(latched.items()),
+        armed=armed,
+        last_mode=mode,
+        last_reset_bit=reset_bit,
+        safe_ticks=safe_ticks,
+    )
+    return new_state, SafetyOutput(
+        state=state,
+        commanding=commanding,
+        enable_valve=commanding or (safe_ticks <= 1 and inp.commanded_enable),
+        trip_code=new_state.trip_code,
+        events=tuple(events),
+        alarms=tuple(alarms),
+        setpoint_t_h=plc.setpoint_t_h if plc is not None else None,
+        manual_current_ma=plc.manual_current_ma if plc is not None else None,
+    )
