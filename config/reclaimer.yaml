@@ -45,18 +45,20 @@ plant:                        # the nominal model the controller is designed on
   encoder_counts_per_turn: 262144  # slew encoder resolution, counts/rev (2^18)
 
 controller:                   # Smith predictor + PID primary (gains: t/h error -> mA)
-  kp_ma_per_t_h: 0.0005       # proportional gain, mA per t/h
-  ki_ma_per_t_h_s: 0.0012     # integral gain, mA per (t/h s)
-  kd_ma_s_per_t_h: 0.0        # derivative gain, mA s per t/h
-  derivative_filter_s: 0.1    # derivative filter time constant, s
+  kp_ma_per_t_h: 0.0           # proportional gain, mA per t/h (tuned: reclaimer-gateway tune)
+  ki_ma_per_t_h_s: 0.001483    # integral gain, mA per (t/h s) (tuned)
+  kd_ma_s_per_t_h: 0.000101    # derivative gain, mA s per t/h (tuned)
+  derivative_filter_s: 0.5348  # derivative filter time constant, s (tuned)
   setpoint_weight: 1.0        # set-point weight b on the proportional term, 0..1
-  antiwindup_tracking_s: 1.0  # back-calculation tracking time constant, s
+  antiwindup_tracking_s: 0.1842  # back-calculation tracking time constant, s (tuned; > 0.74 s winds up)
   setpoint_ramp_t_h_s: 50.0   # set-point ramp limit, t/h per s
   current_limit_ma: 10.0      # valve current command limit (magnitude), mA
   current_slew_ma_s: 20.0     # valve current command slew-rate limit, mA/s
   predictor: smith            # smith | filtered_smith (Normey-Rico prediction-error filter)
   prediction_filter_s: 2.0    # prediction-error filter time constant (filtered_smith), s
   setpoint_t_h: 2000.0        # reclaim-rate set-point at start, t/h (the PLC overrides it)
+  design_margin: 0.5          # robust design bound on max|T_o Delta| (Eq 18 needs < 1)
+  design_delay_mismatch_s: 0.39  # delay error dT the robust design allows for, s (5 % of 7.8 s)
   sequencer:                  # slew direction: decelerate, reverse, hold while advancing
     decel_zone_deg: 3.0       # decelerate this far before a soft limit, deg
     reversal_speed_deg_s: 0.05  # reverse once |omega| is below this, deg/s

@@ -235,25 +235,26 @@ class SequencerConfig(_Section):
 class ControllerConfig(_Section):
     """Robust Smith predictor with a PID primary controller (paper Eqs 14, 31).
 
-    Gains act on the reclaiming-rate error in t/h and give valve current in mA."""
+    Gains act on the reclaiming-rate error in t/h and give valve current in mA. The defaults
+    are ``reclaimer-gateway tune``'s result for the shipped nominal model."""
 
     kp_ma_per_t_h: float = Field(
-        0.0005, ge=0.0, le=1.0, description="proportional gain, mA per t/h"
+        0.0, ge=0.0, le=1.0, description="proportional gain, mA per t/h"
     )
     ki_ma_per_t_h_s: float = Field(
-        0.0012, gt=0.0, le=1.0, description="integral gain, mA per (t/h * s)"
+        0.001483, gt=0.0, le=1.0, description="integral gain, mA per (t/h * s)"
     )
     kd_ma_s_per_t_h: float = Field(
-        0.0, ge=0.0, le=1.0, description="derivative gain, mA * s per t/h"
+        0.000101, ge=0.0, le=1.0, description="derivative gain, mA * s per t/h"
     )
     derivative_filter_s: float = Field(
-        0.1, gt=0.0, le=10.0, description="time constant of the derivative filter, in s"
+        0.5348, gt=0.0, le=10.0, description="time constant of the derivative filter, in s"
     )
     setpoint_weight: float = Field(
         1.0, ge=0.0, le=1.0, description="set-point weight b on the proportional term (0..1)"
     )
     antiwindup_tracking_s: float = Field(
-        1.0, gt=0.0, le=100.0, description="back-calculation tracking time constant, in s"
+        0.1842, gt=0.0, le=100.0, description="back-calculation tracking time constant, in s"
     )
     setpoint_ramp_t_h_s: float = Field(
         50.0, gt=0.0, le=10_000.0, description="maximum set-point rate of change, in t/h per s"
@@ -275,6 +276,18 @@ class ControllerConfig(_Section):
     )
     setpoint_t_h: float = Field(
         2000.0, ge=0.0, le=13_000.0, description="reclaim-rate set-point at start, in t/h"
+    )
+    design_margin: float = Field(
+        0.5,
+        gt=0.0,
+        lt=1.0,
+        description="robust design bound on max|T_o Delta| (paper Eq 18 needs < 1)",
+    )
+    design_delay_mismatch_s: float = Field(
+        0.39,
+        ge=0.0,
+        le=30.0,
+        description="delay error dT the robust design allows for, in s (0.39 = 5 % of 7.8 s)",
     )
     sequencer: SequencerConfig = Field(
         default_factory=SequencerConfig, description="slew direction sequencing"
@@ -450,6 +463,12 @@ class GatewayConfig(_Section):
             if node in seen:
                 problems.append(f"nodes.{name}_id: {node} is already used by nodes.{seen[node]}_id")
             seen.setdefault(node, name)
+        if self.sim.encoder.counts_per_turn != p.encoder_counts_per_turn:
+            problems.append(
+                f"sim.encoder.counts_per_turn: {self.sim.encoder.counts_per_turn} differs from "
+                f"plant.encoder_counts_per_turn ({p.encoder_counts_per_turn}): the simulated "
+                "encoder would be decoded with the wrong resolution"
+            )
         if self.bus.data_bitrate_bit_s is not None and not self.bus.fd:
             problems.append("bus.data_bitrate_bit_s: only allowed with bus.fd: true")
         c = self.controller

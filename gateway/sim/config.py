@@ -26,7 +26,9 @@ class HydraulicsConfig(_Section):
     """Valve-controlled hydraulic slew drive (paper Eqs 1-3 plus the spool lag).
 
     Displacement, inertia and friction are referred to the boom (slew) axis, i.e. they include
-    the gear ratio between the motors and the slew ring.
+    the gear ratio between the motors and the slew ring. The defaults are derived in
+    :mod:`gateway.sim.hydraulics` so that the paper's identification procedure (15 Hz ARX,
+    Eq 7) applied to the simulator returns Eq 28.
     """
 
     supply_pressure_pa: float = Field(

@@ -1,0 +1,79 @@
+"""``reclaimer-gateway sim --config F``: the simulated reclaimer as CAN devices, in real time."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
+
+HELP = "run the simulated reclaimer (encoder, load cell, valve amplifier, PLC panel) on a bus"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments: --config, --duration-s, --interface, --channel, --seed, --no-panel."""
+    add_config_argument(parser)
+    parser.add_argument(
+        "--duration-s",
+        type=float,
+        default=None,
+        help="stop after this many seconds (default: until Ctrl-C)",
+    )
+    parser.add_argument("--interface", default=None, help="override bus.interface")
+    parser.add_argument("--channel", default=None, help="override bus.channel")
+    parser.add_argument("--seed", type=int, default=None, help="override sim.seed")
+    parser.add_argument(
+        "--no-panel", action="store_true", help="do not simulate the PLC / operator panel"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run until the duration elapses or Ctrl-C; 0 on success, 2 bad input, 1 bus failure."""
+    cfg = load_or_report(args.config)
+    if cfg is None:
+        return EXIT_BAD_INPUT
+    if args.duration_s is not None and not args.duration_s > 0.0:
+        print(f"--duration-s: must be > 0 (got {args.duration_s})", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.seed is not None and args.seed < 0:
+        print(f"--seed: must be >= 0 (got {args.seed})", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+    from drivers.bus import open_bus
+    from drivers.codecs import build_codecs
+    from gateway.errors import BusError, DriverError
+    from gateway.sim.devices import SimDevices
+    from gateway.sim.plant import SimulatedReclaimer
+    from gateway.sim.realtime import run_realtime
+
+    sim_cfg = cfg.sim if args.seed is None else cfg.sim.model_copy(update={"seed": args.seed})
+    panel = sim_cfg.panel.model_copy(update={"enabled": False}) if args.no_panel else None
+    try:
+        codecs = build_codecs(cfg)
+    except DriverError as e:
+        print(f"dbc.path: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        bus = open_bus(cfg.bus, interface=args.interface, channel=args.channel)
+    except BusError as e:
+        print(str(e), file=sys.stderr)
+        return 1
+    try:
+        plant = SimulatedReclaimer(sim_cfg)
+        devices = SimDevices(plant, codecs, panel=panel)
+        try:
+            summary = run_realtime(
+                devices, bus, tick_s=sim_cfg.realtime_tick_s, duration_s=args.duration_s
+            )
+        except KeyboardInterrupt:
+            print("interrupted", file=sys.stderr)
+            return 130
+    finally:
+        bus.shutdown()
+    print(
+        f"sim: {summary.duration_s:.3f} s, {summary.frames_sent} frames sent, "
+        f"{summary.ticks} ticks, {summary.overruns} overruns, "
+        f"max lateness {summary.max_lateness_s * 1e3:.2f} ms, "
+        f"{devices.counters.commands} valve commands received"
+    )
+    return 0
