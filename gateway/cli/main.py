@@ -13,6 +13,7 @@ SUBCOMMANDS: dict[str, str] = {
     "check-config": "gateway.cli.check_config",
     "decode": "gateway.cli.decode",
     "sim": "gateway.cli.sim",
+    "tune": "gateway.cli.tune",
     "log": "gateway.cli.log",
     "replay": "gateway.cli.replay",
 }

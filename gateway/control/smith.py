@@ -1,0 +1,267 @@
+"""Discrete Smith predictor (paper Eq 14) with the PID primary K_o and a scheduled output gain.
+
+Control law, one tick ``k`` at the loop period ``h``::
+
+    omega_hat[k]  = G_o model output (deg/s) for the currents applied up to k-1
+    yhat_u[k]     = k(theta_meas[k]) * |omega_hat[k]|            (undelayed prediction, t/h)
+    yhat_d[k]     = yhat_u delayed by the nominal delay (whole ticks + interpolated fraction)
+    e_p[k]        = y_meas[k] - yhat_d[k]                        (prediction error, t/h)
+    y_fb[k]       = yhat_u[k] + F(e_p)[k]                        (fed back, t/h)
+    u[k]          = K_o(r - y_fb)                                 (PID, mA, >= 0, limited)
+
+which is ``u = K_o(r - (y_meas - yhat_delayed + yhat_undelayed))`` for ``F = 1`` (classic
+Smith predictor). With ``predictor = "filtered_smith"`` (Normey-Rico et al.)
+``F`` is the first-order low-pass ``1/(1 + Tr s)``, ``Tr = prediction_filter_s``, discretised
+step-invariantly: ``F[k] = a F[k-1] + (1 - a) e_p[k]``, ``a = exp(-h/Tr)``; it trades some
+disturbance-rejection speed for robustness to delay and model error.
+
+The rate map is Eq 10's ``q = k(theta) |omega|``: the absolute value keeps the prediction
+equal to the plant's rate when the underdamped model speed dips below zero after a fast stop.
+``k(theta)`` is the static gain dq/d|omega| scheduled on the measured angle (see
+:mod:`gateway.control.model` for why the paper's theta-integrator term is left out). The value
+stored in the delay line is ``k(theta[k]) |omega_hat[k]|``, so the delayed prediction uses the gain
+at the angle where the material was cut.
+
+The internal model is always driven by the current *actually applied* (after the PID's limits,
+the sequencer's cap and hold), so through decelerations, reversals and advance pauses (current
+0, speed 0) the prediction stays consistent with the plant and the fed-back ``y_fb`` tells the
+PID at once what its limited output does; together with the back-calculation in the PID this
+keeps the integrator from winding up. The controller regulates the *magnitude* of the slew
+speed: ``current_ma >= 0``; the sequencer applies the sign.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from gateway.control.model import (
+    DelayLineState,
+    DelaySpec,
+    DiscreteBoomModel,
+    NominalModel,
+    delay_line_init,
+    delay_line_step,
+)
+from gateway.control.pid import Pid, PidInputs, PidOutputs, PidParams, PidState
+from gateway.errors import ControlError
+
+if TYPE_CHECKING:
+    from gateway.config import GatewayConfig
+
+SMITH = "smith"
+FILTERED_SMITH = "filtered_smith"
+
+
+@dataclass(frozen=True, eq=False)
+class SmithParams:
+    """Parameters of the Smith predictor.
+
+    Args:
+        pid: the primary controller K_o (its ``period_s`` is the loop period, s).
+        nominal: the nominal plant (geometry for k(theta), delay).
+        boom: G_o discretised at the loop period (deg/s per mA).
+        delay: the nominal delay at the loop period.
+        predictor: ``"smith"`` or ``"filtered_smith"``.
+        prediction_filter_s: time constant Tr of the prediction-error filter, s
+            (``filtered_smith`` only).
+    """
+
+    pid: PidParams
+    nominal: NominalModel
+    boom: DiscreteBoomModel
+    delay: DelaySpec
+    predictor: str = SMITH
+    prediction_filter_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.predictor not in (SMITH, FILTERED_SMITH):
+            raise ControlError(
+                f"predictor must be {SMITH!r} or {FILTERED_SMITH!r} (got {self.predictor!r})"
+            )
+        if not self.prediction_filter_s > 0:
+            raise ControlError("prediction_filter_s must be > 0")
+        if not math.isclose(self.boom.period_s, self.pid.period_s, rel_tol=1e-9):
+            raise ControlError("boom model and PID must share the loop period")
+        if not math.isclose(self.delay.period_s, self.pid.period_s, rel_tol=1e-9):
+            raise ControlError("delay line and PID must share the loop period")
+
+    @staticmethod
+    def build(
+        nominal: NominalModel,
+        pid: PidParams,
+        *,
+        predictor: str = SMITH,
+        prediction_filter_s: float = 2.0,
+        delay_s: float | None = None,
+    ) -> SmithParams:
+        """Discretise ``nominal`` at ``pid.period_s``; ``delay_s`` (s) defaults to the nominal."""
+        rate = 1.0 / pid.period_s
+        return SmithParams(
+            pid=pid,
+            nominal=nominal,
+            boom=nominal.discretise(rate),
+            delay=nominal.delay(rate, delay_s),
+            predictor=predictor,
+            prediction_filter_s=prediction_filter_s,
+        )
+
+    @staticmethod
+    def from_config(cfg: GatewayConfig) -> SmithParams:
+        """Parameters from ``cfg.plant``, ``cfg.controller`` and ``cfg.loop``."""
+        return SmithParams.build(
+            NominalModel.from_config(cfg),
+            PidParams.from_config(cfg),
+            predictor=str(cfg.controller.predictor),
+            prediction_filter_s=float(cfg.controller.prediction_filter_s),
+        )
+
+    @property
+    def filter_pole(self) -> float:
+        """``exp(-h/Tr)`` for the filtered predictor, 0 for the classic one (dimensionless)."""
+        if self.predictor == FILTERED_SMITH:
+            return math.exp(-self.pid.period_s / self.prediction_filter_s)
+        return 0.0
+
+
+@dataclass(frozen=True)
+class SmithState:
+    """State between ticks: PID state, model state (deg/s units), delay line of predicted
+    rates (t/h) and the filtered prediction error (t/h)."""
+
+    pid: PidState
+    model_x: tuple[float, ...]
+    delay: DelayLineState
+    prediction_error_t_h: float
+
+
+@dataclass(frozen=True)
+class SmithInputs:
+    """Inputs of one tick.
+
+    Args:
+        setpoint_t_h: target reclaiming rate, t/h.
+        measured_rate_t_h: load-cell rate (delayed by the transport), t/h.
+        angle_deg: measured slew angle, deg (schedules k(theta)).
+        auto: AUTO (True) or MANUAL (False).
+        manual_current_ma: manual current magnitude, mA.
+        current_cap_ma: upper limit on the current magnitude this tick, mA (sequencer).
+        hold: command 0 and freeze the integrator (sequencer advance pause).
+    """
+
+    setpoint_t_h: float
+    measured_rate_t_h: float
+    angle_deg: float
+    auto: bool = True
+    manual_current_ma: float = 0.0
+    current_cap_ma: float = math.inf
+    hold: bool = False
+
+
+@dataclass(frozen=True)
+class SmithOutputs:
+    """Outputs of one tick.
+
+    ``current_ma`` (mA, >= 0) is the applied current magnitude; ``model_speed_deg_s`` the model
+    slew speed (deg/s); ``output_gain`` k(theta) (t/h per deg/s); ``predicted_rate_t_h`` the
+    undelayed prediction, ``predicted_delayed_t_h`` the delayed one, ``prediction_error_t_h`` the
+    (filtered) prediction error and ``feedback_t_h`` what the PID sees, all in t/h.
+    """
+
+    current_ma: float
+    model_speed_deg_s: float
+    output_gain: float
+    predicted_rate_t_h: float
+    predicted_delayed_t_h: float
+    prediction_error_t_h: float
+    feedback_t_h: float
+    pid: PidOutputs
+
+
+@dataclass(frozen=True, eq=False)
+class SmithPredictor:
+    """The Smith predictor of this module; pure ``step(state, inputs) -> (state, outputs)``."""
+
+    params: SmithParams
+
+    @property
+    def pid(self) -> Pid:
+        """The primary controller."""
+        return Pid(self.params.pid)
+
+    def initial_state(
+        self,
+        *,
+        current_ma: float = 0.0,
+        angle_deg: float = 0.0,
+        setpoint_t_h: float | None = None,
+    ) -> SmithState:
+        """A state at rest under a constant ``current_ma`` (mA) at ``angle_deg`` (deg).
+
+        The model and delay line are in steady state, so ``measured ~ predicted`` if the
+        plant has been running at that current; the PID starts bumplessly from ``current_ma``.
+        """
+        p = self.params
+        x = p.boom.steady_state(current_ma)
+        y = p.nominal.output_gain(angle_deg) * abs(p.boom.output(x, current_ma))
+        return SmithState(
+            pid=Pid(p.pid).initial_state(
+                current_ma=current_ma, feedback_t_h=y, setpoint_t_h=setpoint_t_h
+            ),
+            model_x=x,
+            delay=delay_line_init(p.delay, y),
+            prediction_error_t_h=0.0,
+        )
+
+    def step(self, state: SmithState, inputs: SmithInputs) -> tuple[SmithState, SmithOutputs]:
+        """One tick (see the module docstring)."""
+        p = self.params
+        omega_hat = p.boom.output(state.model_x)
+        gain = p.nominal.output_gain(inputs.angle_deg)
+        yhat_u = gain * abs(omega_hat)
+        delay_state, yhat_d = delay_line_step(p.delay, state.delay, yhat_u)
+        raw_error = inputs.measured_rate_t_h - yhat_d
+        a = p.filter_pole
+        err = a * state.prediction_error_t_h + (1.0 - a) * raw_error
+        y_fb = yhat_u + err
+        pid_state, pid_out = Pid(p.pid).step(
+            state.pid,
+            PidInputs(
+                setpoint_t_h=inputs.setpoint_t_h,
+                feedback_t_h=y_fb,
+                auto=inputs.auto,
+                manual_current_ma=inputs.manual_current_ma,
+                current_cap_ma=inputs.current_cap_ma,
+                hold=inputs.hold,
+            ),
+        )
+        u = pid_out.current_ma
+        new_state = SmithState(
+            pid=pid_state,
+            model_x=p.boom.advance(state.model_x, u),
+            delay=delay_state,
+            prediction_error_t_h=err,
+        )
+        out = SmithOutputs(
+            current_ma=u,
+            model_speed_deg_s=omega_hat,
+            output_gain=gain,
+            predicted_rate_t_h=yhat_u,
+            predicted_delayed_t_h=yhat_d,
+            prediction_error_t_h=err,
+            feedback_t_h=y_fb,
+            pid=pid_out,
+        )
+        return new_state, out
+
+
+__all__ = [
+    "FILTERED_SMITH",
+    "SMITH",
+    "SmithInputs",
+    "SmithOutputs",
+    "SmithParams",
+    "SmithPredictor",
+    "SmithState",
+]

@@ -1,0 +1,290 @@
+"""Smith predictor: defining property, windup, rates, robustness to Eq 32 and delay error."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import control
+import numpy as np
+import pytest
+
+from gateway.control.design import TuneResult, eq32_polynomials, tune
+from gateway.control.model import DelaySpec, NominalModel
+from gateway.control.pid import Pid, PidInputs, PidParams
+from gateway.control.sequencer import SequencerInputs
+from gateway.control.smith import (
+    FILTERED_SMITH,
+    SMITH,
+    SmithInputs,
+    SmithParams,
+    SmithPredictor,
+)
+from gateway.errors import ControlError
+from tests.control.conftest import template_params
+from tests.control.plant import LinearPlant, boom_from_tf
+
+FloatArray = np.ndarray
+
+
+def _pid(
+    tuned: TuneResult,
+    rate_hz: float,
+    *,
+    current_limit_ma: float | None = None,
+    setpoint_ramp_t_h_s: float | None = None,
+) -> PidParams:
+    p = replace(tuned.params, period_s=1.0 / rate_hz)
+    if current_limit_ma is not None:
+        p = replace(p, current_limit_ma=current_limit_ma)
+    if setpoint_ramp_t_h_s is not None:
+        p = replace(p, setpoint_ramp_t_h_s=setpoint_ramp_t_h_s)
+    return p
+
+
+def _run_smith(
+    smith: SmithPredictor,
+    plant: LinearPlant,
+    duration_s: float,
+    setpoint: float | FloatArray,
+    cap_until_s: float = 0.0,
+    cap_ma: float = math.inf,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    rate = 1.0 / smith.params.pid.period_s
+    n = round(duration_s * rate)
+    sp = np.broadcast_to(np.asarray(setpoint, dtype=float), (n,))
+    state = smith.initial_state(angle_deg=plant.angle_deg)
+    q_out, u_out = np.empty(n), np.empty(n)
+    for k in range(n):
+        q, theta, _ = plant.measure()
+        cap = cap_ma if k / rate < cap_until_s else math.inf
+        state, out = smith.step(state, SmithInputs(float(sp[k]), q, theta, current_cap_ma=cap))
+        plant.apply(out.current_ma)
+        q_out[k], u_out[k] = q, out.current_ma
+    return np.arange(n) / rate, q_out, u_out
+
+
+@pytest.mark.parametrize("predictor", [SMITH, FILTERED_SMITH])
+def test_perfect_model_equals_the_delay_free_loop_delayed(
+    model: NominalModel, tuned: TuneResult, predictor: str
+) -> None:
+    """Defining property: with a perfect model the Smith loop is the delay-free loop, delayed.
+
+    Holds through the limits (current limit and slew rate active here) and with the gain
+    k(theta) varying along the slew, because the predictor is fed the applied current.
+    """
+    rate = 50.0
+    pid_params = _pid(tuned, rate, current_limit_ma=2.0, setpoint_ramp_t_h_s=math.inf)
+    smith = SmithPredictor(SmithParams.build(model, pid_params, predictor=predictor))
+    boom = model.discretise(rate)
+    delayed = LinearPlant(boom=boom, nominal=model, delay=model.delay(rate), angle_deg=-20.0)
+    free = LinearPlant(
+        boom=boom, nominal=model, delay=DelaySpec(0, 0.0, 1.0 / rate), angle_deg=-20.0
+    )
+    n = int(60 * rate)
+    setpoint = np.where(np.arange(n) < 20 * rate, 1500.0, 2500.0)
+    _, q_smith, u_smith = _run_smith(smith, delayed, 60.0, setpoint)
+
+    pid = Pid(pid_params)
+    state = pid.initial_state()
+    q_free, u_free = np.empty(n), np.empty(n)
+    for k in range(n):
+        q, _, _ = free.measure()
+        state, out = pid.step(state, PidInputs(float(setpoint[k]), q))
+        free.apply(out.current_ma)
+        q_free[k], u_free[k] = q, out.current_ma
+
+    d = smith.params.delay.ticks
+    assert smith.params.delay.fraction == 0.0 and d == 390
+    assert np.max(u_smith) == pytest.approx(2.0)  # the current limit was active
+    np.testing.assert_allclose(u_smith, u_free, atol=1e-9)
+    np.testing.assert_allclose(q_smith[d:], q_free[:-d], atol=1e-6)
+    assert np.all(q_smith[:d] == 0.0)
+
+
+def test_no_windup_after_a_long_saturation(model: NominalModel, tuned: TuneResult) -> None:
+    """120 s with the current capped at 1 mA (rate ~915 t/h for a 2000 t/h set-point), then
+    released: with the recommended tracking time the measured rate overshoots the set-point
+    by at most 1 %; without anti-windup by more than 100 %."""
+    rate = 50.0
+
+    def overshoot(params: PidParams) -> float:
+        smith = SmithPredictor(SmithParams.build(model, params))
+        plant = LinearPlant(
+            boom=model.discretise(rate),
+            nominal=model,
+            delay=model.delay(rate),
+            angle_deg=45.0,
+            fixed_angle=True,
+        )
+        t, q, _ = _run_smith(smith, plant, 200.0, 2000.0, cap_until_s=120.0, cap_ma=1.0)
+        assert q[(t > 100) & (t < 120)].max() < 0.5 * 2000.0  # it was saturated
+        assert q[-1] == pytest.approx(2000.0, rel=1e-3)  # and it recovers
+        return float(q[t > 120].max() / 2000.0 - 1.0)
+
+    shipped = _pid(tuned, rate, setpoint_ramp_t_h_s=math.inf)
+    assert tuned.recommended_tracking_s == shipped.antiwindup_tracking_s
+    assert overshoot(shipped) <= 0.01
+    assert overshoot(replace(shipped, antiwindup_tracking_s=math.inf)) > 1.0
+
+
+def _continuous_reference(model: NominalModel, tuned: TuneResult) -> control.TransferFunction:
+    """Continuous-time r -> y of the delay-free primary loop with the tuned PID."""
+    g = tuned.gains
+    tf_ = g.derivative_filter_s
+    c_y = control.tf(
+        [
+            g.kd_ma_s_per_t_h + g.kp_ma_per_t_h * tf_,
+            g.kp_ma_per_t_h + g.ki_ma_per_t_h_s * tf_,
+            g.ki_ma_per_t_h_s,
+        ],
+        [tf_, 1.0, 0.0],
+    )
+    b = tuned.params.setpoint_weight
+    c_r = control.tf([b * g.kp_ma_per_t_h, g.ki_ma_per_t_h_s], [1.0, 0.0])
+    p = model.continuous_tf() * model.output_gain(45.0)
+    return control.minreal(p * c_r / (1 + p * c_y), verbose=False)
+
+
+def test_loop_at_10_15_50_100_hz_matches_continuous_time(
+    model: NominalModel, tuned: TuneResult
+) -> None:
+    """Same gains at 10, 15, 50, 100 Hz: the delayed step response matches the continuous-time
+    loop at common times (multiples of 0.2 s) within 0.6 h * step (first-order convergence of
+    the forward-Euler integral)."""
+    step = 2000.0
+    ref_tf = _continuous_reference(model, tuned)
+    t_fine = np.arange(0.0, 30.0, 1e-3)
+    _, y_fine = control.step_response(ref_tf * step, t_fine)
+    y_fine = np.squeeze(y_fine)
+    errors = {}
+    for rate in (10.0, 15.0, 50.0, 100.0):
+        smith = SmithPredictor(
+            SmithParams.build(model, _pid(tuned, rate, setpoint_ramp_t_h_s=math.inf))
+        )
+        plant = LinearPlant(
+            boom=model.discretise(rate),
+            nominal=model,
+            delay=model.delay(rate),
+            angle_deg=45.0,
+            fixed_angle=True,
+        )
+        t, q, _ = _run_smith(smith, plant, 30.0, step)
+        every = round(0.2 * rate)
+        tc, qc = t[::every], q[::every]
+        ref = np.interp(tc - model.delay_s, t_fine, y_fine, left=0.0)
+        errors[rate] = float(np.max(np.abs(qc - ref)))
+        assert errors[rate] <= 0.6 * step / rate, (rate, errors[rate])
+    assert errors[100.0] < errors[50.0] < errors[15.0] < errors[10.0]
+
+
+def test_robust_design_survives_eq32_and_a_longer_delay(model: NominalModel) -> None:
+    """At 15 Hz (Eq 32's rate) the true boom is G_o + G_Delta and the true delay 5 % longer:
+    the robust tuning stays stable and settles; an ITAE tuning without Eq 18 does not."""
+    rate = 15.0
+    h = 1.0 / rate
+    g_true = control.tf(*model.arx_polynomials(), h) + control.tf(*eq32_polynomials(), h)
+    true_boom = boom_from_tf(
+        list(np.squeeze(g_true.num[0][0])), list(np.squeeze(g_true.den[0][0])), h
+    )
+    robust = tune(model, template_params(rate))
+    unconstrained = tune(model, template_params(rate), margin=1e9)
+    assert robust.robust.worst <= 0.5 + 1e-9
+    assert unconstrained.robust.worst > 1.0
+
+    def run(result: TuneResult) -> tuple[FloatArray, FloatArray]:
+        params = replace(result.params, setpoint_ramp_t_h_s=50.0)
+        smith = SmithPredictor(SmithParams.build(model, params))
+        plant = LinearPlant(
+            boom=true_boom,
+            nominal=model,
+            delay=model.delay(rate, 1.05 * model.delay_s),
+            angle_deg=45.0,
+            fixed_angle=True,
+        )
+        t, q, _ = _run_smith(smith, plant, 150.0, 2000.0)
+        return t, q
+
+    t, q = run(robust)
+    late = q[t > 120.0]
+    assert np.max(np.abs(late - 2000.0)) < 0.01 * 2000.0
+    assert q.max() < 1.05 * 2000.0  # with the set-point ramp the delay error costs < 5 %
+    t, q = run(unconstrained)
+    assert np.ptp(q[t > 120.0]) > 0.5 * 2000.0  # sustained oscillation / limit cycle
+
+
+def test_prediction_tracks_the_plant_through_a_cap_and_a_hold(model: NominalModel) -> None:
+    """The model is driven by the applied current: after caps and holds the prediction error
+    is still zero for a perfect model."""
+    rate = 50.0
+    params = template_params(rate)
+    smith = SmithPredictor(SmithParams.build(model, params))
+    plant = LinearPlant(
+        boom=model.discretise(rate), nominal=model, delay=model.delay(rate), angle_deg=10.0
+    )
+    state = smith.initial_state(angle_deg=10.0)
+    worst = 0.0
+    for k in range(int(60 * rate)):
+        q, theta, _ = plant.measure()
+        t = k / rate
+        state, out = smith.step(
+            state,
+            SmithInputs(
+                2000.0, q, theta, current_cap_ma=1.0 if 10 < t < 20 else math.inf, hold=30 < t < 40
+            ),
+        )
+        plant.apply(out.current_ma)
+        worst = max(worst, abs(out.prediction_error_t_h))
+    assert worst < 1e-6
+
+
+def test_filtered_predictor_rejects_an_output_disturbance(model: NominalModel) -> None:
+    rate = 50.0
+    params = replace(template_params(rate), setpoint_ramp_t_h_s=math.inf)
+    smith = SmithPredictor(
+        SmithParams.build(model, params, predictor=FILTERED_SMITH, prediction_filter_s=2.0)
+    )
+    plant = LinearPlant(
+        boom=model.discretise(rate),
+        nominal=model,
+        delay=model.delay(rate),
+        angle_deg=45.0,
+        fixed_angle=True,
+    )
+    state = smith.initial_state(angle_deg=45.0)
+    q_last = 0.0
+    for k in range(int(200 * rate)):
+        q, theta, _ = plant.measure()
+        q_meas = q - (300.0 if k / rate > 60 else 0.0)  # e.g. a density drop seen at the scale
+        state, out = smith.step(state, SmithInputs(2000.0, q_meas, theta))
+        plant.apply(out.current_ma)
+        q_last = q_meas
+    assert q_last == pytest.approx(2000.0, abs=2.0)
+
+
+def test_invalid_predictor_is_rejected(model: NominalModel) -> None:
+    with pytest.raises(ControlError):
+        SmithParams.build(model, template_params(), predictor="pade")
+
+
+def test_controllers_from_the_shipped_config() -> None:
+    from gateway.config import parse_config
+    from gateway.control.sequencer import Sequencer, SequencerParams
+
+    cfg = parse_config({"controller": {"predictor": "filtered_smith"}})
+    params = SmithParams.from_config(cfg)
+    assert params.predictor == FILTERED_SMITH
+    assert params.pid.period_s == pytest.approx(1.0 / cfg.loop.rate_hz)
+    assert params.pid.current_limit_ma == cfg.controller.current_limit_ma
+    assert params.delay.delay_s == pytest.approx(cfg.plant.delay_s)
+    seq = SequencerParams.from_config(cfg)
+    assert (seq.arc_min_deg, seq.arc_max_deg) == (
+        cfg.safety.soft_limit_min_deg,
+        cfg.safety.soft_limit_max_deg,
+    )
+    smith = SmithPredictor(params)
+    _, out = smith.step(smith.initial_state(), SmithInputs(2000.0, 0.0, 0.0))
+    assert out.current_ma >= 0.0
+    sequencer = Sequencer(seq)
+    _, s_out = sequencer.step(sequencer.initial_state(0.0), SequencerInputs(0.0, 0.0))
+    assert s_out.direction == 1 and not s_out.hold
