@@ -22,12 +22,13 @@ dbc:                          # frame layouts
 
 loop:                         # the deterministic control loop
   rate_hz: 50.0               # control loop rate, Hz
+  switch_interval_s: 0.0005   # GIL switch interval during the loop, s (CPython's 0.005 costs ~30x p99 lateness)
   realtime:                   # each option off by default
     sched_fifo_priority: null # SCHED_FIFO priority 1..99 (needs CAP_SYS_NICE); null = off
     cpu_affinity: null        # list of CPUs to pin to, e.g. [1]; null = off
     lock_memory: false        # mlockall(MCL_CURRENT|MCL_FUTURE) (needs CAP_IPC_LOCK)
     freeze_gc: false          # gc.freeze() + gc.disable() while the loop runs
-    switch_interval_s: null   # sys.setswitchinterval during the loop, s (CPython default 0.005)
+    timer_slack_ns: null      # PR_SET_TIMERSLACK of the loop thread, ns (Linux default 50000)
 
 plant:                        # the nominal model the controller is designed on
   arx:                        # identified boom model, paper Eq 28: i in mA -> omega in deg/s
@@ -36,6 +37,7 @@ plant:                        # the nominal model the controller is designed on
     a0: 0.2166                # (dimensionless)
     b0: 0.1429                # deg/s per mA
   delay_s: 7.8                # nominal transport delay, bucket -> load cell, s
+  measurement_lag_s: 0.7      # lag after the delay: belt spreading (0.5) + transmitter filter (0.2), s
   boom_length_m: 50.0         # boom length L, m
   advance_m: 0.5              # travel advance d1 per slew reversal, m
   bench_height_m: 2.5         # bench height h' of one cut, m

@@ -116,12 +116,12 @@ class RealtimeConfig(_Section):
     )
     lock_memory: bool = Field(False, description="mlockall(MCL_CURRENT|MCL_FUTURE) at start")
     freeze_gc: bool = Field(False, description="gc.freeze() and gc.disable() while the loop runs")
-    switch_interval_s: float | None = Field(
+    timer_slack_ns: int | None = Field(
         None,
-        gt=0.0,
-        le=0.1,
-        description="sys.setswitchinterval while the loop runs, in s (CPython's default is "
-        "0.005); null = leave it",
+        ge=1,
+        le=50_000_000,
+        description="PR_SET_TIMERSLACK of the loop thread, in ns (Linux default 50000); "
+        "null = leave it",
     )
 
 
@@ -129,6 +129,14 @@ class LoopConfig(_Section):
     """The deterministic control loop."""
 
     rate_hz: float = Field(50.0, ge=1.0, le=1000.0, description="loop rate in Hz")
+    switch_interval_s: float | None = Field(
+        0.0005,
+        gt=0.0,
+        le=0.1,
+        description="sys.setswitchinterval while the loop runs, in s; CPython's 5 ms default "
+        "lets the receive thread hold the GIL past a deadline (bench/loop.py: p99 lateness "
+        "~30x the bare loop at 5 ms, ~1x at 0.5 ms); null = leave it",
+    )
     realtime: RealtimeConfig = Field(
         default_factory=RealtimeConfig, description="realtime options, each off by default"
     )
@@ -172,6 +180,13 @@ class PlantConfig(_Section):
     arx: ArxConfig = Field(default_factory=ArxConfig, description="identified boom ARX model")
     delay_s: float = Field(
         7.8, gt=0.0, le=60.0, description="nominal transport delay cut -> load cell, in s"
+    )
+    measurement_lag_s: float = Field(
+        0.7,
+        ge=0.0,
+        le=30.0,
+        description="first-order lag of the measurement after the delay (belt spreading + "
+        "transmitter filter), in s",
     )
     boom_length_m: float = Field(50.0, gt=5.0, le=150.0, description="boom length L, in m")
     advance_m: float = Field(
@@ -238,9 +253,7 @@ class ControllerConfig(_Section):
     Gains act on the reclaiming-rate error in t/h and give valve current in mA. The defaults
     are ``reclaimer-gateway tune``'s result for the shipped nominal model."""
 
-    kp_ma_per_t_h: float = Field(
-        0.0, ge=0.0, le=1.0, description="proportional gain, mA per t/h"
-    )
+    kp_ma_per_t_h: float = Field(0.0, ge=0.0, le=1.0, description="proportional gain, mA per t/h")
     ki_ma_per_t_h_s: float = Field(
         0.001483, gt=0.0, le=1.0, description="integral gain, mA per (t/h * s)"
     )

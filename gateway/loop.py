@@ -89,7 +89,7 @@ def _load_clock_nanosleep() -> Callable[[int], int] | None:
     return sleep_abs
 
 
-SleepMethod = Literal["auto", "clock_nanosleep", "sleep"]
+SleepMethod = Literal["sleep", "clock_nanosleep"]
 
 
 class MonotonicClock:
@@ -97,25 +97,28 @@ class MonotonicClock:
 
     ``method`` picks how :meth:`sleep_until_ns` waits:
 
-    * ``"clock_nanosleep"``: libc ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` through
-      ctypes; the kernel wakes the thread at the absolute deadline, no relative conversion.
-    * ``"sleep"``: ``time.sleep(deadline - now)``.
-    * ``"auto"`` (default): ``clock_nanosleep`` when libc has it, else ``sleep``.
+    * ``"sleep"`` (default): ``time.sleep(deadline - now)``. On Linux, CPython >= 3.11 turns
+      that into ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` on a deadline it computes
+      at once, so the relative conversion costs well under a microsecond.
+    * ``"clock_nanosleep"``: libc ``clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`` on our
+      own absolute deadline, through ctypes. Raises OSError(ENOSYS) where libc lacks it.
 
-    ``bench/loop.py`` measures both in the same run (``logs/bench/loop.json``). Both release
-    the GIL while asleep. A signal interrupting ``clock_nanosleep`` (EINTR) lets Python run its
-    handlers, then the sleep resumes towards the same absolute deadline.
+    Measured here (``bench/loop.py``, and alternating the two tick by tick on one loop),
+    ``"sleep"`` wakes about 7 us earlier at the median (the ctypes call costs that much on
+    the way out), hence the default. Both release the GIL while asleep. A signal
+    interrupting ``clock_nanosleep`` (EINTR) lets Python run its handlers, then the sleep
+    resumes towards the same absolute deadline.
     """
 
-    def __init__(self, method: SleepMethod = "auto") -> None:
+    def __init__(self, method: SleepMethod = "sleep") -> None:
         self._abs_sleep: Callable[[int], int] | None = None
-        if method in ("auto", "clock_nanosleep"):
+        if method == "clock_nanosleep":
             self._abs_sleep = _load_clock_nanosleep()
-            if self._abs_sleep is None and method == "clock_nanosleep":
+            if self._abs_sleep is None:
                 raise OSError(errno.ENOSYS, "clock_nanosleep is not available in libc")
-        self.method: Literal["clock_nanosleep", "sleep"] = (
-            "clock_nanosleep" if self._abs_sleep is not None else "sleep"
-        )
+        elif method != "sleep":
+            raise ValueError(f"unknown sleep method {method!r}")
+        self.method: SleepMethod = method
 
     def now_ns(self) -> int:
         """Return ``time.monotonic_ns()`` (ns)."""
@@ -438,7 +441,8 @@ class Loop:
         on_tick: called with each tick's :class:`TickStats` after its ``write`` (its own time
             is not part of ``compute_ns`` but does count towards the next tick's lateness).
         on_exit: the ``finally`` hook: called exactly once per :meth:`run`, with the exception
-            that ends the run or None on a normal stop, before that exception propagates.
+            that ends the run or None on a normal stop, before that exception propagates. If
+            the hook itself raises, its exception propagates (chained to the original one).
         stop_event: the stop flag; a fresh ``threading.Event`` when omitted. Set it (or call
             :meth:`request_stop`) from any thread or signal handler.
     """

@@ -91,13 +91,15 @@ class RealtimeConfigLike(Protocol):
     def freeze_gc(self) -> bool: ...
 
 
-def options_from_config(cfg: RealtimeConfigLike) -> RealtimeOptions:
+def options_from_config(
+    cfg: RealtimeConfigLike, switch_interval_s: float | None = None
+) -> RealtimeOptions:
     """Map a ``loop.realtime`` config section to :class:`RealtimeOptions`.
 
-    The optional fields ``switch_interval_s`` (s) and ``timer_slack_ns`` (ns) are read too
-    when the section has them.
+    ``switch_interval_s`` (s) is ``loop.switch_interval_s``; the section's own optional
+    fields ``switch_interval_s`` (s) and ``timer_slack_ns`` (ns) are read when it has them.
     """
-    switch = getattr(cfg, "switch_interval_s", None)
+    switch = getattr(cfg, "switch_interval_s", switch_interval_s)
     slack = getattr(cfg, "timer_slack_ns", None)
     affinity = cfg.cpu_affinity
     return RealtimeOptions(

@@ -33,8 +33,9 @@ from gateway.inputs import HEARTBEAT_NODES, BusHealth, Slot, Snapshot
 
 log = logging.getLogger(__name__)
 
-FrameListener = Callable[[can.Message, str], None]
-"""Called with every received frame and its device name (e.g. the recorder's enqueue)."""
+FrameListener = Callable[[can.Message, str, object], None]
+"""Called with every received frame, its device name and its reading or Invalid (e.g. the
+recorder's enqueue). It must not block."""
 
 
 class Receiver:
@@ -71,7 +72,7 @@ class Receiver:
                     frames=self._health.frames + 1,
                     error_frames=self._health.error_frames + 1,
                 )
-            self._notify(msg, "error")
+            self._notify(msg, "error", None)
             return
         name, reading = self._codecs.decode(msg)
         with self._lock:
@@ -94,12 +95,12 @@ class Receiver:
                 node = self._hb_route[name]
                 self._heartbeats[node] = _apply(self._heartbeats[node], reading, Heartbeat, now)
             self._health = h
-        self._notify(msg, name)
+        self._notify(msg, name, reading)
 
-    def _notify(self, msg: can.Message, name: str) -> None:
+    def _notify(self, msg: can.Message, name: str, reading: object) -> None:
         if self._listener is not None:
             try:
-                self._listener(msg, name)
+                self._listener(msg, name, reading)
             except Exception:  # a listener never takes the receive path down
                 log.exception("frame listener failed")
 
@@ -161,15 +162,24 @@ def _apply(slot: Slot[Any], reading: object, kind: type, now: float) -> Slot[Any
 class ReceiveThread(threading.Thread):
     """Receives from a live bus into a :class:`Receiver` until stopped or failed.
 
+    ``on_idle`` is called whenever ``poll_s`` passes without a frame.
+
     Any exception ends the thread, is logged and is recorded with
     :meth:`Receiver.mark_failed` so the loop trips; nothing is swallowed silently.
     """
 
-    def __init__(self, bus: can.BusABC, receiver: Receiver, poll_s: float = 0.05) -> None:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        receiver: Receiver,
+        poll_s: float = 0.05,
+        on_idle: Callable[[], None] | None = None,
+    ) -> None:
         super().__init__(name="can-rx", daemon=True)
         self._bus = bus
         self._receiver = receiver
         self._poll_s = poll_s
+        self._on_idle = on_idle
         self._stop_event = threading.Event()
         self.failure: BaseException | None = None
 
@@ -194,6 +204,8 @@ class ReceiveThread(threading.Thread):
                     msg = self._bus.recv(timeout=self._poll_s)
                 if msg is not None:
                     self._receiver.ingest(msg)
+                elif self._on_idle is not None:
+                    self._on_idle()  # e.g. hand the recorder's batch over while the bus is quiet
                 state = getattr(self._bus, "state", None)
                 if state is not None and state == can.BusState.ERROR:
                     self._receiver.set_bus_off(True)

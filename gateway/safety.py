@@ -6,7 +6,9 @@ Only AUTO and MANUAL command the valve; every other state reads but sends the sa
 
 Each interlock has its own :class:`TripCode` and a threshold in ``safety:`` of the config. A
 trip takes effect in the tick that detects it, latches, and clears only on an explicit reset
-(the PLC's fault-reset bit, rising edge) once its cause is gone. Every trip, reset, refused
+(the PLC's fault-reset bit, rising edge) once its cause is gone. A reset stays pending for
+:data:`RESET_WINDOW_S` so that causes which the reset itself clears (a valve amplifier told to
+reset its fault) do not need a second press. Every trip, reset, refused
 reset and state change is a :class:`SafetyEvent` with its cause and values.
 
 Mode requests from the PLC are acted on when they change (edges): after start-up and after a
@@ -168,6 +170,8 @@ class SafetyState:
         following_since_s: since when the valve has not followed its set-point, or None.
         foreign_seen / error_frames_seen: receive counters already accounted for.
         safe_ticks: ticks spent in a non-commanding state (zero current first, then disable).
+        reset_until_s: a reset request stays pending until then (s) while its causes clear,
+            e.g. while the valve amplifier resets its own fault; None when none is pending.
     """
 
     state: State = State.INIT
@@ -181,6 +185,7 @@ class SafetyState:
     foreign_seen: int = 0
     error_frames_seen: int = 0
     safe_ticks: int = 0
+    reset_until_s: float | None = None
 
     @property
     def latched_codes(self) -> frozenset[TripCode]:
@@ -207,6 +212,7 @@ class SafetyOutput:
         alarms: non-tripping conditions to show (e.g. PLC lost with action 'continue').
         setpoint_t_h: the PLC's rate set-point, if a valid PLC command is present.
         manual_current_ma: the PLC's manual current, if present.
+        reset_pending: a reset is pending: the valve amplifier may be told to reset its fault.
     """
 
     state: State
@@ -217,6 +223,11 @@ class SafetyOutput:
     alarms: tuple[str, ...] = ()
     setpoint_t_h: float | None = None
     manual_current_ma: float | None = None
+    reset_pending: bool = False
+
+
+#: How long one reset request stays pending while its causes clear, in s.
+RESET_WINDOW_S = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -427,7 +438,11 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
 
     plc = inp.snapshot.plc.value
     reset_bit = bool(plc.fault_reset) if plc is not None else False
-    reset = inp.reset_request or (reset_bit and not st.last_reset_bit)
+    pressed = inp.reset_request or (reset_bit and not st.last_reset_bit)
+    reset_until = now + RESET_WINDOW_S if pressed else st.reset_until_s
+    if reset_until is not None and now > reset_until:
+        reset_until = None
+    reset = reset_until is not None
 
     # Latch new trips (PLC loss only when its action says trip).
     plc_action = lim.cfg.plc_loss_action.value
@@ -447,9 +462,9 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
     for code, detail in new_trips:
         if code == TripCode.EMERGENCY_STOP:
             continue
-        before = state
-        fire(Trigger.TRIP, "trip", code, detail)
-        if state == before:  # already tripped (or INIT/ESTOP): still an event, with its cause
+        if (state, Trigger.TRIP) in TRANSITIONS:
+            fire(Trigger.TRIP, "trip", code, detail)
+        else:  # INIT or ESTOP: no transition, but still an event with its cause
             events.append(SafetyEvent(now, "trip", code, state, state, detail))
 
     # PLC loss with a non-tripping action.
@@ -465,18 +480,21 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
         remaining = {c: d for c, d in latched.items() if c in causes}
         cleared = [c for c in latched if c not in causes]
         latched = remaining
+        if not remaining:
+            reset_until = None
         if remaining:
-            events.append(
-                SafetyEvent(
-                    now,
-                    "reset_refused",
-                    next(iter(remaining)),
-                    state,
-                    state,
-                    "causes still present: "
-                    + "; ".join(f"{c.name}: {d}" for c, d in remaining.items()),
+            if pressed:
+                events.append(
+                    SafetyEvent(
+                        now,
+                        "reset_refused",
+                        next(iter(remaining)),
+                        state,
+                        state,
+                        "causes still present: "
+                        + "; ".join(f"{c.name}: {d}" for c, d in remaining.items()),
+                    )
                 )
-            )
         elif state in (State.TRIPPED, State.ESTOP):
             cleared_names = ", ".join(c.name for c in cleared) or "none"
             fire(Trigger.RESET, "reset", TripCode.NONE, f"cleared {cleared_names}")
@@ -510,6 +528,7 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
         last_mode=mode,
         last_reset_bit=reset_bit,
         safe_ticks=safe_ticks,
+        reset_until_s=reset_until,
     )
     return new_state, SafetyOutput(
         state=state,
@@ -520,4 +539,5 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
         alarms=tuple(alarms),
         setpoint_t_h=plc.setpoint_t_h if plc is not None else None,
         manual_current_ma=plc.manual_current_ma if plc is not None else None,
+        reset_pending=reset_until is not None,
     )

@@ -354,14 +354,16 @@ def test_simclock_past_deadline_returns_without_latency() -> None:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="clock_nanosleep is Linux")
 def test_monotonic_clock_methods_return_at_once_for_past_deadlines() -> None:
-    auto = MonotonicClock()
-    assert auto.method == "clock_nanosleep"
-    plain = MonotonicClock("sleep")
+    plain = MonotonicClock()
     assert plain.method == "sleep"
-    for clock in (auto, plain):
+    absolute = MonotonicClock("clock_nanosleep")
+    assert absolute.method == "clock_nanosleep"
+    for clock in (plain, absolute):
         before = clock.now_ns()
         clock.sleep_until_ns(before - 1_000_000)  # in the past: no wait
         assert clock.now_ns() >= before
+    with pytest.raises(ValueError):
+        MonotonicClock("spin")  # type: ignore[arg-type]
 
 
 def test_histogram_count_above() -> None:

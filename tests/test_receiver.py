@@ -71,7 +71,7 @@ def test_health_counters(codecs: Codecs) -> None:  # noqa: F811
 def test_listener_sees_every_frame_and_cannot_break_rx(codecs: Codecs) -> None:  # noqa: F811
     seen: list[str] = []
 
-    def listener(msg: can.Message, name: str) -> None:
+    def listener(msg: can.Message, name: str, reading: object) -> None:
         seen.append(name)
         raise RuntimeError("recorder bug")
 
@@ -128,7 +128,7 @@ def test_thread_receives_and_stops(codecs: Codecs) -> None:  # noqa: F811
     rx = Receiver(codecs, FakeClock())
     got = threading.Event()
 
-    def listener(msg: can.Message, name: str) -> None:
+    def listener(msg: can.Message, name: str, reading: object) -> None:
         got.set()
 
     rx = Receiver(codecs, FakeClock(), listener)

@@ -220,6 +220,24 @@ def test_reset_refused_while_cause_present() -> None:
     assert out.state == State.TRIPPED
     refused = [e for e in out.events if e.kind == "reset_refused"]
     assert refused and "VALVE_FAULT" in refused[0].detail
+    for _ in range(100):  # the pending reset never clears a trip whose cause stays
+        assert r.tick().state == State.TRIPPED
+    assert len([e for e in r.events if e.kind == "trip"]) == 1  # one event per trip
+
+
+def test_pending_reset_clears_once_cause_goes() -> None:
+    """One press suffices when the reset itself clears the cause (amplifier fault reset)."""
+    r = Runner()
+    r.to_auto()
+    r.world.valve_fault = True
+    r.tick()
+    r.world.reset = True
+    out = r.tick()
+    assert out.state == State.TRIPPED and out.reset_pending
+    r.world.reset = False
+    r.tick()
+    r.world.valve_fault = False  # the amplifier has reset its fault
+    assert r.tick().state == State.STANDBY
 
 
 def test_estop_latches_until_released_and_reset() -> None:

@@ -176,6 +176,9 @@ class PidInputs:
         current_cap_ma: extra upper limit on the current this tick, mA (e.g. from the
             sequencer's deceleration profile; ``inf`` = none).
         hold: True = command 0 and freeze the integrator (sequencer advance pause).
+        integrate: False = conditional integration: the output follows P + I + D but the
+            integral term only back-calculates (e.g. while the boom accelerates again after
+            a hold, so the transient error is not integrated into an overshoot).
     """
 
     setpoint_t_h: float
@@ -184,6 +187,7 @@ class PidInputs:
     manual_current_ma: float = 0.0
     current_cap_ma: float = math.inf
     hold: bool = False
+    integrate: bool = True
 
 
 @dataclass(frozen=True)
@@ -281,7 +285,8 @@ class Pid:
             integral_next = integral
             tracking = state.tracking or not inputs.auto
         elif inputs.auto:
-            integral_next = integral + h * g.ki_ma_per_t_h_s * e + p.tracking_gain * (u - v)
+            gain = h * g.ki_ma_per_t_h_s if inputs.integrate else 0.0
+            integral_next = integral + gain * e + p.tracking_gain * (u - v)
             tracking = False
         else:
             integral_next = u - prop - d

@@ -4,7 +4,9 @@ Control law, one tick ``k`` at the loop period ``h``::
 
     omega_hat[k]  = G_o model output (deg/s) for the currents applied up to k-1
     yhat_u[k]     = k(theta_meas[k]) * |omega_hat[k]|            (undelayed prediction, t/h)
-    yhat_d[k]     = yhat_u delayed by the nominal delay (whole ticks + interpolated fraction)
+    yhat_d[k]     = yhat_u delayed by the nominal delay (whole ticks + interpolated fraction),
+                    then through the nominal measurement lag (belt spreading + transmitter
+                    filter, first order, step-invariant), so it has the measurement's shape
     e_p[k]        = y_meas[k] - yhat_d[k]                        (prediction error, t/h)
     y_fb[k]       = yhat_u[k] + F(e_p)[k]                        (fed back, t/h)
     u[k]          = K_o(r - y_fb)                                 (PID, mA, >= 0, limited)
@@ -66,6 +68,9 @@ class SmithParams:
         predictor: ``"smith"`` or ``"filtered_smith"``.
         prediction_filter_s: time constant Tr of the prediction-error filter, s
             (``filtered_smith`` only).
+        measurement_lag_s: first-order lag between the delayed cut and the measurement
+            (belt spreading + transmitter filter), s; the delayed prediction passes through
+            it so that it has the measurement's shape, not only its delay (0 = none).
     """
 
     pid: PidParams
@@ -74,6 +79,7 @@ class SmithParams:
     delay: DelaySpec
     predictor: str = SMITH
     prediction_filter_s: float = 2.0
+    measurement_lag_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.predictor not in (SMITH, FILTERED_SMITH):
@@ -95,6 +101,7 @@ class SmithParams:
         predictor: str = SMITH,
         prediction_filter_s: float = 2.0,
         delay_s: float | None = None,
+        measurement_lag_s: float = 0.0,
     ) -> SmithParams:
         """Discretise ``nominal`` at ``pid.period_s``; ``delay_s`` (s) defaults to the nominal."""
         rate = 1.0 / pid.period_s
@@ -105,6 +112,7 @@ class SmithParams:
             delay=nominal.delay(rate, delay_s),
             predictor=predictor,
             prediction_filter_s=prediction_filter_s,
+            measurement_lag_s=measurement_lag_s,
         )
 
     @staticmethod
@@ -115,6 +123,7 @@ class SmithParams:
             PidParams.from_config(cfg),
             predictor=str(cfg.controller.predictor),
             prediction_filter_s=float(cfg.controller.prediction_filter_s),
+            measurement_lag_s=float(cfg.plant.measurement_lag_s),
         )
 
     @property
@@ -122,6 +131,13 @@ class SmithParams:
         """``exp(-h/Tr)`` for the filtered predictor, 0 for the classic one (dimensionless)."""
         if self.predictor == FILTERED_SMITH:
             return math.exp(-self.pid.period_s / self.prediction_filter_s)
+        return 0.0
+
+    @property
+    def lag_pole(self) -> float:
+        """``exp(-h/tau)`` of the measurement lag, 0 without one (dimensionless)."""
+        if self.measurement_lag_s > 0.0:
+            return math.exp(-self.pid.period_s / self.measurement_lag_s)
         return 0.0
 
 
@@ -134,6 +150,7 @@ class SmithState:
     model_x: tuple[float, ...]
     delay: DelayLineState
     prediction_error_t_h: float
+    delayed_lagged_t_h: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -148,6 +165,7 @@ class SmithInputs:
         manual_current_ma: manual current magnitude, mA.
         current_cap_ma: upper limit on the current magnitude this tick, mA (sequencer).
         hold: command 0 and freeze the integrator (sequencer advance pause).
+        integrate: False suspends integration (conditional integration, see PidInputs).
     """
 
     setpoint_t_h: float
@@ -157,6 +175,7 @@ class SmithInputs:
     manual_current_ma: float = 0.0
     current_cap_ma: float = math.inf
     hold: bool = False
+    integrate: bool = True
 
 
 @dataclass(frozen=True)
@@ -212,6 +231,7 @@ class SmithPredictor:
             model_x=x,
             delay=delay_line_init(p.delay, y),
             prediction_error_t_h=0.0,
+            delayed_lagged_t_h=y,
         )
 
     def step(self, state: SmithState, inputs: SmithInputs) -> tuple[SmithState, SmithOutputs]:
@@ -220,7 +240,9 @@ class SmithPredictor:
         omega_hat = p.boom.output(state.model_x)
         gain = p.nominal.output_gain(inputs.angle_deg)
         yhat_u = gain * abs(omega_hat)
-        delay_state, yhat_d = delay_line_step(p.delay, state.delay, yhat_u)
+        delay_state, yhat_line = delay_line_step(p.delay, state.delay, yhat_u)
+        b = p.lag_pole
+        yhat_d = b * state.delayed_lagged_t_h + (1.0 - b) * yhat_line
         raw_error = inputs.measured_rate_t_h - yhat_d
         a = p.filter_pole
         err = a * state.prediction_error_t_h + (1.0 - a) * raw_error
@@ -234,6 +256,7 @@ class SmithPredictor:
                 manual_current_ma=inputs.manual_current_ma,
                 current_cap_ma=inputs.current_cap_ma,
                 hold=inputs.hold,
+                integrate=inputs.integrate,
             ),
         )
         u = pid_out.current_ma
@@ -242,6 +265,7 @@ class SmithPredictor:
             model_x=p.boom.advance(state.model_x, u),
             delay=delay_state,
             prediction_error_t_h=err,
+            delayed_lagged_t_h=yhat_d,
         )
         out = SmithOutputs(
             current_ma=u,

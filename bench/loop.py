@@ -1,0 +1,806 @@
+"""Loop timing benchmark -> logs/bench/loop.json.
+
+Measures the wake-up lateness (ns) and compute time (ns) per tick of the 50 Hz loop, against a
+same-run baseline, and what CPython's GIL switch interval costs.
+
+* Baseline (the machine's limit): a bare absolute-deadline sleep loop at 50 Hz, nothing else
+  running, sleeping as :class:`gateway.loop.MonotonicClock` does by default (``time.sleep``).
+* Sleep-method A/B: one bare loop alternating ``time.sleep`` and ctypes
+  ``clock_nanosleep(TIMER_ABSTIME)`` tick by tick, to tell which wakes more precisely.
+* System under test: the full gateway (:class:`GatewaySut`) run by :class:`gateway.loop.Loop`
+  at 50 Hz, its receive thread fed on a python-can virtual bus at the 1 Mbit/s full-bus rate
+  (~7,400 frames/s: our devices at their own rates, the rest foreign traffic) by another
+  thread. Optionally a third, CPU-bound Python thread (``+hog``) stands for any
+  GIL-heavy work. Each scenario runs with CPython's default switch interval (5 ms) and with the
+  fix (``sys.setswitchinterval(0.0005)`` for the loop, :mod:`gateway.realtime`).
+
+All configurations run in short segments, interleaved round-robin, so that machine noise
+hits them alike. On a virtual machine the host freezes the whole guest now and then (tens to
+hundreds of ms), or one of its virtual CPUs; to tell those stalls from the loop's own lateness,
+*witnesses* (the same bare loop in other processes, one pinned to each CPU, on the same 50 Hz
+grid 0.25 ms later) run for the whole benchmark. Each configuration is reported on all ticks,
+against the witnesses on the very same ticks, and "stall-free": ticks on which a witness was
+more than 0.5 ms late are dropped (a stall that makes the loop more than 0.75 ms late makes
+the witnesses more than 0.5 ms late).
+The system under test is pluggable: ``--sut module:function`` names a :data:`SutBuilder`.
+
+Run: ``python -m bench.loop [--seconds 12] [--segment 1]`` (about 100 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import platform
+import struct
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import can
+
+from gateway.config import GatewayConfig
+from gateway.loop import (
+    NS_PER_S,
+    LatencyHistogram,
+    Loop,
+    LoopStatistics,
+    MonotonicClock,
+    SleepMethod,
+    Tick,
+    TickCallbacks,
+    TickHandler,
+    TickStats,
+    period_ns_from_rate,
+)
+from gateway.realtime import RealtimeOptions, apply_realtime, realtime
+
+OUT = Path("logs/bench/loop.json")
+RATE_HZ = 50.0
+FULL_BUS_FRAMES_S = 7_400.0  # 8-byte standard frames at 1 Mbit/s, worst-case bit stuffing
+FIX_SWITCH_INTERVAL_S = GatewayConfig().loop.switch_interval_s or 0.0005  # the shipped fix
+TARGET_P99_RATIO = 2.0
+WITNESS_OFFSET_NS = 250_000  # the witnesses wake 0.25 ms after each loop deadline
+STALL_NS = 500_000  # a witness later than this marks a machine (or virtual CPU) stall
+
+# Our COB-IDs (config/reclaimer.dbc with the default node ids) and some foreign traffic.
+ENCODER_ID, LOADCELL_ID, VALVE_STATUS_ID, PLC_ID = 0x190, 0x1A0, 0x1B0, 0x1C0
+HEARTBEAT_IDS = (0x710, 0x720, 0x730, 0x740)
+VALVE_COMMAND_ID = 0x230
+FOREIGN_IDS = tuple(range(0x300, 0x340))
+
+
+# ------------------------------------------------------------------------------------------
+# The pluggable system under test
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BenchParams:
+    """What a system under test is asked to do: loop period (ns), frame feed rate (frames/s),
+    and whether to add a CPU-bound Python thread."""
+
+    period_ns: int
+    frame_rate_hz: float
+    cpu_hog: bool
+
+
+class SystemUnderTest(Protocol):
+    """Something the loop drives: ``start()`` launches its background threads and returns the
+    tick callbacks; ``stop()`` ends them, closes its buses and returns counters (per second
+    rates in frames/s)."""
+
+    def start(self) -> TickHandler: ...
+
+    def stop(self) -> dict[str, float]: ...
+
+
+SutBuilder = Callable[[BenchParams], SystemUnderTest]
+
+
+def _cpu_hog(stop: threading.Event, counter: list[int]) -> None:
+    """Pure-Python arithmetic that only gives up the GIL when the interpreter forces it."""
+    n = 0
+    while not stop.is_set():
+        x = 0
+        for i in range(2_000):
+            x += i * i
+        n += 1
+    counter[0] = n
+
+
+@dataclass
+class CanLoadSut:
+    """A gateway-shaped load: CAN feeder thread, receive thread into latest-value slots, and a
+    loop that snapshots the slots, computes a command and sends one frame per tick."""
+
+    params: BenchParams
+    _stop: threading.Event = field(default_factory=threading.Event)
+    _threads: list[threading.Thread] = field(default_factory=list)
+    _buses: list[can.BusABC] = field(default_factory=list)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+    _slots: dict[int, tuple[int, tuple[int, ...]]] = field(default_factory=dict)
+    _sent: int = 0
+    _received: int = 0
+    _hog: list[int] = field(default_factory=lambda: [0])
+    _t0_ns: int = 0
+    _command_ma: float = 0.0
+    _integral_ma: float = 0.0
+    _foreign_fraction: float = 0.0
+    _snapshot: dict[int, tuple[int, tuple[int, ...]]] = field(default_factory=dict)
+
+    def start(self) -> TickHandler:
+        channel = f"bench-loop-{uuid.uuid4().hex}"
+        ours = (ENCODER_ID, LOADCELL_ID, VALVE_STATUS_ID, PLC_ID, *HEARTBEAT_IDS)
+        filters: list[can.typechecking.CanFilter] = [
+            {"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ours
+        ]
+        feeder = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+        self._buses.append(feeder)
+        gateway = can.Bus(
+            interface="virtual", channel=channel, ignore_config=True, can_filters=filters
+        )
+        self._buses.append(gateway)
+        self._gateway = gateway
+        self._t0_ns = time.monotonic_ns()
+        self._threads = [
+            threading.Thread(target=self._feed, args=(feeder,), name="bench-feeder", daemon=True),
+            threading.Thread(target=self._receive, args=(gateway,), name="bench-rx", daemon=True),
+        ]
+        if self.params.cpu_hog:
+            self._threads.append(
+                threading.Thread(target=_cpu_hog, args=(self._stop, self._hog), daemon=True)
+            )
+        for t in self._threads:
+            t.start()
+        return TickCallbacks(read=self._read, update=self._update, write=self._write)
+
+    def _feed(self, bus: can.BusABC) -> None:
+        """Send at ``frame_rate_hz`` on an absolute schedule, ~1 ms bursts, no catch-up storm."""
+        rate = self.params.frame_rate_hz
+        schedule = [ENCODER_ID] * 6 + [LOADCELL_ID, VALVE_STATUS_ID, PLC_ID] + list(HEARTBEAT_IDS)
+        schedule += list(FOREIGN_IDS[:8])
+        self._foreign_fraction = sum(a in FOREIGN_IDS for a in schedule) / len(schedule)
+        payload = bytes(range(8))
+        t0 = time.monotonic_ns()
+        sent = 0
+        while not self._stop.is_set():
+            due = int((time.monotonic_ns() - t0) * rate / NS_PER_S)
+            burst = min(due - sent, 64)
+            for _ in range(burst):
+                arb = schedule[sent % len(schedule)]
+                bus.send(can.Message(arbitration_id=arb, data=payload, is_extended_id=False))
+                sent += 1
+            if due - sent > 4 * 64:
+                sent = due - 64  # fell far behind: drop the backlog rather than burst
+            time.sleep(0.001)
+        self._sent = sent
+
+    def _receive(self, bus: can.BusABC) -> None:
+        """Decode every frame of ours into its latest-value slot, stamped with receive time."""
+        received = 0
+        while not self._stop.is_set():
+            msg = bus.recv(timeout=0.05)
+            if msg is None:
+                continue
+            received += 1
+            rx_ns = time.monotonic_ns()
+            arb = msg.arbitration_id
+            if arb in (ENCODER_ID, PLC_ID):
+                values: tuple[int, ...] = struct.unpack_from("<ii", msg.data)
+            elif arb in (LOADCELL_ID, VALVE_STATUS_ID):
+                values = struct.unpack_from("<HHHH", msg.data)
+            else:
+                values = (msg.data[0],)
+            with self._lock:
+                self._slots[arb] = (rx_ns, values)
+        self._received = received
+
+    def _read(self, tick: Tick) -> None:
+        with self._lock:
+            self._snapshot = dict(self._slots)
+
+    def _update(self, tick: Tick) -> None:
+        """A PI step on the load-cell rate, zero current when an input is stale (> 100 ms)."""
+        snapshot = self._snapshot
+        lc = snapshot.get(LOADCELL_ID)
+        enc = snapshot.get(ENCODER_ID)
+        if (
+            lc is None
+            or enc is None
+            or any(tick.wake_ns - rx_ns > 100_000_000 for rx_ns, _ in (lc, enc))
+        ):
+            self._integral_ma = 0.0
+            self._command_ma = 0.0
+            return
+        error_t_h = 2000.0 - lc[1][0] * 0.01
+        dt_s = tick.dt_ns / NS_PER_S
+        self._integral_ma = max(-20.0, min(20.0, self._integral_ma + 1e-4 * error_t_h * dt_s))
+        self._command_ma = max(0.0, min(20.0, 5e-4 * error_t_h + self._integral_ma))
+
+    def _write(self, tick: Tick) -> None:
+        data = struct.pack("<BBh", 1, 0, round(self._command_ma * 1000))  # 0.001 mA
+        msg = can.Message(arbitration_id=VALVE_COMMAND_ID, data=data, is_extended_id=False)
+        self._gateway.send(msg)
+
+    def stop(self) -> dict[str, float]:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        rx_queue = getattr(self._gateway, "queue", None)  # the virtual bus's receive queue
+        backlog = float(rx_queue.qsize()) if rx_queue is not None else float("nan")
+        for bus in self._buses:
+            bus.shutdown()
+        self._buses.clear()
+        elapsed_s = max(time.monotonic_ns() - self._t0_ns, 1) / NS_PER_S
+        return {
+            "frames_sent_per_s": self._sent / elapsed_s,
+            "frames_ours_received_per_s": self._received / elapsed_s,
+            "rx_backlog_frames_at_stop": backlog,
+            "frames_foreign_fraction": self._foreign_fraction,
+            "hog_iterations_per_s": self._hog[0] / elapsed_s,
+        }
+
+
+def build_can_load(params: BenchParams) -> SystemUnderTest:
+    """A gateway-shaped stand-in (``--sut bench.loop:build_can_load``): :class:`CanLoadSut`."""
+    return CanLoadSut(params)
+
+
+@dataclass
+class GatewaySut:
+    """The full gateway (:class:`gateway.daemon.Gateway`: receive thread and cantools codecs,
+    safety, Smith predictor, one command per tick, status and heartbeat frames), fed on a
+    virtual bus with every device's real frames at their own rates plus foreign traffic up to
+    the full-bus frame rate; the PLC requests STOP then AUTO so the controller runs."""
+
+    params: BenchParams
+    _stop: threading.Event = field(default_factory=threading.Event)
+    _threads: list[threading.Thread] = field(default_factory=list)
+    _buses: list[can.BusABC] = field(default_factory=list)
+    _sent: int = 0
+    _hog: list[int] = field(default_factory=lambda: [0])
+    _t0_ns: int = 0
+
+    def start(self) -> TickHandler:
+        from drivers.codecs import build_codecs
+        from gateway.config import load_config
+        from gateway.daemon import Gateway
+
+        cfg = load_config()
+        self.codecs = build_codecs(cfg)
+        channel = f"bench-gw-{uuid.uuid4().hex}"
+        feeder = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+        self._buses.append(feeder)
+        bus = can.Bus(
+            interface="virtual",
+            channel=channel,
+            ignore_config=True,
+            can_filters=self.codecs.filters(),
+        )
+        self._buses.append(bus)
+        self.gateway = Gateway(cfg, bus, codecs=self.codecs)
+        self.gateway.start_receiver()
+        self._t0_ns = time.monotonic_ns()
+        self._threads = [
+            threading.Thread(target=self._feed, args=(feeder,), name="bench-feeder", daemon=True)
+        ]
+        if self.params.cpu_hog:
+            self._threads.append(
+                threading.Thread(target=_cpu_hog, args=(self._stop, self._hog), daemon=True)
+            )
+        for t in self._threads:
+            t.start()
+        gw = self.gateway
+        return TickCallbacks(read=gw.read, update=gw.update, write=gw.write)
+
+    def _device_frames(self, t_s: float, k: int) -> list[can.Message]:
+        """The frames our devices send in millisecond ``k`` (their real rates)."""
+        from drivers.encoder import EncoderReading
+        from drivers.heartbeat import Heartbeat, NmtState
+        from drivers.loadcell import LoadCellReading
+        from drivers.plc import PlcCommand, PlcMode
+        from drivers.valve import ValveStatus
+
+        c = self.codecs
+        out: list[can.Message] = []
+        if k % 10 == 0:
+            angle = 10.0 + 0.3 * t_s
+            out.append(c.encoder.encode(EncoderReading(t_s, angle, 0.3)))
+        if k % 50 == 0:
+            out.append(c.loadcell.encode(LoadCellReading(t_s, 1950.0, 120.0)))
+        if k % 20 == 0:
+            status = ValveStatus(t_s, True, True, False, self.gateway.last_sent.current_ma)
+            out.append(c.valve_status.encode(status))
+        if k % 100 == 0:
+            mode = PlcMode.STOP if t_s < 0.5 else PlcMode.AUTO
+            out.append(c.plc_command.encode(PlcCommand(t_s, mode, 2000.0)))
+        if k % 200 == 0:
+            for name in ("encoder", "loadcell", "valve", "plc"):
+                hb = c.heartbeat[name]
+                out.append(hb.encode(Heartbeat(t_s, hb.node_id, NmtState.OPERATIONAL)))
+        return out
+
+    def _feed(self, bus: can.BusABC) -> None:
+        """Every millisecond: the device frames due, then foreign frames up to the full rate."""
+        per_ms = self.params.frame_rate_hz / 1000.0
+        payload = bytes(range(8))
+        t0 = time.monotonic_ns()
+        k = sent = foreign = 0
+        while not self._stop.is_set():
+            now_ms = (time.monotonic_ns() - t0) // 1_000_000
+            if now_ms > k + 100:
+                k = now_ms - 1  # fell far behind: drop the backlog rather than burst
+            while k <= now_ms:
+                frames = self._device_frames(k / 1000.0, k)
+                total_due = int((k + 1) * per_ms)
+                n_foreign = max(0, total_due - sent - len(frames))
+                for msg in frames:
+                    bus.send(msg)
+                for _ in range(n_foreign):
+                    arb = FOREIGN_IDS[foreign % len(FOREIGN_IDS)]
+                    bus.send(can.Message(arbitration_id=arb, data=payload, is_extended_id=False))
+                    foreign += 1
+                sent += len(frames) + n_foreign
+                k += 1
+            time.sleep(0.001)
+        self._sent = sent
+
+    def stop(self) -> dict[str, float]:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        self.gateway.stop_receiver()
+        health = self.gateway.receiver.snapshot().health
+        for bus in self._buses:
+            bus.shutdown()
+        self._buses.clear()
+        elapsed_s = max(time.monotonic_ns() - self._t0_ns, 1) / NS_PER_S
+        return {
+            "frames_sent_per_s": self._sent / elapsed_s,
+            "frames_ours_received_per_s": health.frames / elapsed_s,
+            "gateway_state": float(self.gateway.safety.state),
+            "hog_iterations_per_s": self._hog[0] / elapsed_s,
+        }
+
+
+def build_gateway(params: BenchParams) -> SystemUnderTest:
+    """The default :data:`SutBuilder`: the full gateway, :class:`GatewaySut`."""
+    return GatewaySut(params)
+
+
+# ------------------------------------------------------------------------------------------
+# Measurement
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Config:
+    """One measured configuration; its samples accumulate over its segments.
+
+    ``samples`` holds ``(grid index, lateness ns)`` per executed tick (a few hundred per
+    configuration: the benchmark's own bookkeeping, not the loop's).
+    """
+
+    name: str
+    kind: str  # "baseline", "sleep_ab" or "sut"
+    sleep_method: SleepMethod = "sleep"
+    switch_interval_s: float | None = None
+    cpu_hog: bool = False
+    stats: LoopStatistics = field(default_factory=LoopStatistics)
+    samples: list[tuple[int, int]] = field(default_factory=list)
+    extras: dict[str, list[float]] = field(default_factory=dict)
+    ab_samples: dict[str, list[tuple[int, int]]] = field(default_factory=dict)
+    wall_ns: int = 0
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The common 50 Hz deadline grid: deadline k is ``origin_ns + k * period_ns`` (ns)."""
+
+    origin_ns: int
+    period_ns: int
+
+    def next_start(self, now_ns: int) -> int:
+        """First grid deadline at least one period after ``now_ns`` (ns)."""
+        k = -(-(now_ns + self.period_ns - self.origin_ns) // self.period_ns)
+        return self.origin_ns + k * self.period_ns
+
+    def index(self, deadline_ns: int) -> int:
+        """Grid index of a deadline (ns)."""
+        return (deadline_ns - self.origin_ns) // self.period_ns
+
+
+def bare_loop(clock: MonotonicClock, start_ns: int, period_ns: int, ticks: int) -> list[int]:
+    """The baseline: sleep to absolute deadlines, no work; return each lateness (ns)."""
+    lateness = []
+    for k in range(ticks):
+        deadline = start_ns + k * period_ns
+        clock.sleep_until_ns(deadline)
+        lateness.append(clock.now_ns() - deadline)
+    return lateness
+
+
+def run_segment(cfg: Config, builder: SutBuilder, grid: Grid, ticks: int) -> None:
+    """Run one segment of ``cfg`` on the grid and fold its statistics and samples in."""
+    t0 = time.monotonic_ns()
+    clock = MonotonicClock(cfg.sleep_method)
+    if cfg.kind == "sleep_ab":
+        # Both sleep primitives on one bare loop, alternating tick by tick: same conditions.
+        clocks = (MonotonicClock("sleep"), MonotonicClock("clock_nanosleep"))
+        start = grid.next_start(clocks[0].now_ns())
+        k0 = grid.index(start)
+        for i in range(ticks):
+            c = clocks[i % 2]
+            deadline = start + i * grid.period_ns
+            c.sleep_until_ns(deadline)
+            cfg.ab_samples.setdefault(c.method, []).append((k0 + i, c.now_ns() - deadline))
+    elif cfg.kind == "baseline":
+        start = grid.next_start(clock.now_ns())
+        k0 = grid.index(start)
+        for i, late in enumerate(bare_loop(clock, start, grid.period_ns, ticks)):
+            cfg.stats.lateness.record(late)
+            cfg.stats.compute.record(0)
+            cfg.samples.append((k0 + i, late))
+        cfg.stats.ticks += ticks
+    else:
+        sut = builder(BenchParams(grid.period_ns, FULL_BUS_FRAMES_S, cfg.cpu_hog))
+        handler = sut.start()
+        samples = cfg.samples
+
+        def on_tick(stats: TickStats) -> None:
+            samples.append((grid.index(stats.deadline_ns), stats.lateness_ns))
+
+        loop = Loop(grid.period_ns, handler, clock=clock, on_tick=on_tick)
+        try:
+            time.sleep(0.2)  # let the feeder reach its steady rate
+            with realtime(RealtimeOptions(switch_interval_s=cfg.switch_interval_s)):
+                loop.run(max_ticks=ticks, start_ns=grid.next_start(clock.now_ns()))
+        finally:
+            extras = sut.stop()
+        cfg.stats.merge(loop.stats)
+        for key, value in extras.items():
+            cfg.extras.setdefault(key, []).append(value)
+    cfg.wall_ns += time.monotonic_ns() - t0
+
+
+# ------------------------------------------------------------------------------------------
+# The witness: a bare loop in another process, on the same grid, for the whole run
+# ------------------------------------------------------------------------------------------
+
+
+def witness_main(out: Path, origin_ns: int, period_ns: int, offset_ns: int, cpu: int) -> None:
+    """Bare absolute-deadline loop at ``origin + offset + k * period`` (ns) until killed,
+    pinned to ``cpu`` (-1: not pinned); writes ``"k lateness_ns"`` lines to ``out``."""
+    if cpu >= 0:
+        os.sched_setaffinity(0, {cpu})
+    apply_realtime(RealtimeOptions(timer_slack_ns=1))
+    clock = MonotonicClock()
+    grid = Grid(origin_ns + offset_ns, period_ns)
+    k = grid.index(grid.next_start(clock.now_ns()))
+    with out.open("w", encoding="ascii", buffering=1) as f:
+        while True:
+            deadline = grid.origin_ns + k * period_ns
+            clock.sleep_until_ns(deadline)
+            f.write(f"{k} {clock.now_ns() - deadline}\n")
+            k += 1
+
+
+class Witness:
+    """Runs :func:`witness_main` in a subprocess; :meth:`stop` returns ``{k: lateness_ns}``."""
+
+    def __init__(self, grid: Grid, offset_ns: int, directory: Path, cpu: int) -> None:
+        self.path = directory / f"loop-witness-cpu{cpu}.txt"
+        self.path.unlink(missing_ok=True)
+        args = [str(self.path), str(grid.origin_ns), str(grid.period_ns), str(offset_ns), str(cpu)]
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "bench.loop", "--witness", *args],
+            cwd=Path(__file__).resolve().parents[1],
+            stdin=subprocess.DEVNULL,
+        )
+
+    def wait_started(self, timeout_s: float = 30.0) -> None:
+        """Wait until the witness has logged its first tick."""
+        deadline = time.monotonic() + timeout_s
+        while not (self.path.exists() and self.path.stat().st_size > 0):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError("a witness loop did not start")
+            time.sleep(0.05)
+
+    def stop(self) -> dict[int, int]:
+        """Kill the witness and return its lateness per grid index (ns)."""
+        self.proc.terminate()
+        self.proc.wait(timeout=10)
+        out: dict[int, int] = {}
+        if self.path.exists():
+            for line in self.path.read_text(encoding="ascii").splitlines():
+                parts = line.split()
+                if len(parts) == 2:
+                    out[int(parts[0])] = int(parts[1])
+            self.path.unlink()
+        return out
+
+
+def start_witnesses(grid: Grid, directory: Path) -> list[Witness]:
+    """One witness per CPU this process may run on (at most 8)."""
+    cpus = sorted(os.sched_getaffinity(0))[:8]
+    witnesses = [Witness(grid, WITNESS_OFFSET_NS, directory, cpu) for cpu in cpus]
+    try:
+        for w in witnesses:
+            w.wait_started()
+    except BaseException:
+        stop_witnesses(witnesses)
+        raise
+    return witnesses
+
+
+def stop_witnesses(witnesses: Sequence[Witness]) -> dict[int, int]:
+    """Stop them all; return, per grid index they all logged, the worst lateness (ns)."""
+    logs = [w.stop() for w in witnesses]
+    if not logs:
+        return {}
+    common = set(logs[0]).intersection(*logs[1:])
+    return {k: max(log[k] for log in logs) for k in common}
+
+
+# ------------------------------------------------------------------------------------------
+# Report
+# ------------------------------------------------------------------------------------------
+
+
+def _ratio(a: float | int | None, b: float | int | None) -> float | None:
+    if a is None or b is None or b == 0:
+        return None
+    return float(a) / float(b)
+
+
+def _ms(h: LatencyHistogram) -> dict[str, float | int | None]:
+    out: dict[str, float | int | None] = {"count": h.count}
+    for k, v in h.summary().items():
+        if k != "count":
+            out[k.replace("_ns", "_ms")] = None if v is None else float(v) / 1e6
+    return out
+
+
+def _hist(values: Sequence[int]) -> LatencyHistogram:
+    h = LatencyHistogram()
+    for v in values:
+        h.record(v)
+    return h
+
+
+def default_configs() -> list[Config]:
+    """The baseline, the sleep-method A/B, then each scenario with the default and the fixed
+    switch interval."""
+    configs = [
+        Config("baseline_time_sleep", "baseline", sleep_method="sleep"),
+        Config("sleep_method_ab", "sleep_ab"),
+    ]
+    variants: dict[bool, tuple[float | None, ...]] = {
+        False: (None, FIX_SWITCH_INTERVAL_S),
+        True: (None, FIX_SWITCH_INTERVAL_S, 0.0001),
+    }
+    for hog, intervals in variants.items():
+        scenario = "can_rx+hog" if hog else "can_rx"
+        for interval in intervals:
+            label = "5ms" if interval is None else f"{interval * 1e3:g}ms"
+            name = f"sut_{scenario}_switch_{label}"
+            configs.append(Config(name, "sut", cpu_hog=hog, switch_interval_s=interval))
+    return configs
+
+
+def _config_entry(
+    cfg: Config, witness: dict[int, int], base: Config, base_clean: LatencyHistogram
+) -> dict[str, object]:
+    lat = cfg.stats.lateness
+    paired = [(late, witness[k]) for k, late in cfg.samples if k in witness]
+    unpaired = len(cfg.samples) - len(paired)
+    clean = _hist([late for late, w in paired if w <= STALL_NS])
+    seen_by_witness = _hist([w for _, w in paired])
+    base_lat = base.stats.lateness
+    entry: dict[str, object] = {
+        "kind": cfg.kind,
+        "sleep_method": MonotonicClock(cfg.sleep_method).method,
+        "switch_interval_ms": (
+            None if cfg.kind == "baseline" else (cfg.switch_interval_s or 0.005) * 1e3
+        ),
+        "cpu_hog_thread": cfg.cpu_hog,
+        "ticks": cfg.stats.ticks,
+        "overruns": cfg.stats.overruns,
+        "skipped": cfg.stats.skipped,
+        "lateness": _ms(lat),
+        "compute": _ms(cfg.stats.compute),
+        "ticks_late_over_1ms": lat.count_above(1_000_000) / lat.count if lat.count else None,
+        "p50_ratio_to_baseline": _ratio(lat.percentile(50), base_lat.percentile(50)),
+        "p90_ratio_to_baseline": _ratio(lat.percentile(90), base_lat.percentile(90)),
+        "p99_ratio_to_baseline": _ratio(lat.percentile(99), base_lat.percentile(99)),
+        "p99_ratio_to_witness_same_ticks": (
+            _ratio(lat.percentile(99), seen_by_witness.percentile(99))
+            if seen_by_witness.count
+            else None
+        ),
+        "witness_lateness_same_ticks": _ms(seen_by_witness),
+        "stall_ticks_excluded": len(paired) - clean.count,
+        "ticks_without_witness": unpaired,
+        "lateness_stall_free": _ms(clean),
+        "p99_stall_free_ratio_to_baseline": (
+            _ratio(clean.percentile(99), base_clean.percentile(99)) if clean.count else None
+        ),
+        "wall_s": cfg.wall_ns / 1e9,
+    }
+    for key, values in cfg.extras.items():
+        entry[key] = sum(values) / len(values)
+    return entry
+
+
+def run_benchmark(
+    builder: SutBuilder = build_can_load,
+    seconds_per_config: float = 12.0,
+    segment_s: float = 1.0,
+    out: Path = OUT,
+    configs: Sequence[Config] | None = None,
+) -> dict[str, object]:
+    """Run every configuration for ``seconds_per_config`` s in ``segment_s`` s interleaved
+    segments with the witness running; write and return the JSON report (times in ms)."""
+    period_ns = period_ns_from_rate(RATE_HZ)
+    cfgs = list(configs) if configs is not None else default_configs()
+    rounds = max(1, round(seconds_per_config / segment_s))
+    ticks = max(1, round(segment_s * RATE_HZ))
+    grid = Grid(time.monotonic_ns(), period_ns)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # Timer slack 1 ns for the loop thread in every configuration, baselines included.
+    common = apply_realtime(RealtimeOptions(timer_slack_ns=1))
+    witnesses = start_witnesses(grid, out.parent)
+    t0 = time.monotonic()
+    try:
+        for r in range(rounds):
+            order = cfgs[r % len(cfgs) :] + cfgs[: r % len(cfgs)]
+            for cfg in order:
+                run_segment(cfg, builder, grid, ticks)
+            print(f"  round {r + 1}/{rounds} ({time.monotonic() - t0:.0f} s)", flush=True)
+    finally:
+        witness = stop_witnesses(witnesses)
+        common.restore()
+
+    base = cfgs[0]
+    base_clean = _hist([lt for k, lt in base.samples if witness.get(k, STALL_NS + 1) <= STALL_NS])
+    results: dict[str, dict[str, object]] = {}
+    sleep_ab: dict[str, object] = {}
+    for cfg in cfgs:
+        if cfg.kind == "sleep_ab":
+            for method, samples in cfg.ab_samples.items():
+                sleep_ab[method] = {
+                    "all_ticks": _ms(_hist([lt for _, lt in samples])),
+                    "stall_free": _ms(
+                        _hist([lt for k, lt in samples if witness.get(k, STALL_NS + 1) <= STALL_NS])
+                    ),
+                }
+        else:
+            results[cfg.name] = _config_entry(cfg, witness, base, base_clean)
+
+    def clean_p(name: str, percentile: float) -> float | None:
+        """Stall-free lateness percentile of config ``name`` (ms)."""
+        cfg = next((c for c in cfgs if c.name == name), None)
+        values = (
+            []
+            if cfg is None
+            else [lt for k, lt in cfg.samples if witness.get(k, STALL_NS + 1) <= STALL_NS]
+        )
+        return _hist(values).percentile(percentile) / 1e6 if values else None
+
+    gil_cost = {
+        scenario: {
+            f"p{q:g}_ms": _diff(
+                clean_p(f"sut_{scenario}_switch_5ms", q),
+                clean_p(f"sut_{scenario}_switch_0.5ms", q),
+            )
+            for q in (50.0, 90.0, 99.0)
+        }
+        for scenario in ("can_rx", "can_rx+hog")
+    }
+    fixed = {
+        c.name: c for c in cfgs if c.kind == "sut" and c.switch_interval_s == FIX_SWITCH_INTERVAL_S
+    }
+
+    def ratios(name: str) -> dict[str, object]:
+        entry = results[name]
+        keys = {
+            "stall_free": "p99_stall_free_ratio_to_baseline",
+            "all_ticks": "p99_ratio_to_baseline",
+            "vs_witness_same_ticks": "p99_ratio_to_witness_same_ticks",
+        }
+        out: dict[str, object] = {}
+        for label, key in keys.items():
+            ratio = entry[key]
+            out[f"p99_ratio_{label}"] = ratio
+            out[f"met_{label}"] = isinstance(ratio, float) and ratio <= TARGET_P99_RATIO
+        return out
+
+    report: dict[str, object] = {
+        "benchmark": "loop",
+        "rate_hz": RATE_HZ,
+        "frame_rate_target_per_s": FULL_BUS_FRAMES_S,
+        "baseline": base.name,
+        "target": f"p99 lateness <= {TARGET_P99_RATIO}x baseline p99, with the switch-interval fix",
+        "target_by_config": {name: ratios(name) for name in fixed},
+        "stall_rule": (
+            f"a tick is a machine stall when one of the {len(witnesses)} witnesses (bare loops "
+            f"in other processes, one pinned per CPU, same grid + {WITNESS_OFFSET_NS / 1e6:g} ms)"
+            f" was more than {STALL_NS / 1e6:g} ms late on the same grid index"
+        ),
+        "witness_all_ticks": _ms(_hist(list(witness.values()))),
+        "sleep_method_ab": sleep_ab,
+        "gil_switch_interval_cost_stall_free_ms": gil_cost,
+        "segments": {"rounds": rounds, "segment_s": segment_s, "interleaved": True},
+        "common_realtime": common.as_dict(),
+        "machine": {
+            "python": sys.version.split()[0],
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "python_can": can.__version__,
+        },
+        "configs": results,
+    }
+    out.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    return report
+
+
+def _diff(a: float | None, b: float | None) -> float | None:
+    return None if a is None or b is None else a - b
+
+
+def _load_builder(spec: str) -> SutBuilder:
+    module_name, _, attr = spec.partition(":")
+    builder = getattr(importlib.import_module(module_name), attr or "build")
+    if not callable(builder):
+        raise SystemExit(f"--sut {spec}: not callable")
+    return builder  # type: ignore[no-any-return]
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Run the benchmark and print a summary table (lateness in ms)."""
+    parser = argparse.ArgumentParser(description="Loop timing benchmark")
+    parser.add_argument("--seconds", type=float, default=12.0, help="per configuration, s")
+    parser.add_argument("--segment", type=float, default=1.0, help="interleaved segment, s")
+    parser.add_argument("--sut", default=None, help="module:function building the SUT")
+    parser.add_argument("--out", type=Path, default=OUT)
+    parser.add_argument(
+        "--witness", nargs=5, metavar=("OUT", "ORIGIN", "PERIOD", "OFFSET", "CPU"), help="internal"
+    )
+    args = parser.parse_args(argv)
+    if args.witness is not None:
+        path, origin, period, offset, cpu = args.witness
+        witness_main(Path(path), int(origin), int(period), int(offset), int(cpu))
+        return
+    builder = build_gateway if args.sut is None else _load_builder(args.sut)
+    report = run_benchmark(builder, args.seconds, args.segment, args.out)
+    configs = report["configs"]
+    assert isinstance(configs, dict)
+    header = f"{'(lateness, ms)':34s} {'p50':>7s} {'p90':>7s} {'p99':>7s} {'max':>8s} {'p99x':>6s}"
+    print(f"{header} | stall-free: {'p99':>7s} {'p99x':>6s} {'excl':>4s}")
+    for name, e in configs.items():
+        lat, clean = e["lateness"], e["lateness_stall_free"]
+        ratio, cratio = e["p99_ratio_to_baseline"], e["p99_stall_free_ratio_to_baseline"]
+        print(
+            f"{name:34s} {lat['p50_ms']:7.3f} {lat['p90_ms']:7.3f} {lat['p99_ms']:7.3f}"
+            f" {lat['max_ms']:8.3f} {ratio:6.2f} |             {clean['p99_ms']:7.3f}"
+            f" {cratio:6.2f} {e['stall_ticks_excluded']:4d}"
+        )
+    targets = report["target_by_config"]
+    assert isinstance(targets, dict)
+    for name, t in targets.items():
+        met = f"stall-free {t['met_stall_free']}, all ticks {t['met_all_ticks']}"
+        print(f"target p99 <= {TARGET_P99_RATIO}x baseline, {name}: {met}")
+    print(f"-> {args.out}")
+
+
+if __name__ == "__main__":
+    main()
