@@ -1,0 +1,93 @@
+"""``reclaimer-gateway log info|export|recover FILE``: inspect, export and repair recordings."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from gateway.cli.common import EXIT_BAD_INPUT
+
+HELP = "inspect (info), export to CSV (export --csv) or repair (recover) an MCAP recording"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Sub-subcommands info, export, recover, each taking the recording FILE."""
+    sub = parser.add_subparsers(dest="log_command", metavar="ACTION", required=True)
+    p = sub.add_parser("info", help="topics, counts, time range, gaps, drop counters")
+    p.add_argument("file", help="the .mcap recording")
+    p.add_argument("--gap-s", type=float, default=1.0, help="report gaps longer than this, s")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p = sub.add_parser("export", help="export topics to CSV files (one per topic)")
+    p.add_argument("file", help="the .mcap recording")
+    p.add_argument("--csv", action="store_true", required=True, help="CSV output (required)")
+    p.add_argument("--out", "-o", default=None, help="output directory (default: beside FILE)")
+    p.add_argument("--topic", "-t", action="append", default=None, help="only this topic")
+    p = sub.add_parser("recover", help="rewrite an unfinished recording with summary/index")
+    p.add_argument("file", help="the .mcap recording")
+    p.add_argument("--output", "-o", default=None, help="write here instead of in place")
+    p.add_argument(
+        "--force", action="store_true", help="rewrite even a finished file (drop a corrupt tail)"
+    )
+
+
+def _check_file(path: Path) -> bool:
+    if not path.is_file():
+        print(f"{path}: no such file", file=sys.stderr)
+        return False
+    return True
+
+
+def run(args: argparse.Namespace) -> int:
+    """0 on success (damage is reported, not an error), 2 for a missing or non-MCAP file."""
+    from gateway.errors import RecordingError
+
+    path = Path(args.file)
+    if not _check_file(path):
+        return EXIT_BAD_INPUT
+    try:
+        if args.log_command == "info":
+            return _info(path, args.gap_s, args.json)
+        if args.log_command == "export":
+            return _export(path, args.out, args.topic)
+        return _recover(path, args.output, args.force)
+    except RecordingError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+def _info(path: Path, gap_s: float, as_json: bool) -> int:
+    import dataclasses
+
+    from gateway.recording.info import format_info, inspect_recording
+
+    info = inspect_recording(path, gap_s=gap_s)
+    if as_json:
+        d = dataclasses.asdict(info)
+        d["path"] = str(info.path)
+        print(json.dumps(d, indent=2, default=str))
+    else:
+        print(format_info(info))
+    return 0
+
+
+def _export(path: Path, out: str | None, topics: list[str] | None) -> int:
+    from gateway.recording.export import export_csv
+
+    result = export_csv(path, Path(out) if out else None, topics)
+    for topic, (p, rows) in result.files.items():
+        print(f"{topic}: {rows} rows -> {p}")
+    if not result.files:
+        print("no messages to export", file=sys.stderr)
+    if result.problem:
+        print(f"warning: {result.problem}", file=sys.stderr)
+    return 0
+
+
+def _recover(path: Path, output: str | None, force: bool) -> int:
+    from gateway.recording.recover import recover
+
+    report = recover(path, Path(output) if output else None, force=force)
+    print(report.summary())
+    return 0

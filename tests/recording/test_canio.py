@@ -1,0 +1,179 @@
+"""The python-can plugin: can.Logger / can.LogReader / can.logger / can.player with .mcap."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from operator import itemgetter
+from pathlib import Path
+
+import can
+import can.logger
+import can.player
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from gateway.errors import RecordingError
+from gateway.recording.canio import McapReader, McapWriter
+from tests.recording.conftest import frame_key, make_frames
+
+PY = sys.executable
+
+
+def test_entry_points_register_the_plugin(tmp_path: Path) -> None:
+    w = can.Logger(tmp_path / "x.mcap")
+    try:
+        assert isinstance(w, McapWriter)
+    finally:
+        w.stop()
+    r = can.LogReader(tmp_path / "x.mcap")
+    assert isinstance(r, McapReader)
+    r.stop()
+
+
+def test_writer_reader_round_trip_and_standard_decoder(tmp_path: Path) -> None:
+    frames = make_frames(3000, seed=21)
+    path = tmp_path / "plug.mcap"
+    with can.Logger(path, chunk_size=8192) as w:
+        assert isinstance(w, McapWriter)
+        for m in frames:
+            w.on_message_received(m)
+        assert w.file_size() > 0
+    with can.LogReader(path) as r:
+        got = list(r)
+    assert [frame_key(m) for m in got] == sorted((frame_key(m) for m in frames), key=itemgetter(0))
+    with can.LogReader(path, direction="tx") as r:
+        assert all(not m.is_rx for m in r)
+    with path.open("rb") as f:
+        n = sum(
+            1 for _ in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
+        )
+    assert n == 3000
+
+
+def test_append_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="append"):
+        McapWriter(tmp_path / "a.mcap", append=True)
+
+
+def test_truncated_plugin_file_warns_or_raises(tmp_path: Path) -> None:
+    path = tmp_path / "t.mcap"
+    with can.Logger(path, chunk_size=4096) as w:
+        for m in make_frames(2000, seed=1):
+            w.on_message_received(m)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with can.LogReader(path) as r:
+        n = sum(1 for _ in r)  # lenient by default: every complete chunk, a logged warning
+    assert 0 < n < 2000
+    with pytest.raises(RecordingError), can.LogReader(path, strict=True) as r:
+        for _ in r:
+            pass
+
+
+def test_can_logger_main_writes_mcap(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``python -m can.logger -f x.mcap`` in-process (the virtual bus is in-process only)."""
+    path = tmp_path / "logged.mcap"
+    frames = make_frames(500, seed=7, fd=False)
+    rx = can.Bus(interface="virtual", channel="plugin-logger", ignore_config=True)
+    with can.Bus(interface="virtual", channel="plugin-logger", ignore_config=True) as tx:
+        for m in frames:
+            tx.send(m)
+    orig_recv = rx.recv
+
+    def recv(timeout: float | None = None) -> can.Message | None:
+        m = orig_recv(0)
+        if m is None:
+            raise KeyboardInterrupt  # what Ctrl-C does to can.logger: it then stops cleanly
+        return m
+
+    monkeypatch.setattr(rx, "recv", recv)
+    monkeypatch.setattr(can.logger, "create_bus_from_namespace", lambda ns: rx)
+    monkeypatch.setattr(
+        sys, "argv", ["can.logger", "-i", "virtual", "-c", "plugin-logger", "-f", str(path)]
+    )
+    can.logger.main()  # shuts rx down on exit
+    with can.LogReader(path) as r:
+        got = list(r)
+    assert [(m.arbitration_id, bytes(m.data), m.is_extended_id) for m in got] == [
+        (m.arbitration_id, bytes(m.data), m.is_extended_id) for m in frames
+    ]
+    assert all(m.is_rx for m in got)
+
+
+def _write(path: Path, frames: list[can.Message]) -> None:
+    with McapWriter(path) as w:
+        for m in frames:
+            w.on_message_received(m)
+
+
+def test_can_player_in_a_subprocess_reads_through_the_plugin(tmp_path: Path) -> None:
+    """A fresh interpreter finds the plugin through the installed entry points."""
+    path = tmp_path / "play.mcap"
+    frames = make_frames(50, seed=3, fd=False)
+    frames = [m for m in frames if not m.is_error_frame]
+    _write(path, frames)
+    out = subprocess.run(
+        [
+            PY,
+            "-m",
+            "can.player",
+            "-i",
+            "virtual",
+            "-c",
+            "sub",
+            "--ignore-timestamps",
+            "-g",
+            "0",
+            "-v",
+            str(path),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    printed = [
+        (int(mo.group(1), 16), int(mo.group(2)))
+        for mo in re.finditer(r"ID:\s+([0-9a-f]+)\s.*?DL:\s+(\d+)", out.stdout)
+    ]
+    expected = sorted(frames, key=lambda m: m.timestamp)
+    assert printed == [(m.arbitration_id, m.dlc) for m in expected]
+
+
+def test_can_player_main_replays_onto_a_virtual_bus(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "play2.mcap"
+    frames = [m for m in make_frames(300, seed=4) if not m.is_error_frame]
+    _write(path, frames)
+    player_bus = can.Bus(
+        interface="virtual", channel="plugin-player", ignore_config=True, receive_own_messages=False
+    )
+    monkeypatch.setattr(can.player, "create_bus_from_namespace", lambda ns: player_bus)
+    monkeypatch.setattr(
+        sys,
+        "argv",
+        [
+            "can.player",
+            "-i",
+            "virtual",
+            "-c",
+            "plugin-player",
+            "--ignore-timestamps",
+            "-g",
+            "0",
+            str(path),
+        ],
+    )
+    with can.Bus(interface="virtual", channel="plugin-player", ignore_config=True) as sniffer:
+        can.player.main()  # closes player_bus (context manager)
+        got = []
+        while (m := sniffer.recv(0)) is not None:
+            got.append(m)
+    expected = sorted(frames, key=lambda m: m.timestamp)
+    assert [(m.arbitration_id, bytes(m.data), m.is_fd, m.dlc) for m in got] == [
+        (m.arbitration_id, bytes(m.data), m.is_fd, m.dlc) for m in expected
+    ]
