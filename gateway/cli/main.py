@@ -12,6 +12,8 @@ from types import ModuleType
 SUBCOMMANDS: dict[str, str] = {
     "check-config": "gateway.cli.check_config",
     "decode": "gateway.cli.decode",
+    "run": "gateway.cli.run",
+    "demo": "gateway.cli.demo",
     "sim": "gateway.cli.sim",
     "tune": "gateway.cli.tune",
     "log": "gateway.cli.log",

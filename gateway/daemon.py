@@ -1,0 +1,576 @@
+"""The gateway itself: receive -> safety -> control -> send, once per tick of the loop.
+
+:class:`Gateway` wires the pieces together around :class:`~gateway.loop.Loop`:
+
+- **read**: one consistent :class:`~gateway.inputs.Snapshot` of the receive slots (filled by
+  a :class:`~gateway.receiver.ReceiveThread` in real time, or drained synchronously in
+  simulated time);
+- **update**: :func:`gateway.safety.step` decides the state; only AUTO and MANUAL let the
+  :class:`~gateway.control.reclaim.ReclaimController` command the valve, every other state
+  computes the safe command (zero current, then disable);
+- **write**: the valve command goes out once per tick, the status frames at 10 Hz and the
+  heartbeat at 5 Hz; a send failure (ENOBUFS, python-can #2004) is counted, never raised.
+
+Every exit path -- a normal stop, SIGTERM/SIGINT, an exception, ``finally`` -- puts the valve
+in its safe state first (:meth:`Gateway.safe_stop`), then sends a final status.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import can
+
+from drivers.codecs import Codecs, build_codecs
+from drivers.common import Invalid
+from drivers.heartbeat import Heartbeat, NmtState
+from drivers.plc import GatewayStatus, GatewayStatus2
+from drivers.valve import ValveCommand, safe_command
+from gateway.config import GatewayConfig, WriteErrorAction
+from gateway.control.reclaim import (
+    Mode,
+    ReclaimController,
+    ReclaimInputs,
+    ReclaimOutputs,
+    ReclaimParams,
+)
+from gateway.errors import GatewayError, SafetyError
+from gateway.inputs import Snapshot
+from gateway.loop import Clock, Loop, MonotonicClock, Tick, TickCallbacks, TickStats
+from gateway.receiver import Receiver, ReceiveThread
+from gateway.safety import (
+    Limits,
+    SafetyEvent,
+    SafetyInputs,
+    SafetyOutput,
+    SafetyState,
+    State,
+    TripCode,
+)
+from gateway.safety import step as safety_step
+
+log = logging.getLogger(__name__)
+
+STATUS_RATE_HZ = 10.0
+HEARTBEAT_RATE_HZ = 5.0
+
+ALARM_RECORDING_DEGRADED = 1 << 0
+ALARM_RECORDER_OVERFLOW = 1 << 1
+ALARM_RX_OVERFLOW = 1 << 2
+ALARM_LOOP_OVERRUN = 1 << 3
+ALARM_SEND_FAILURE = 1 << 4
+
+# Receive-path device names -> the recorder's /devices topics.
+_DEVICE_TOPICS = {
+    "encoder": "/devices/encoder",
+    "loadcell": "/devices/loadcell",
+    "valve": "/devices/valve",
+    "plc": "/devices/plc",
+    **{f"heartbeat.{n}": "/devices/heartbeat" for n in ("encoder", "loadcell", "valve", "plc")},
+}
+
+
+class SinkEvent(Protocol):
+    """Something the recorder reports (overflow, write error, writer died, rejected)."""
+
+    @property
+    def kind(self) -> str: ...
+
+    @property
+    def message(self) -> str: ...
+
+
+class FrameSink(Protocol):
+    """Where frames, readings, ticks and events go (the MCAP recorder, see
+    :class:`gateway.recording.recorder.Recorder`). No method may block."""
+
+    def record_frame(self, msg: can.Message, direction: str, channel: str) -> None:
+        """One CAN frame, ``direction`` 'rx' or 'tx'."""
+
+    def record(self, topic: str, value: Any, log_time_ns: int | None = None) -> None:
+        """One message on ``topic`` (e.g. /gateway/control) at ``log_time_ns`` (ns)."""
+
+    def flush(self) -> None:
+        """Hand the calling thread's batch to the writer."""
+
+    def poll(self) -> Sequence[SinkEvent]:
+        """New overflow, write-error, writer-death and reject events (cheap, per tick)."""
+
+    @property
+    def failed(self) -> bool:
+        """Writing has failed (disk full, I/O error)."""
+
+    @property
+    def dropped(self) -> int:
+        """Records dropped because the queue was full."""
+
+
+@dataclass(frozen=True, slots=True)
+class TickReport:
+    """What one tick did, for the recorder (/gateway/control), the status line and tests.
+
+    Units: time in s, rates in t/h, current in mA, timing in ns.
+    """
+
+    time_s: float
+    tick: int
+    state: State
+    trip_code: int
+    setpoint_t_h: float
+    measured_t_h: float
+    predicted_t_h: float
+    predicted_delayed_t_h: float
+    command_ma: float
+    enable: bool
+    angle_deg: float
+    speed_deg_s: float
+    lateness_ns: int
+    compute_ns: int
+    alarms: int
+    phase: str = ""
+
+    def as_record(self) -> dict[str, Any]:
+        """A plain dict for the recorder."""
+        return {
+            "time_s": self.time_s,
+            "tick": self.tick,
+            "state": self.state.name,
+            "trip_code": self.trip_code,
+            "setpoint_t_h": self.setpoint_t_h,
+            "measured_t_h": self.measured_t_h,
+            "predicted_t_h": self.predicted_t_h,
+            "predicted_delayed_t_h": self.predicted_delayed_t_h,
+            "command_ma": self.command_ma,
+            "enable": self.enable,
+            "angle_deg": self.angle_deg,
+            "speed_deg_s": self.speed_deg_s,
+            "lateness_ns": self.lateness_ns,
+            "compute_ns": self.compute_ns,
+            "alarms": self.alarms,
+            "phase": self.phase,
+        }
+
+
+@dataclass
+class GatewayCounters:
+    """Counters since start."""
+
+    ticks: int = 0
+    sent: int = 0
+    send_failures: int = 0
+    trips: int = 0
+    resets: int = 0
+    unsafe_command_guard: int = 0
+    recorder_alarms: int = 0
+    events: deque[SafetyEvent] = field(default_factory=lambda: deque(maxlen=1000))
+
+
+class Gateway:
+    """The daemon's core: one tick of read -> update -> write at ``cfg.loop.rate_hz``.
+
+    Args:
+        cfg: the validated configuration.
+        bus: an open python-can bus (the caller owns and shuts it down).
+        clock: the loop clock (MonotonicClock in real time, a SimClock in tests).
+        threaded_rx: receive with a thread (real time) or drain the bus at each tick's read
+            (simulated time).
+        recorder: optional frame/tick/event sink (never blocks).
+        on_tick: called with each :class:`TickReport` (status line, tests).
+        on_event: called with each :class:`SafetyEvent`.
+        codecs: prebuilt codecs (default: built from the config's DBC).
+    """
+
+    def __init__(
+        self,
+        cfg: GatewayConfig,
+        bus: can.BusABC,
+        *,
+        clock: Clock | None = None,
+        threaded_rx: bool = True,
+        recorder: FrameSink | None = None,
+        on_tick: Callable[[TickReport], None] | None = None,
+        on_event: Callable[[SafetyEvent], None] | None = None,
+        codecs: Codecs | None = None,
+        stop_event: threading.Event | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.clock: Clock = clock if clock is not None else MonotonicClock()
+        self.codecs = codecs if codecs is not None else build_codecs(cfg)
+        self.recorder = recorder
+        self.on_tick = on_tick
+        self.on_event = on_event
+        self.threaded_rx = threaded_rx
+        self.channel = str(cfg.bus.channel)
+        self.receiver = Receiver(
+            self.codecs, self._now_s, self._record_rx if recorder is not None else None
+        )
+        self.limits = Limits.from_config(cfg)
+        self.safety = SafetyState()
+        self.controller = ReclaimController(ReclaimParams.from_config(cfg))
+        self.control_state = self.controller.initial_state()
+        self.counters = GatewayCounters()
+        self.rx_thread: ReceiveThread | None = None
+        rate = cfg.loop.rate_hz
+        self._status_every = max(1, round(rate / STATUS_RATE_HZ))
+        self._heartbeat_every = max(1, round(rate / HEARTBEAT_RATE_HZ))
+        self._current_limit = cfg.controller.current_limit_ma
+        self.snapshot = Snapshot(now_s=self._now_s())
+        self.safety_out = SafetyOutput(State.INIT, False, False, self.safety.trip_code)
+        self.control_out: ReclaimOutputs | None = None
+        self.command: ValveCommand = safe_command()
+        self.last_sent: ValveCommand = safe_command()
+        self.send_failure_streak = 0
+        self.last_report: TickReport | None = None
+        self._safe_stopped = False
+        self.loop = Loop(
+            round(1e9 / rate),
+            TickCallbacks(self.read, self.update, self.write),
+            clock=self.clock,
+            on_tick=self._after_tick,
+            on_exit=self._on_exit,
+            stop_event=stop_event,
+        )
+
+    # -- clock ------------------------------------------------------------------------------
+
+    def _now_s(self) -> float:
+        return self.clock.now_ns() * 1e-9
+
+    # -- the three phases -----------------------------------------------------------------
+
+    def read(self, tick: Tick) -> None:
+        """Take this tick's snapshot (draining the bus first in simulated time)."""
+        if not self.threaded_rx:
+            try:
+                self.receiver.drain(self.bus)
+            except (can.CanError, OSError) as e:
+                self.receiver.mark_failed(f"{type(e).__name__}: {e}")
+        self.snapshot = self.receiver.snapshot()
+
+    def update(self, tick: Tick) -> None:
+        """Safety decides the state; the controller computes the command if allowed."""
+        snap = self.snapshot
+        rec = self.recorder
+        recording_failed = (
+            rec is not None
+            and rec.failed
+            and self.cfg.recording.on_write_error == WriteErrorAction.TRIP
+        )
+        last = self.loop.last
+        self.safety, out = safety_step(
+            self.safety,
+            SafetyInputs(
+                snapshot=snap,
+                commanded_current_ma=self.last_sent.current_ma,
+                commanded_enable=self.last_sent.enable,
+                overrun_streak=0 if last is None else last.overrun_streak,
+                send_failure_streak=self.send_failure_streak,
+                recording_failed=recording_failed,
+            ),
+            self.limits,
+        )
+        self.safety_out = out
+        for event in out.events:
+            self._handle_event(event)
+
+        enc = snap.encoder.value
+        lc = snap.loadcell.value
+        if out.commanding and out.state == State.AUTO:
+            mode = Mode.AUTO
+        elif out.commanding and out.state == State.MANUAL:
+            mode = Mode.MANUAL
+        else:
+            mode = Mode.SAFE
+        setpoint = (
+            out.setpoint_t_h if out.setpoint_t_h is not None else self.cfg.controller.setpoint_t_h
+        )
+        self.control_state, cout = self.controller.step(
+            self.control_state,
+            ReclaimInputs(
+                mode=mode,
+                setpoint_t_h=setpoint,
+                measured_rate_t_h=lc.mass_flow_t_h if lc is not None else 0.0,
+                angle_deg=enc.angle_deg if enc is not None else 0.0,
+                speed_deg_s=enc.speed_deg_s if enc is not None else 0.0,
+                manual_current_ma=out.manual_current_ma or 0.0,
+            ),
+        )
+        self.control_out = cout
+        current = cout.current_ma if out.commanding else 0.0
+        if not (math.isfinite(current) and abs(current) <= self._current_limit + 1e-9):
+            # Defence in depth: the controller limits the current; this never lets a bad one out.
+            self.counters.unsafe_command_guard += 1
+            log.error("controller produced %r mA; sending 0", current)
+            current = 0.0
+        valve = snap.valve.value
+        fault_reset = not out.commanding and out.reset_pending and valve is not None and valve.fault
+        self.command = ValveCommand(
+            timestamp_s=snap.now_s,
+            enable=out.enable_valve,
+            fault_reset=bool(fault_reset),
+            current_ma=current,
+        )
+
+    def write(self, tick: Tick) -> None:
+        """Send the valve command (every tick), status (10 Hz) and heartbeat (5 Hz)."""
+        if self._send(self.codecs.valve_command.encode(self.command)):
+            self.last_sent = self.command
+            self.send_failure_streak = 0
+        else:
+            self.send_failure_streak += 1
+        if tick.index % self._status_every == 0:
+            self._send_status()
+        if tick.index % self._heartbeat_every == 0:
+            self._send(
+                self.codecs.heartbeat["gateway"].encode(
+                    Heartbeat(self.snapshot.now_s, self.cfg.nodes.gateway_id, self._nmt_state())
+                )
+            )
+
+    # -- helpers ----------------------------------------------------------------------------
+
+    def _nmt_state(self) -> NmtState:
+        if self.safety.state in (State.AUTO, State.MANUAL):
+            return NmtState.OPERATIONAL
+        if self.safety.state == State.INIT:
+            return NmtState.PRE_OPERATIONAL
+        return NmtState.STOPPED if self.safety.state == State.ESTOP else NmtState.PRE_OPERATIONAL
+
+    def _send(self, msg: can.Message) -> bool:
+        try:
+            self.bus.send(msg, timeout=0.0)
+        except (can.CanError, OSError) as e:  # ENOBUFS: the TX queue is full (python-can #2004)
+            self.counters.send_failures += 1
+            if (
+                self.counters.send_failures in (1, 10, 100)
+                or self.counters.send_failures % 1000 == 0
+            ):
+                log.warning("CAN send failed (%d so far): %s", self.counters.send_failures, e)
+            return False
+        self.counters.sent += 1
+        if self.recorder is not None:
+            msg.timestamp = self._now_s()
+            self.recorder.record_frame(msg, "tx", self.channel)
+        return True
+
+    def _record_rx(self, msg: can.Message, name: str, reading: object) -> None:
+        rec = self.recorder
+        assert rec is not None
+        rec.record_frame(msg, "rx", self.channel)
+        topic = _DEVICE_TOPICS.get(name)
+        if topic is not None and not isinstance(reading, Invalid) and reading is not None:
+            rec.record(topic, reading, round(float(msg.timestamp) * 1e9))
+
+    def alarms(self) -> int:
+        """The alarm bit field of the status frame."""
+        bits = 0
+        rec = self.recorder
+        if rec is not None and rec.failed:
+            bits |= ALARM_RECORDING_DEGRADED
+        if rec is not None and rec.dropped > 0:
+            bits |= ALARM_RECORDER_OVERFLOW
+        if self.snapshot.health.rx_overflows > 0:
+            bits |= ALARM_RX_OVERFLOW
+        if self.loop.last is not None and self.loop.last.overrun:
+            bits |= ALARM_LOOP_OVERRUN
+        if self.send_failure_streak > 0:
+            bits |= ALARM_SEND_FAILURE
+        return bits
+
+    def _predicted(self) -> tuple[float, float]:
+        c = self.control_out
+        if c is None:
+            return 0.0, 0.0
+        return c.smith.predicted_rate_t_h, c.smith.predicted_delayed_t_h
+
+    def _setpoint(self) -> float:
+        c = self.control_out
+        if c is None:
+            return 0.0
+        return (
+            c.smith.pid.setpoint_ramped_t_h
+            if self.safety.state == State.AUTO
+            else (self.safety_out.setpoint_t_h or 0.0)
+        )
+
+    def _measured(self) -> float:
+        lc = self.snapshot.loadcell.value
+        return lc.mass_flow_t_h if lc is not None else 0.0
+
+    def _send_status(self) -> None:
+        predicted, _ = self._predicted()
+        now = self.snapshot.now_s
+        status = GatewayStatus(
+            timestamp_s=now,
+            state=int(self.safety.state),
+            trip_code=int(self.safety.trip_code),
+            setpoint_t_h=_clamp(self._setpoint(), 0.0, 12000.0),
+            measured_t_h=_clamp(self._measured(), -16000.0, 16000.0),
+            predicted_t_h=_clamp(predicted, -16000.0, 16000.0),
+        )
+        self._send(self.codecs.gateway_status.encode(status))
+        overruns = self.loop.stats.overruns
+        self._send(
+            self.codecs.gateway_status.encode(
+                GatewayStatus2(
+                    timestamp_s=now,
+                    commanded_current_ma=self.last_sent.current_ma,
+                    alarms=self.alarms(),
+                    overrun_count=overruns,
+                    tick_counter=self.counters.ticks,
+                )
+            )
+        )
+
+    def _recorder_alarm(self, kind: str, message: str) -> None:
+        """A recorder problem: logged, counted, recorded as an alarm event (never silent)."""
+        self.counters.recorder_alarms += 1
+        log.warning("recorder %s: %s", kind, message)
+        state = self.safety.state
+        self._handle_event(
+            SafetyEvent(
+                self.snapshot.now_s,
+                "alarm",
+                TripCode.NONE,
+                state,
+                state,
+                f"recorder {kind}: {message}",
+            )
+        )
+
+    def _handle_event(self, event: SafetyEvent) -> None:
+        self.counters.events.append(event)
+        if event.kind == "trip":
+            self.counters.trips += 1
+            log.warning("TRIP %s: %s", event.code.name, event.detail)
+        elif event.kind == "reset":
+            self.counters.resets += 1
+            log.info("reset: %s", event.detail)
+        else:
+            log.info(
+                "%s %s -> %s: %s",
+                event.kind,
+                event.from_state.name,
+                event.to_state.name,
+                event.detail,
+            )
+        if self.recorder is not None:
+            self.recorder.record("/gateway/events", event_record(event), self.clock.now_ns())
+        if self.on_event is not None:
+            self.on_event(event)
+
+    def _after_tick(self, stats: TickStats) -> None:
+        self.counters.ticks += 1
+        predicted, delayed = self._predicted()
+        enc = self.snapshot.encoder.value
+        report = TickReport(
+            time_s=self.snapshot.now_s,
+            tick=stats.index,
+            state=self.safety.state,
+            trip_code=int(self.safety.trip_code),
+            setpoint_t_h=self._setpoint(),
+            measured_t_h=self._measured(),
+            predicted_t_h=predicted,
+            predicted_delayed_t_h=delayed,
+            command_ma=self.last_sent.current_ma,
+            enable=self.last_sent.enable,
+            angle_deg=enc.angle_deg if enc is not None else math.nan,
+            speed_deg_s=enc.speed_deg_s if enc is not None else math.nan,
+            lateness_ns=stats.lateness_ns,
+            compute_ns=stats.compute_ns,
+            alarms=self.alarms(),
+            phase=self.control_out.phase.name if self.control_out is not None else "",
+        )
+        self.last_report = report
+        if self.recorder is not None:
+            self.recorder.record("/gateway/control", report.as_record(), stats.wake_ns)
+            for event in self.recorder.poll():
+                self._recorder_alarm(event.kind, event.message)
+        if self.on_tick is not None:
+            self.on_tick(report)
+
+    # -- lifecycle --------------------------------------------------------------------------
+
+    def safe_stop(self, reason: str = "stop") -> None:
+        """Put the valve in its safe state (zero current, disabled) and send a final status.
+
+        Safe to call more than once and from any exit path; it never raises for a bus error
+        (it logs it): the valve amplifier's own watchdog is the last line of defence.
+        """
+        cmd = safe_command(self._now_s())
+        self.command = cmd
+        sent = self._send(self.codecs.valve_command.encode(cmd))
+        if sent:
+            self.last_sent = cmd
+        else:
+            log.error("could not send the safe valve command at %s", reason)
+        try:
+            self._send_status()
+        except GatewayError as e:
+            log.error("could not send the final status: %s", e)
+        self._safe_stopped = True
+
+    def _on_exit(self, error: BaseException | None) -> None:
+        if error is not None and not isinstance(error, KeyboardInterrupt):
+            log.error("control loop ended by %s: %s", type(error).__name__, error)
+        self.safe_stop("exception" if error is not None else "stop")
+
+    def start_receiver(self) -> None:
+        """Start the receive thread (real-time mode)."""
+        if self.threaded_rx and self.rx_thread is None:
+            idle = self.recorder.flush if self.recorder is not None else None
+            self.rx_thread = ReceiveThread(self.bus, self.receiver, on_idle=idle)
+            self.rx_thread.start()
+
+    def stop_receiver(self) -> None:
+        """Stop the receive thread, if any."""
+        if self.rx_thread is not None:
+            self.rx_thread.stop()
+            self.rx_thread.join(timeout=2.0)
+            if self.rx_thread.is_alive():
+                log.error("receive thread did not stop within 2 s")
+            self.rx_thread = None
+
+    def run(self, max_ticks: int | None = None) -> None:
+        """Run the loop until stopped (or ``max_ticks``); the valve ends in its safe state."""
+        self.start_receiver()
+        try:
+            self.loop.run(max_ticks=max_ticks)
+        finally:
+            try:
+                if not self._safe_stopped:
+                    self.safe_stop("finally")
+            finally:
+                self.stop_receiver()
+        if not self._safe_stopped:  # pragma: no cover - safe_stop always sets it
+            raise SafetyError("the valve was not put in its safe state")
+
+    def request_stop(self) -> None:
+        """Ask the loop to stop at its next tick (thread- and signal-safe)."""
+        self.loop.request_stop()
+
+
+def event_record(event: SafetyEvent) -> dict[str, Any]:
+    """A safety event as the recorder's /gateway/events message (time in s)."""
+    return {
+        "time_s": event.time_s,
+        "kind": event.kind,
+        "code": event.code.name,
+        "code_value": int(event.code),
+        "from_state": event.from_state.name,
+        "to_state": event.to_state.name,
+        "detail": event.detail,
+    }
+
+
+def _clamp(x: float, lo: float, hi: float) -> float:
+    if not math.isfinite(x):
+        return 0.0
+    return max(lo, min(hi, x))

@@ -1,0 +1,583 @@
+"""Reliability suite: every interlock triggered by fault injection on the simulated reclaimer.
+
+Each case runs the real gateway against the simulated plant over a virtual bus in simulated
+time, with the same timeline:
+
+- the operator requests STOP, then AUTO; the gateway reclaims;
+- at ``T_FAULT`` the fault begins (it ends at ``T_CLEAR`` where it can);
+- the operator presses reset at ``T_RESET``, then STOP and AUTO again.
+
+and checks that the gateway reaches the safe state within the interlock's detection time plus
+one tick, latches, records the cause, recovers only after the reset, and never sends a
+non-safe valve command in between. A sniffer on the bus sees every frame with its simulated
+time; a spy on the gateway's own bus sees exactly what the gateway sent.
+"""
+
+from __future__ import annotations
+
+import copy
+import random
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import pytest
+
+from drivers.encoder import EncoderReading
+from drivers.loadcell import LoadCellReading
+from drivers.plc import PlcMode
+from drivers.valve import ValveCommand
+from gateway.cli.main import main
+from gateway.config import GatewayConfig, load_config, parse_config
+from gateway.cosim import CoSim, cosim
+from gateway.daemon import TickReport
+from gateway.loop import TickCallbacks
+from gateway.safety import SafetyEvent, State, TripCode
+from gateway.sim.faults import Bias as BiasFault
+from gateway.sim.faults import (
+    CommandInjection,
+    Fault,
+    HeartbeatLoss,
+    OutOfRange,
+    SensorDropout,
+    StuckValue,
+    ValveAmpFault,
+)
+
+SHIPPED = load_config()
+T_STOP, T_AUTO = 1.0, 2.0
+T_FAULT, T_CLEAR, T_RESET = 20.0, 26.0, 30.0
+T_STOP2, T_AUTO2, T_END = 32.0, 33.0, 40.0
+PERIOD = 1.0 / SHIPPED.loop.rate_hz
+
+
+def make_cfg(changes: dict[str, Any] | None = None) -> GatewayConfig:
+    """The shipped config, the panel starting in STOP, plus dotted-path changes."""
+    data = copy.deepcopy(SHIPPED.model_dump(mode="json"))
+    data["sim"]["panel"]["mode"] = "stop"
+    data["recording"]["enabled"] = False
+    data["controller"]["setpoint_ramp_t_h_s"] = 200.0  # at the set-point well before T_FAULT
+    data["sim"]["geometry"]["initial_angle_deg"] = 0.0  # no arc end within a run
+    for path, value in (changes or {}).items():
+        node = data
+        *parents, leaf = path.split(".")
+        for p in parents:
+            node = node[p]
+        node[leaf] = value
+    return parse_config(data, base_dir=SHIPPED.base_dir)
+
+
+@dataclass
+class Run:
+    """What a scenario produced."""
+
+    cfg: GatewayConfig
+    reports: list[TickReport] = field(default_factory=list)
+    events: list[SafetyEvent] = field(default_factory=list)
+    sent: list[tuple[float, ValveCommand]] = field(default_factory=list)
+    frames: list[tuple[float, str, object]] = field(default_factory=list)
+
+    def first_state_after(self, t: float, states: set[State]) -> TickReport | None:
+        return next((r for r in self.reports if r.time_s >= t and r.state in states), None)
+
+    def state_at(self, t: float) -> State:
+        return next(r for r in self.reports if r.time_s >= t).state
+
+    def commands_between(self, t0: float, t1: float) -> list[tuple[float, ValveCommand]]:
+        return [(t, c) for t, c in self.sent if t0 <= t < t1]
+
+
+Action = Callable[[CoSim, can.BusABC], None]
+
+
+@contextmanager
+def _bus(channel: str) -> Iterator[can.BusABC]:
+    bus = can.Bus(
+        interface="virtual", channel=channel, ignore_config=True, preserve_timestamps=True
+    )
+    try:
+        yield bus
+    finally:
+        bus.shutdown()
+
+
+def scenario(
+    cfg: GatewayConfig,
+    faults: list[Fault] = (),  # type: ignore[assignment]
+    actions: list[tuple[float, Action]] = (),  # type: ignore[assignment]
+    end_s: float = T_END,
+    standard: bool = True,
+    setup: Callable[[CoSim, can.BusABC], None] | None = None,
+) -> Run:
+    """Run the gateway against the plant with ``faults`` and timed ``actions``."""
+    from gateway.sim.faults import FaultSchedule
+
+    run = Run(cfg)
+    with (
+        cosim(
+            cfg,
+            faults=FaultSchedule(faults),
+            on_tick=run.reports.append,
+            on_event=run.events.append,
+        ) as cs,
+        _bus(cs.channel) as sniffer,
+        _bus(cs.channel) as injector,
+    ):
+        gw = cs.gateway
+        original_send = gw.bus.send
+
+        def spy(msg: can.Message, timeout: float | None = None) -> None:
+            original_send(msg, timeout)
+            if msg.arbitration_id == gw.codecs.valve_command.frame_id:
+                decoded = gw.codecs.valve_command.decode(msg)
+                assert isinstance(decoded, ValveCommand)
+                run.sent.append((gw.snapshot.now_s, decoded))  # the tick that sent it
+
+        gw.bus.send = spy  # type: ignore[method-assign]
+        timeline: list[tuple[float, Action]] = []
+        if standard:
+            timeline += [
+                (T_STOP, lambda c, b: c.panel.set_mode(PlcMode.STOP)),
+                (T_AUTO, lambda c, b: c.panel.set_mode(PlcMode.AUTO)),
+                (T_RESET, lambda c, b: c.panel.request_fault_reset()),
+                (T_STOP2, lambda c, b: c.panel.set_mode(PlcMode.STOP)),
+                (T_AUTO2, lambda c, b: c.panel.set_mode(PlcMode.AUTO)),
+            ]
+        timeline += list(actions)
+        for t, act in timeline:
+            cs.clock.at(t, lambda act=act: act(cs, injector))  # type: ignore[misc]
+        if setup is not None:
+            setup(cs, injector)
+        cs.run_for(end_s)
+        while (msg := sniffer.recv(timeout=0.0)) is not None:
+            name, reading = gw.codecs.decode(msg)
+            run.frames.append((float(msg.timestamp), name, reading))
+    return run
+
+
+@dataclass(frozen=True)
+class Case:
+    """One interlock: how to trigger it and how fast it must act."""
+
+    code: TripCode
+    detection_s: float
+    faults: tuple[Fault, ...] = ()
+    actions: tuple[tuple[float, Action], ...] = ()
+    changes: dict[str, Any] = field(default_factory=dict)
+    onset: Callable[[Run], float] = lambda run: T_FAULT
+    state: State = State.TRIPPED
+    recovers: bool = True
+    setup: Callable[[CoSim, can.BusABC], None] | None = None
+
+
+def first_frame(name: str, pred: Callable[[Any], bool]) -> Callable[[Run], float]:
+    """Onset = the first frame of device ``name`` after T_FAULT - 5 s that shows the fault."""
+
+    def onset(run: Run) -> float:
+        return next(t for t, n, r in run.frames if n == name and t >= T_FAULT - 5 and pred(r))
+
+    return onset
+
+
+def _send_at(msg_factory: Callable[[CoSim], can.Message]) -> Action:
+    def act(cs: CoSim, injector: can.BusABC) -> None:
+        injector.send(msg_factory(cs))
+
+    return act
+
+
+def _slow_ticks(cs: CoSim, injector: can.BusABC) -> None:
+    """From T_FAULT to T_FAULT + 1 s every tick takes 30 ms of compute (period 20 ms)."""
+    gw = cs.gateway
+
+    def slow_update(tick: Any) -> None:
+        gw.update(tick)
+        if T_FAULT <= cs.clock.now_ns() * 1e-9 < T_FAULT + 1.0:
+            cs.clock.advance(30_000_000)
+
+    gw.loop.handler = TickCallbacks(gw.read, slow_update, gw.write)
+
+
+def _failing_recv(cs: CoSim, injector: can.BusABC) -> None:
+    gw = cs.gateway
+    original = gw.bus.recv
+
+    def recv(timeout: float | None = None) -> can.Message | None:
+        if cs.clock.now_ns() * 1e-9 >= T_FAULT:
+            raise can.CanOperationError("Error receiving: Network is down", 100)
+        return original(timeout)
+
+    gw.bus.recv = recv  # type: ignore[method-assign]
+
+
+def _enobufs(cs: CoSim, injector: can.BusABC) -> None:
+    gw = cs.gateway
+    original = gw.bus.send
+
+    def send(msg: can.Message, timeout: float | None = None) -> None:
+        if T_FAULT <= cs.clock.now_ns() * 1e-9 < T_FAULT + 0.5:
+            raise can.CanOperationError("Failed to transmit: No buffer space available", 105)
+        original(msg, timeout)
+
+    gw.bus.send = send  # type: ignore[method-assign]
+
+
+class FailingRecorder:
+    """A recorder whose disk fills up at T_FAULT."""
+
+    def __init__(self) -> None:
+        self.now_s: Callable[[], float] = lambda: 0.0
+        self.path = None
+
+    def record_frame(self, msg: can.Message, direction: str, channel: str) -> None:
+        pass
+
+    def record(self, topic: str, value: dict[str, Any], time_ns: int) -> None:
+        pass
+
+    @property
+    def failed(self) -> bool:
+        return self.now_s() >= T_FAULT
+
+    @property
+    def dropped(self) -> int:
+        return 0
+
+    def flush(self) -> None:
+        pass
+
+    def poll(self) -> list[Any]:
+        return []
+
+
+def _recorder_fails(cs: CoSim, injector: can.BusABC) -> None:
+    rec = FailingRecorder()
+    rec.now_s = lambda: cs.clock.now_ns() * 1e-9
+    cs.gateway.recorder = rec
+
+
+s = SHIPPED.safety
+ENC, LC, VALVE = 0.01, 0.05, 0.02  # frame periods, s
+CASES: dict[str, Case] = {
+    "encoder_stale": Case(
+        TripCode.ENCODER_STALE,
+        s.encoder_stale_s + ENC,
+        faults=(SensorDropout("encoder", T_FAULT, T_CLEAR),),
+    ),
+    "loadcell_stale": Case(
+        TripCode.LOADCELL_STALE,
+        s.loadcell_stale_s + LC,
+        faults=(SensorDropout("loadcell", T_FAULT, T_CLEAR),),
+    ),
+    "valve_stale": Case(
+        TripCode.VALVE_STALE,
+        s.valve_stale_s + VALVE,
+        faults=(SensorDropout("valve", T_FAULT, T_CLEAR),),
+    ),
+    **{
+        f"heartbeat_{node}": Case(
+            code, s.heartbeat_timeout_s + 0.2, faults=(HeartbeatLoss(node, T_FAULT, T_CLEAR),)
+        )
+        for node, code in [
+            ("encoder", TripCode.HEARTBEAT_ENCODER),
+            ("loadcell", TripCode.HEARTBEAT_LOADCELL),
+            ("valve", TripCode.HEARTBEAT_VALVE),
+            ("plc", TripCode.HEARTBEAT_PLC),
+        ]
+    },
+    "encoder_out_of_range": Case(
+        TripCode.ENCODER_INVALID,
+        ENC,
+        faults=(OutOfRange("encoder", 400.0, T_FAULT, T_CLEAR),),
+    ),
+    "encoder_malformed": Case(  # the encoder sends garbage instead of its TPDO
+        TripCode.ENCODER_INVALID,
+        (SHIPPED.safety.invalid_frames_trip - 1) * ENC,
+        faults=(SensorDropout("encoder", T_FAULT, T_CLEAR),),
+        actions=tuple(
+            (
+                T_FAULT + i * ENC,
+                _send_at(
+                    lambda cs: can.Message(
+                        arbitration_id=cs.gateway.codecs.encoder.frame_id,
+                        data=b"\x01\x02\x03",
+                        is_extended_id=False,
+                        timestamp=cs.clock.now_ns() * 1e-9,
+                    )
+                ),
+            )
+            for i in range(5)
+        ),
+    ),
+    "loadcell_out_of_range": Case(
+        TripCode.LOADCELL_INVALID,
+        LC,
+        faults=(OutOfRange("loadcell", 25000.0, T_FAULT, T_CLEAR),),
+    ),
+    "encoder_frozen": Case(
+        TripCode.ENCODER_FROZEN,
+        s.encoder_frozen_s + ENC,
+        faults=(StuckValue("encoder", T_FAULT, T_CLEAR),),
+    ),
+    "overspeed": Case(
+        TripCode.OVERSPEED,
+        ENC,
+        changes={"safety.overspeed_deg_s": 0.3},
+        actions=(
+            (T_FAULT, lambda cs, b: cs.panel.set_setpoint(3500.0)),
+            (T_CLEAR, lambda cs, b: cs.panel.set_setpoint(2000.0)),
+        ),
+        onset=first_frame("encoder", lambda r: abs(r.speed_deg_s) > 0.3),
+    ),
+    "loadcell_overload": Case(
+        TripCode.LOADCELL_OVERLOAD,
+        PERIOD,
+        actions=(
+            (
+                T_FAULT,
+                _send_at(
+                    lambda cs: cs.gateway.codecs.loadcell.encode(
+                        LoadCellReading(cs.clock.now_ns() * 1e-9, 2000.0, 100.0, overload=True)
+                    )
+                ),
+            ),
+        ),
+    ),
+    "loadcell_sensor_fault": Case(
+        TripCode.LOADCELL_FAULT,
+        PERIOD,
+        actions=(
+            (
+                T_FAULT,
+                _send_at(
+                    lambda cs: cs.gateway.codecs.loadcell.encode(
+                        LoadCellReading(cs.clock.now_ns() * 1e-9, 2000.0, 100.0, sensor_fault=True)
+                    )
+                ),
+            ),
+        ),
+    ),
+    "valve_fault": Case(TripCode.VALVE_FAULT, VALVE, faults=(ValveAmpFault(T_FAULT),)),
+    "valve_not_following": Case(
+        TripCode.VALVE_FOLLOWING,
+        s.valve_following_s + VALVE,
+        faults=(BiasFault("valve", 2.0, T_FAULT, T_CLEAR),),
+    ),
+    "emergency_stop": Case(
+        TripCode.EMERGENCY_STOP,
+        0.1,
+        state=State.ESTOP,
+        actions=(
+            (T_FAULT, lambda cs, b: cs.panel.set_emergency_stop(True)),
+            (T_CLEAR, lambda cs, b: cs.panel.set_emergency_stop(False)),
+        ),
+    ),
+    "overrun_streak": Case(
+        TripCode.OVERRUN_STREAK,
+        s.overrun_streak_ticks * 0.05 + PERIOD,
+        setup=_slow_ticks,
+    ),
+    "foreign_master": Case(
+        TripCode.FOREIGN_MASTER,
+        0.02,
+        faults=(CommandInjection(T_FAULT, T_CLEAR, kind="foreign", current_ma=0.0),),
+    ),
+    "bus_error": Case(
+        TripCode.BUS_ERROR,
+        PERIOD,
+        actions=(
+            (
+                T_FAULT,
+                _send_at(
+                    lambda cs: can.Message(
+                        is_error_frame=True,
+                        arbitration_id=0x20000004,
+                        data=bytes(8),
+                        timestamp=cs.clock.now_ns() * 1e-9,
+                    )
+                ),
+            ),
+        ),
+    ),
+    "receive_failure": Case(
+        TripCode.RECEIVE_FAILURE,
+        PERIOD,
+        setup=_failing_recv,
+        recovers=False,
+    ),
+    "send_failure": Case(
+        TripCode.SEND_FAILURE,
+        (SHIPPED.safety.send_failure_streak_ticks + 1) * PERIOD,
+        setup=_enobufs,
+    ),
+    "recording_failure": Case(
+        TripCode.RECORDING_FAILURE,
+        PERIOD,
+        changes={"recording.on_write_error": "trip"},
+        setup=_recorder_fails,
+        recovers=False,
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_interlock(name: str) -> None:
+    case = CASES[name]
+    run = scenario(make_cfg(case.changes), list(case.faults), list(case.actions), setup=case.setup)
+    # It was reclaiming before the fault.
+    assert run.state_at(T_FAULT - 0.5) == State.AUTO, name
+    before = run.commands_between(T_FAULT - 1.0, T_FAULT)
+    assert any(c.enable and abs(c.current_ma) > 0.5 for _, c in before)
+
+    onset = case.onset(run)
+    tripped = run.first_state_after(onset, {State.TRIPPED, State.ESTOP})
+    assert tripped is not None, f"{name}: never tripped"
+    assert tripped.state == case.state
+    assert tripped.time_s - onset <= case.detection_s + PERIOD + 1e-6, (
+        f"{name}: safe after {tripped.time_s - onset:.3f} s, allowed {case.detection_s:.3f} s "
+        "+ one tick"
+    )
+    # The cause is recorded, with its code and values.
+    trips = [e for e in run.events if e.kind == "trip" and e.code == case.code]
+    assert trips and trips[0].detail, f"{name}: no trip event for {case.code.name}"
+    assert tripped.trip_code == int(case.code) or case.code in {
+        TripCode(e.code) for e in run.events if e.kind == "trip"
+    }
+
+    # From the trip on, every command the gateway sent is safe: zero current, then disabled.
+    recovered = run.first_state_after(T_AUTO2, {State.AUTO}) if case.recovers else None
+    until = recovered.time_s if recovered is not None else T_END + 1
+    after = run.commands_between(tripped.time_s, until)
+    assert after, f"{name}: no command sent after the trip"
+    assert all(c.current_ma == 0.0 for _, c in after), f"{name}: non-safe command while tripped"
+    assert all(not c.enable for _, c in after[1:]), f"{name}: valve left enabled"
+
+    # Latched: the cause is gone (or not) but nothing recovers before the reset.
+    assert run.state_at(T_RESET - 0.1) == case.state, f"{name}: did not latch"
+    if case.recovers:
+        assert run.state_at(T_STOP2 - 0.1) == State.STANDBY, f"{name}: reset did not recover"
+        assert recovered is not None, f"{name}: AUTO not possible after the reset"
+        assert any(e.kind == "reset" for e in run.events)
+    else:
+        assert run.state_at(T_END - 0.1) == case.state
+        if case.code != TripCode.RECEIVE_FAILURE:  # a dead receive path hears no reset at all
+            refused = [e for e in run.events if e.kind == "reset_refused"]
+            assert refused and case.code.name in refused[0].detail
+
+
+def test_soft_limit_in_manual() -> None:
+    """MANUAL drives the boom outward past the soft limit: trips on the first frame beyond."""
+    cfg = make_cfg({"sim.geometry.initial_angle_deg": 50.0, "sim.panel.manual_current_ma": 3.0})
+    limit = cfg.safety.soft_limit_max_deg
+    run = scenario(
+        cfg,
+        actions=[
+            (T_STOP, lambda cs, b: cs.panel.set_mode(PlcMode.STOP)),
+            (T_AUTO, lambda cs, b: cs.panel.set_mode(PlcMode.MANUAL)),
+            (T_RESET, lambda cs, b: cs.panel.request_fault_reset()),
+            (T_STOP2, lambda cs, b: cs.panel.set_mode(PlcMode.STOP)),
+            (T_AUTO2, lambda cs, b: cs.panel.set_mode(PlcMode.AUTO)),
+        ],
+        standard=False,
+    )
+    onset = next(t for t, n, r in run.frames if n == "encoder" and r.angle_deg > limit)
+    tripped = run.first_state_after(onset, {State.TRIPPED})
+    assert tripped is not None and tripped.time_s - onset <= ENC + PERIOD + 1e-6
+    assert any(e.code == TripCode.SOFT_LIMIT for e in run.events if e.kind == "trip")
+    assert all(c.current_ma == 0.0 for _, c in run.commands_between(tripped.time_s, T_AUTO2))
+    # Never near the hard stop; after the reset AUTO brings the boom back inside.
+    angles = [r.angle_deg for t, n, r in run.frames if n == "encoder"]
+    assert max(angles) < cfg.plant.arc_max_deg
+    assert run.first_state_after(T_AUTO2, {State.AUTO}) is not None
+    back = [r for t, n, r in run.frames if n == "encoder" and t > T_END - 1]
+    assert back[-1].speed_deg_s < 0.0  # heading back inward
+
+
+def test_frame_fuzzer_never_breaks_the_loop() -> None:
+    """Random ids, data and lengths at flood rate among the valid traffic for 10 s."""
+    rng = random.Random(7)
+    cfg = make_cfg()
+    limit = cfg.controller.current_limit_ma
+    ids = [0x190, 0x1A0, 0x1B0, 0x1C0, 0x230, 0x710, 0x720, 0x730, 0x740]
+
+    def flood(cs: CoSim, injector: can.BusABC) -> None:
+        for _ in range(100):  # per tick at 50 Hz: 5,000 frames/s
+            arb = rng.choice(ids) if rng.random() < 0.3 else rng.randrange(0x800)
+            n = rng.randrange(9)
+            injector.send(
+                can.Message(
+                    arbitration_id=arb,
+                    data=bytes(rng.randrange(256) for _ in range(n)),
+                    is_extended_id=rng.random() < 0.05,
+                    timestamp=cs.clock.now_ns() * 1e-9,
+                )
+            )
+
+    actions: list[tuple[float, Action]] = [
+        (T_STOP, lambda cs, b: cs.panel.set_mode(PlcMode.STOP)),
+        (T_AUTO, lambda cs, b: cs.panel.set_mode(PlcMode.AUTO)),
+    ]
+    actions += [(T_FAULT + k * PERIOD, flood) for k in range(int(10.0 / PERIOD))]
+    run = scenario(cfg, actions=actions, end_s=T_FAULT + 12.0, standard=False)
+    assert len(run.reports) == round((T_FAULT + 12.0) * cfg.loop.rate_hz)
+    assert all(abs(c.current_ma) <= limit for _, c in run.sent)
+    assert len(run.sent) == len(run.reports) + 1  # every tick + the final safe command
+    # the flood was seen, and anything it did to safety is a trip, never an unsafe command
+    assert any(e.kind == "trip" for e in run.events)
+    tripped = run.first_state_after(T_FAULT, {State.TRIPPED, State.ESTOP})
+    assert tripped is not None
+    assert all(c.current_ma == 0.0 for _, c in run.commands_between(tripped.time_s, 1e9))
+
+
+def test_final_command_is_safe_on_exception() -> None:
+    """An exception inside a tick ends the loop with the safe command sent last."""
+    cfg = make_cfg()
+    sent: list[ValveCommand] = []
+    with cosim(cfg) as cs:
+        gw = cs.gateway
+        original = gw.bus.send
+
+        def spy(msg: can.Message, timeout: float | None = None) -> None:
+            original(msg, timeout)
+            if msg.arbitration_id == gw.codecs.valve_command.frame_id:
+                r = gw.codecs.valve_command.decode(msg)
+                assert isinstance(r, ValveCommand)
+                sent.append(r)
+
+        gw.bus.send = spy  # type: ignore[method-assign]
+        cs.clock.at(T_STOP, lambda: cs.panel.set_mode(PlcMode.STOP))
+        cs.clock.at(T_AUTO, lambda: cs.panel.set_mode(PlcMode.AUTO))
+
+        def boom() -> None:
+            raise RuntimeError("bug in a tick")
+
+        cs.clock.at(15.0, boom)
+        with pytest.raises(RuntimeError, match="bug in a tick"):
+            cs.run_for(30.0)
+    assert any(c.enable and c.current_ma != 0.0 for c in sent)
+    assert sent[-1] == ValveCommand(sent[-1].timestamp_s, False, False, 0.0)
+
+
+def test_bad_config_at_start_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("loop:\n  rate_hz: -5\nsafety:\n  overspeed: 1\n")
+    assert main(["run", "--config", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "loop.rate_hz: must be >= 1" in err and "safety.overspeed: unknown key" in err
+
+
+def test_missing_bus_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
+    assert (
+        main(["run", "--interface", "socketcan", "--channel", "can_missing9", "--no-record"]) == 2
+    )
+    err = capsys.readouterr().err
+    assert "interface='socketcan'" in err and "can_missing9" in err
+    assert "Traceback" not in err
+
+
+def test_encoder_reading_type_is_used() -> None:
+    # keeps the import honest for the out-of-range case factories above
+    assert EncoderReading(0.0, 1.0, 0.0).angle_deg == 1.0
