@@ -15,11 +15,10 @@ import can
 import pytest
 
 from drivers.plc import GatewayStatus, GatewayStatus2, PlcMode
-from drivers.valve import ValveCommand
 from gateway.cosim import cosim
 from gateway.daemon import TickReport
 from gateway.safety import State
-from tests.test_reliability import make_cfg
+from tests.test_reliability import make_cfg, spy_valve_commands
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,21 +63,12 @@ def test_frames_on_the_bus_and_tracking() -> None:
 
 def test_normal_stop_ends_with_safe_command() -> None:
     cfg = make_cfg()
-    sent: list[ValveCommand] = []
     with cosim(cfg) as cs:
-        gw = cs.gateway
-        original = gw.bus.send
-
-        def spy(msg: can.Message, timeout: float | None = None) -> None:
-            original(msg, timeout)
-            r = gw.codecs.valve_command.decode(msg)
-            if isinstance(r, ValveCommand):
-                sent.append(r)
-
-        gw.bus.send = spy  # type: ignore[method-assign]
+        timed = spy_valve_commands(cs.gateway)
         cs.clock.at(1.0, lambda: cs.panel.set_mode(PlcMode.STOP))
         cs.clock.at(2.0, lambda: cs.panel.set_mode(PlcMode.AUTO))
         cs.run_for(15.0)
+    sent = [c for _, c in timed]
     assert any(c.current_ma != 0.0 for c in sent)
     assert not sent[-1].enable and sent[-1].current_ma == 0.0
 

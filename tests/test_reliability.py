@@ -33,7 +33,7 @@ from drivers.valve import ValveCommand
 from gateway.cli.main import main
 from gateway.config import GatewayConfig, load_config, parse_config
 from gateway.cosim import CoSim, cosim
-from gateway.daemon import TickReport
+from gateway.daemon import Gateway, TickReport
 from gateway.loop import TickCallbacks
 from gateway.safety import SafetyEvent, State, TripCode
 from gateway.sim.faults import Bias as BiasFault
@@ -93,6 +93,23 @@ class Run:
 Action = Callable[[CoSim, can.BusABC], None]
 
 
+def spy_valve_commands(gw: Gateway) -> list[tuple[float, ValveCommand]]:
+    """Wrap the gateway bus's send: every valve command it actually sent, with the time of
+    the tick that sent it (s)."""
+    sent: list[tuple[float, ValveCommand]] = []
+    original_send = gw.bus.send
+
+    def spy(msg: can.Message, timeout: float | None = None) -> None:
+        original_send(msg, timeout)
+        if msg.arbitration_id == gw.codecs.valve_command.frame_id:
+            decoded = gw.codecs.valve_command.decode(msg)
+            assert isinstance(decoded, ValveCommand)
+            sent.append((gw.snapshot.now_s, decoded))
+
+    gw.bus.send = spy  # type: ignore[method-assign]
+    return sent
+
+
 @contextmanager
 def _bus(channel: str) -> Iterator[can.BusABC]:
     bus = can.Bus(
@@ -127,16 +144,7 @@ def scenario(
         _bus(cs.channel) as injector,
     ):
         gw = cs.gateway
-        original_send = gw.bus.send
-
-        def spy(msg: can.Message, timeout: float | None = None) -> None:
-            original_send(msg, timeout)
-            if msg.arbitration_id == gw.codecs.valve_command.frame_id:
-                decoded = gw.codecs.valve_command.decode(msg)
-                assert isinstance(decoded, ValveCommand)
-                run.sent.append((gw.snapshot.now_s, decoded))  # the tick that sent it
-
-        gw.bus.send = spy  # type: ignore[method-assign]
+        run.sent = spy_valve_commands(gw)
         timeline: list[tuple[float, Action]] = []
         if standard:
             timeline += [
@@ -535,19 +543,8 @@ def test_frame_fuzzer_never_breaks_the_loop() -> None:
 def test_final_command_is_safe_on_exception() -> None:
     """An exception inside a tick ends the loop with the safe command sent last."""
     cfg = make_cfg()
-    sent: list[ValveCommand] = []
     with cosim(cfg) as cs:
-        gw = cs.gateway
-        original = gw.bus.send
-
-        def spy(msg: can.Message, timeout: float | None = None) -> None:
-            original(msg, timeout)
-            if msg.arbitration_id == gw.codecs.valve_command.frame_id:
-                r = gw.codecs.valve_command.decode(msg)
-                assert isinstance(r, ValveCommand)
-                sent.append(r)
-
-        gw.bus.send = spy  # type: ignore[method-assign]
+        timed = spy_valve_commands(cs.gateway)
         cs.clock.at(T_STOP, lambda: cs.panel.set_mode(PlcMode.STOP))
         cs.clock.at(T_AUTO, lambda: cs.panel.set_mode(PlcMode.AUTO))
 
@@ -557,6 +554,7 @@ def test_final_command_is_safe_on_exception() -> None:
         cs.clock.at(15.0, boom)
         with pytest.raises(RuntimeError, match="bug in a tick"):
             cs.run_for(30.0)
+    sent = [c for _, c in timed]
     assert any(c.enable and c.current_ma != 0.0 for c in sent)
     assert sent[-1] == ValveCommand(sent[-1].timestamp_s, False, False, 0.0)
 
