@@ -278,6 +278,13 @@ class ControllerConfig(_Section):
     current_slew_ma_s: float = Field(
         20.0, gt=0.0, le=10_000.0, description="maximum rate of change of the command, mA/s"
     )
+    gain_adaptation_s: float = Field(
+        60.0,
+        ge=0.0,
+        le=3600.0,
+        description="time constant of the Smith predictor's model-gain estimate (measured / "
+        "predicted in steady reclaiming), in s; 0 = fixed nominal gain",
+    )
     predictor: PredictorKind = Field(
         PredictorKind.SMITH, description="'smith' or 'filtered_smith' (Normey-Rico)"
     )

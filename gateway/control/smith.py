@@ -9,6 +9,12 @@ Control law, one tick ``k`` at the loop period ``h``::
                     filter, first order, step-invariant), so it has the measurement's shape
     e_p[k]        = y_meas[k] - yhat_d[k]                        (prediction error, t/h)
     y_fb[k]       = yhat_u[k] + F(e_p)[k]                        (fed back, t/h)
+
+Optionally (``gain_adaptation_s`` > 0) both predictions are scaled by a slowly adapted model
+gain ``g`` that follows ``y_meas / yhat_d`` in steady reclaiming: the rate map's gain error
+(density, bench height, valve gain) is multiplicative, and an additive prediction error alone
+forgets it whenever the flow stops (every reversal) and acts on it only one delay after a
+step, so each step would overshoot by the gain error first.
     u[k]          = K_o(r - y_fb)                                 (PID, mA, >= 0, limited)
 
 which is ``u = K_o(r - (y_meas - yhat_delayed + yhat_undelayed))`` for ``F = 1`` (classic
@@ -55,6 +61,12 @@ if TYPE_CHECKING:
 SMITH = "smith"
 FILTERED_SMITH = "filtered_smith"
 
+#: The gain estimate adapts only while the delayed prediction is at least this fraction of
+#: the set-point (not in reversal gaps, not at standstill).
+GAIN_ADAPT_MIN_FRACTION = 0.5
+#: Bounds of the gain estimate (dimensionless): beyond them the model is wrong, not its gain.
+GAIN_ADAPT_LIMITS = (0.5, 2.0)
+
 
 @dataclass(frozen=True, eq=False)
 class SmithParams:
@@ -71,6 +83,10 @@ class SmithParams:
         measurement_lag_s: first-order lag between the delayed cut and the measurement
             (belt spreading + transmitter filter), s; the delayed prediction passes through
             it so that it has the measurement's shape, not only its delay (0 = none).
+        gain_adaptation_s: time constant of the model-gain estimate, s (0 = fixed gain). The
+            estimate g follows measured / delayed prediction while the delayed prediction is
+            at least ``GAIN_ADAPT_MIN_FRACTION`` of the set-point, clipped to
+            ``GAIN_ADAPT_LIMITS``; both predictions are scaled by it.
     """
 
     pid: PidParams
@@ -80,6 +96,7 @@ class SmithParams:
     predictor: str = SMITH
     prediction_filter_s: float = 2.0
     measurement_lag_s: float = 0.0
+    gain_adaptation_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.predictor not in (SMITH, FILTERED_SMITH):
@@ -102,6 +119,7 @@ class SmithParams:
         prediction_filter_s: float = 2.0,
         delay_s: float | None = None,
         measurement_lag_s: float = 0.0,
+        gain_adaptation_s: float = 0.0,
     ) -> SmithParams:
         """Discretise ``nominal`` at ``pid.period_s``; ``delay_s`` (s) defaults to the nominal."""
         rate = 1.0 / pid.period_s
@@ -113,6 +131,7 @@ class SmithParams:
             predictor=predictor,
             prediction_filter_s=prediction_filter_s,
             measurement_lag_s=measurement_lag_s,
+            gain_adaptation_s=gain_adaptation_s,
         )
 
     @staticmethod
@@ -124,6 +143,7 @@ class SmithParams:
             predictor=str(cfg.controller.predictor),
             prediction_filter_s=float(cfg.controller.prediction_filter_s),
             measurement_lag_s=float(cfg.plant.measurement_lag_s),
+            gain_adaptation_s=float(cfg.controller.gain_adaptation_s),
         )
 
     @property
@@ -131,6 +151,13 @@ class SmithParams:
         """``exp(-h/Tr)`` for the filtered predictor, 0 for the classic one (dimensionless)."""
         if self.predictor == FILTERED_SMITH:
             return math.exp(-self.pid.period_s / self.prediction_filter_s)
+        return 0.0
+
+    @property
+    def adaptation_rate(self) -> float:
+        """``h / T_g`` per tick of the gain estimate, 0 when it is off (dimensionless)."""
+        if self.gain_adaptation_s > 0.0:
+            return min(1.0, self.pid.period_s / self.gain_adaptation_s)
         return 0.0
 
     @property
@@ -151,6 +178,7 @@ class SmithState:
     delay: DelayLineState
     prediction_error_t_h: float
     delayed_lagged_t_h: float = 0.0
+    gain_estimate: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -239,10 +267,17 @@ class SmithPredictor:
         p = self.params
         omega_hat = p.boom.output(state.model_x)
         gain = p.nominal.output_gain(inputs.angle_deg)
-        yhat_u = gain * abs(omega_hat)
-        delay_state, yhat_line = delay_line_step(p.delay, state.delay, yhat_u)
+        y0 = gain * abs(omega_hat)  # nominal-gain prediction; the delay line stores it
+        delay_state, y0_line = delay_line_step(p.delay, state.delay, y0)
         b = p.lag_pole
-        yhat_d = b * state.delayed_lagged_t_h + (1.0 - b) * yhat_line
+        y0_d = b * state.delayed_lagged_t_h + (1.0 - b) * y0_line
+        g = state.gain_estimate
+        rate = p.adaptation_rate
+        if rate > 0.0 and y0_d >= GAIN_ADAPT_MIN_FRACTION * max(inputs.setpoint_t_h, 1.0):
+            lo, hi = GAIN_ADAPT_LIMITS
+            g += rate * (min(hi, max(lo, inputs.measured_rate_t_h / y0_d)) - g)
+        yhat_u = g * y0
+        yhat_d = g * y0_d
         raw_error = inputs.measured_rate_t_h - yhat_d
         a = p.filter_pole
         err = a * state.prediction_error_t_h + (1.0 - a) * raw_error
@@ -265,7 +300,8 @@ class SmithPredictor:
             model_x=p.boom.advance(state.model_x, u),
             delay=delay_state,
             prediction_error_t_h=err,
-            delayed_lagged_t_h=yhat_d,
+            delayed_lagged_t_h=y0_d,
+            gain_estimate=g,
         )
         out = SmithOutputs(
             current_ma=u,

@@ -288,3 +288,47 @@ def test_controllers_from_the_shipped_config() -> None:
     sequencer = Sequencer(seq)
     _, s_out = sequencer.step(sequencer.initial_state(0.0), SequencerInputs(0.0, 0.0))
     assert s_out.direction == 1 and not s_out.hold
+
+
+@pytest.mark.parametrize("plant_gain", [0.85, 1.2])
+def test_gain_adaptation_learns_the_gain_error_and_removes_the_step_overshoot(
+    model: NominalModel, plant_gain: float
+) -> None:
+    """A plant whose gain is off: after steady reclaiming the adapted predictor knows the
+    gain, so the next set-point step overshoots far less than with the fixed nominal gain."""
+    rate = 50.0
+    params = replace(template_params(rate), setpoint_ramp_t_h_s=math.inf)
+
+    def run(adapt_s: float) -> tuple[float, float]:
+        smith = SmithPredictor(SmithParams.build(model, params, gain_adaptation_s=adapt_s))
+        plant = LinearPlant(
+            boom=model.discretise(rate),
+            nominal=model,
+            delay=model.delay(rate),
+            angle_deg=45.0,
+            fixed_angle=True,
+            gain=plant_gain,
+        )
+        state = smith.initial_state(angle_deg=45.0)
+        peak = 0.0
+        for k in range(int(400 * rate)):
+            t = k / rate
+            q, theta, _ = plant.measure()
+            state, out = smith.step(state, SmithInputs(1500.0 if t < 300 else 2000.0, q, theta))
+            plant.apply(out.current_ma)
+            if t > 300:
+                peak = max(peak, q)
+        return state.gain_estimate, peak
+
+    g_fixed, peak_fixed = run(0.0)
+    g_adapted, peak_adapted = run(30.0)
+    assert g_fixed == 1.0
+    assert g_adapted == pytest.approx(plant_gain, rel=0.01)
+    overshoot_fixed = peak_fixed / 2000.0 - 1.0
+    overshoot_adapted = peak_adapted / 2000.0 - 1.0
+    assert overshoot_adapted < 0.01
+    if plant_gain > 1.0:
+        # More gain than the model: until the measurement arrives the fixed predictor acts on
+        # the model, so the 500 t/h step overshoots by about the gain error on the step.
+        assert overshoot_fixed > 0.5 * (plant_gain - 1.0) * 500.0 / 2000.0
+        assert overshoot_adapted < 0.5 * overshoot_fixed
