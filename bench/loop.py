@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import logging
 import os
 import platform
 import struct
@@ -277,6 +278,8 @@ class GatewaySut:
 
         cfg = load_config()
         self.codecs = build_codecs(cfg)
+        # The feed is synthetic and a stalled VM makes it late: trips here are not news.
+        logging.getLogger("gateway").setLevel(logging.ERROR)
         channel = f"bench-gw-{uuid.uuid4().hex}"
         feeder = can.Bus(interface="virtual", channel=channel, ignore_config=True)
         self._buses.append(feeder)
