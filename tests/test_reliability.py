@@ -233,6 +233,17 @@ def _enobufs(cs: CoSim, injector: can.BusABC) -> None:
     gw.bus.send = send  # type: ignore[method-assign]
 
 
+def _plc_commands_stop(cs: CoSim, injector: can.BusABC) -> None:
+    """The PLC's command frames stop from T_FAULT to T_CLEAR; its heartbeat goes on."""
+    (stream,) = [st for st in cs.devices._streams if st.name == "plc"]
+    make = stream.make
+
+    def silent(t: float) -> list[can.Message]:
+        return [] if T_FAULT <= t < T_CLEAR else make(t)
+
+    stream.make = silent
+
+
 class FailingRecorder:
     """A recorder whose disk fills up at T_FAULT."""
 
@@ -296,6 +307,11 @@ CASES: dict[str, Case] = {
             ("plc", TripCode.HEARTBEAT_PLC),
         ]
     },
+    "plc_command_stale": Case(
+        TripCode.PLC_STALE,
+        s.plc_stale_s + 0.1,
+        setup=_plc_commands_stop,
+    ),
     "encoder_out_of_range": Case(
         TripCode.ENCODER_INVALID,
         ENC,
@@ -579,3 +595,8 @@ def test_missing_bus_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> Non
 def test_encoder_reading_type_is_used() -> None:
     # keeps the import honest for the out-of-range case factories above
     assert EncoderReading(0.0, 1.0, 0.0).angle_deg == 1.0
+
+
+def test_every_trip_code_has_a_reliability_case() -> None:
+    covered = {case.code for case in CASES.values()} | {TripCode.SOFT_LIMIT}
+    assert covered == set(TripCode) - {TripCode.NONE}
