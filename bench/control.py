@@ -497,10 +497,15 @@ class ControllerSpec:
 
 def for_setting(spec: ControllerSpec, setting: Setting) -> ControllerSpec:
     """``spec`` as used in ``setting``: without measurement lags in the plant (the paper's
-    setting) the predictors' models have none either (the paper's P = C_o G_o e^{-Ts})."""
+    setting) the predictors' models have none either (the paper's P = C_o G_o e^{-Ts}), and
+    they are the paper's fixed LTI Smith predictor, which Eq 18 is about: no online gain or
+    delay adaptation."""
     if setting.lags_s:
         return spec
-    return replace(spec, smith=replace(spec.smith, measurement_lag_s=0.0), lags=(), model_lags_s=())
+    paper_smith = replace(
+        spec.smith, measurement_lag_s=0.0, gain_adaptation_s=0.0, delay_adaptation_range_s=0.0
+    )
+    return replace(spec, smith=paper_smith, lags=(), model_lags_s=())
 
 
 def make_step(

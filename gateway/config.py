@@ -285,6 +285,13 @@ class ControllerConfig(_Section):
         description="time constant of the Smith predictor's model-gain estimate (measured / "
         "predicted in steady reclaiming), in s; 0 = fixed nominal gain",
     )
+    delay_adaptation_range_s: float = Field(
+        2.0,
+        ge=0.0,
+        le=30.0,
+        description="how far the Smith predictor's online delay estimate may move from "
+        "plant.delay_s, in s; 0 = fixed nominal delay",
+    )
     predictor: PredictorKind = Field(
         PredictorKind.SMITH, description="'smith' or 'filtered_smith' (Normey-Rico)"
     )

@@ -15,6 +15,14 @@ gain ``g`` that follows ``y_meas / yhat_d`` in steady reclaiming: the rate map's
 (density, bench height, valve gain) is multiplicative, and an additive prediction error alone
 forgets it whenever the flow stops (every reversal) and acts on it only one delay after a
 step, so each step would overshoot by the gain error first.
+
+Optionally (``delay_adaptation_range_s`` > 0) the delay is estimated online: when the true
+delay is longer by beta, the prediction error during a rate transient is about
+``-beta g dyhat_d/dt``, which an integrating primary would integrate into an overshoot of
+about the step times ``ki K beta``. A two-parameter recursive least-squares fit of the error
+on ``(g yhat_d, -g dyhat_d/dt)`` (the first a nuisance term for the gain error) gives beta;
+the delay line (sized for the nominal delay plus the range) is read at the estimate, which
+moves by a fraction of beta per transient tick and stays within the range.
     u[k]          = K_o(r - y_fb)                                 (PID, mA, >= 0, limited)
 
 which is ``u = K_o(r - (y_meas - yhat_delayed + yhat_undelayed))`` for ``F = 1`` (classic
@@ -67,6 +75,39 @@ GAIN_ADAPT_MIN_FRACTION = 0.5
 #: Bounds of the gain estimate (dimensionless): beyond them the model is wrong, not its gain.
 GAIN_ADAPT_LIMITS = (0.5, 2.0)
 
+#: Delay estimation: recursive least squares on e = alpha g y_d - beta g dy_d/dt, with
+#: forgetting DELAY_RLS_FORGET per updating tick; it updates only while the delayed
+#: prediction moves by at least DELAY_EXCITATION_FRACTION of the set-point per second, and
+#: moves the delay estimate by DELAY_STEP_FRACTION of beta (s) per tick.
+DELAY_RLS_FORGET = 0.995
+DELAY_EXCITATION_FRACTION = 0.05
+DELAY_STEP_FRACTION = 0.05
+#: RLS state (alpha, beta, P11, P12, P22) at start: no knowledge, P0 = diag(0.01, 1 s^2).
+DELAY_RLS_INIT = (0.0, 0.0, 0.01, 0.0, 1.0)
+
+
+def _adapt_delay(
+    rls: tuple[float, ...], error_t_h: float, y_d: float, slope_t_h_s: float
+) -> tuple[tuple[float, ...], float]:
+    """One RLS step of the delay-error regression; returns (state, beta in s).
+
+    With the true delay longer than the model's by beta, the measurement lags the delayed
+    prediction: ``e = y_meas - g y_d ~ alpha g y_d - beta g dy_d/dt``; ``alpha`` (the gain
+    error, left to the gain estimate) is a nuisance regressor so that it does not bias
+    ``beta``. Arguments are already scaled by the gain estimate.
+    """
+    a, b, p11, p12, p22 = rls
+    f1, f2 = y_d, -slope_t_h_s
+    pf1 = p11 * f1 + p12 * f2
+    pf2 = p12 * f1 + p22 * f2
+    denom = DELAY_RLS_FORGET + f1 * pf1 + f2 * pf2
+    k1, k2 = pf1 / denom, pf2 / denom
+    innovation = error_t_h - (a * f1 + b * f2)
+    a, b = a + k1 * innovation, b + k2 * innovation
+    lam = DELAY_RLS_FORGET
+    p11, p12, p22 = (p11 - k1 * pf1) / lam, (p12 - k1 * pf2) / lam, (p22 - k2 * pf2) / lam
+    return (a, b, p11, p12, p22), b
+
 
 @dataclass(frozen=True, eq=False)
 class SmithParams:
@@ -87,6 +128,8 @@ class SmithParams:
             estimate g follows measured / delayed prediction while the delayed prediction is
             at least ``GAIN_ADAPT_MIN_FRACTION`` of the set-point, clipped to
             ``GAIN_ADAPT_LIMITS``; both predictions are scaled by it.
+        delay_adaptation_range_s: how far the delay estimate may move from the nominal
+            delay, s (0 = fixed delay). See :func:`_adapt_delay`.
     """
 
     pid: PidParams
@@ -97,6 +140,7 @@ class SmithParams:
     prediction_filter_s: float = 2.0
     measurement_lag_s: float = 0.0
     gain_adaptation_s: float = 0.0
+    delay_adaptation_range_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.predictor not in (SMITH, FILTERED_SMITH):
@@ -120,6 +164,7 @@ class SmithParams:
         delay_s: float | None = None,
         measurement_lag_s: float = 0.0,
         gain_adaptation_s: float = 0.0,
+        delay_adaptation_range_s: float = 0.0,
     ) -> SmithParams:
         """Discretise ``nominal`` at ``pid.period_s``; ``delay_s`` (s) defaults to the nominal."""
         rate = 1.0 / pid.period_s
@@ -132,6 +177,7 @@ class SmithParams:
             prediction_filter_s=prediction_filter_s,
             measurement_lag_s=measurement_lag_s,
             gain_adaptation_s=gain_adaptation_s,
+            delay_adaptation_range_s=delay_adaptation_range_s,
         )
 
     @staticmethod
@@ -144,6 +190,7 @@ class SmithParams:
             prediction_filter_s=float(cfg.controller.prediction_filter_s),
             measurement_lag_s=float(cfg.plant.measurement_lag_s),
             gain_adaptation_s=float(cfg.controller.gain_adaptation_s),
+            delay_adaptation_range_s=float(cfg.controller.delay_adaptation_range_s),
         )
 
     @property
@@ -152,6 +199,13 @@ class SmithParams:
         if self.predictor == FILTERED_SMITH:
             return math.exp(-self.pid.period_s / self.prediction_filter_s)
         return 0.0
+
+    @property
+    def longest_delay(self) -> DelaySpec:
+        """The delay line's length: the nominal delay plus the adaptation range."""
+        return DelaySpec.from_seconds(
+            self.delay.delay_s + self.delay_adaptation_range_s, self.pid.period_s
+        )
 
     @property
     def adaptation_rate(self) -> float:
@@ -179,6 +233,8 @@ class SmithState:
     prediction_error_t_h: float
     delayed_lagged_t_h: float = 0.0
     gain_estimate: float = 1.0
+    delay_estimate_s: float | None = None
+    delay_rls: tuple[float, ...] = DELAY_RLS_INIT
 
 
 @dataclass(frozen=True)
@@ -257,7 +313,7 @@ class SmithPredictor:
                 current_ma=current_ma, feedback_t_h=y, setpoint_t_h=setpoint_t_h
             ),
             model_x=x,
-            delay=delay_line_init(p.delay, y),
+            delay=delay_line_init(p.longest_delay, y),
             prediction_error_t_h=0.0,
             delayed_lagged_t_h=y,
         )
@@ -268,10 +324,30 @@ class SmithPredictor:
         omega_hat = p.boom.output(state.model_x)
         gain = p.nominal.output_gain(inputs.angle_deg)
         y0 = gain * abs(omega_hat)  # nominal-gain prediction; the delay line stores it
-        delay_state, y0_line = delay_line_step(p.delay, state.delay, y0)
+        delay_s = p.delay.delay_s if state.delay_estimate_s is None else state.delay_estimate_s
+        spec = (
+            p.delay
+            if state.delay_estimate_s is None
+            else DelaySpec.from_seconds(delay_s, p.pid.period_s)
+        )
+        delay_state, y0_line = delay_line_step(spec, state.delay, y0)
         b = p.lag_pole
         y0_d = b * state.delayed_lagged_t_h + (1.0 - b) * y0_line
         g = state.gain_estimate
+        rls = state.delay_rls
+        if p.delay_adaptation_range_s > 0.0:
+            slope = (y0_d - state.delayed_lagged_t_h) / p.pid.period_s
+            if abs(slope) >= DELAY_EXCITATION_FRACTION * max(inputs.setpoint_t_h, 1.0):
+                rls, beta = _adapt_delay(
+                    rls, inputs.measured_rate_t_h - g * y0_d, g * y0_d, g * slope
+                )
+                nominal_s = p.delay.delay_s
+                move = DELAY_STEP_FRACTION * beta
+                lo = max(nominal_s - p.delay_adaptation_range_s, 0.0)
+                hi = nominal_s + p.delay_adaptation_range_s
+                new_delay = min(hi, max(lo, delay_s + move))
+                rls = (rls[0], rls[1] - (new_delay - delay_s), *rls[2:])
+                delay_s = new_delay
         rate = p.adaptation_rate
         if rate > 0.0 and y0_d >= GAIN_ADAPT_MIN_FRACTION * max(inputs.setpoint_t_h, 1.0):
             lo, hi = GAIN_ADAPT_LIMITS
@@ -302,6 +378,8 @@ class SmithPredictor:
             prediction_error_t_h=err,
             delayed_lagged_t_h=y0_d,
             gain_estimate=g,
+            delay_estimate_s=delay_s if p.delay_adaptation_range_s > 0.0 else None,
+            delay_rls=rls,
         )
         out = SmithOutputs(
             current_ma=u,

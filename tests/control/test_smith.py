@@ -332,3 +332,56 @@ def test_gain_adaptation_learns_the_gain_error_and_removes_the_step_overshoot(
         # the model, so the 500 t/h step overshoots by about the gain error on the step.
         assert overshoot_fixed > 0.5 * (plant_gain - 1.0) * 500.0 / 2000.0
         assert overshoot_adapted < 0.5 * overshoot_fixed
+
+
+def _delay_run(
+    model: NominalModel, true_delay_s: float, range_s: float, gain: float = 1.0
+) -> tuple[float | None, float]:
+    """Ramp up to 1500 t/h (the excitation), settle, step to 2000 t/h at 100 s; returns the
+    final delay estimate (s) and the step's overshoot (fraction of 2000 t/h)."""
+    rate = 50.0
+    params = replace(template_params(rate), setpoint_ramp_t_h_s=math.inf)
+    smith = SmithPredictor(
+        SmithParams.build(model, params, gain_adaptation_s=60.0, delay_adaptation_range_s=range_s)
+    )
+    plant = LinearPlant(
+        boom=model.discretise(rate),
+        nominal=model,
+        delay=model.delay(rate, true_delay_s),
+        angle_deg=45.0,
+        fixed_angle=True,
+        gain=gain,
+    )
+    state = smith.initial_state(angle_deg=45.0)
+    peak = 0.0
+    for k in range(int(160 * rate)):
+        t = k / rate
+        q, theta, _ = plant.measure()
+        sp = 2000.0 if t >= 100 else 1500.0 * min(1.0, t / 5.0)
+        state, out = smith.step(state, SmithInputs(sp, q, theta))
+        plant.apply(out.current_ma)
+        if t >= 100:
+            peak = max(peak, q)
+    return state.delay_estimate_s, peak / 2000.0 - 1.0
+
+
+def test_delay_adaptation_finds_a_longer_delay_and_removes_the_overshoot(
+    model: NominalModel,
+) -> None:
+    true_delay = 1.05 * model.delay_s
+    fixed_estimate, fixed_overshoot = _delay_run(model, true_delay, range_s=0.0, gain=1.08)
+    estimate, overshoot = _delay_run(model, true_delay, range_s=2.0, gain=1.08)
+    assert fixed_estimate is None
+    assert estimate == pytest.approx(true_delay, abs=0.05)
+    assert fixed_overshoot > 0.03
+    assert overshoot < 0.01
+
+
+def test_delay_estimate_stays_put_with_a_perfect_model_and_within_its_range(
+    model: NominalModel,
+) -> None:
+    estimate, overshoot = _delay_run(model, model.delay_s, range_s=2.0)
+    assert estimate == pytest.approx(model.delay_s, abs=1.0 / 50.0)
+    assert overshoot < 0.01
+    far, _ = _delay_run(model, model.delay_s + 3.0, range_s=0.5)
+    assert far is not None and far <= model.delay_s + 0.5 + 1e-9
