@@ -19,6 +19,7 @@ from gateway.control.smith import (
     SmithInputs,
     SmithParams,
     SmithPredictor,
+    SmithState,
 )
 from gateway.errors import ControlError
 from tests.control.conftest import template_params
@@ -290,42 +291,63 @@ def test_controllers_from_the_shipped_config() -> None:
     assert s_out.direction == 1 and not s_out.hold
 
 
+def _adaptive_run(
+    model: NominalModel,
+    *,
+    plant_gain: float = 1.0,
+    true_delay_s: float | None = None,
+    gain_adaptation_s: float = 60.0,
+    delay_range_s: float = 0.0,
+    step_at_s: float = 100.0,
+) -> tuple[SmithState, float]:
+    """Ramp up to 1500 t/h in 5 s (the excitation), settle, step to 2000 t/h at
+    ``step_at_s``; returns the final predictor state and the step's overshoot (fraction of
+    2000 t/h)."""
+    rate = 50.0
+    params = replace(template_params(rate), setpoint_ramp_t_h_s=math.inf)
+    smith = SmithPredictor(
+        SmithParams.build(
+            model,
+            params,
+            gain_adaptation_s=gain_adaptation_s,
+            delay_adaptation_range_s=delay_range_s,
+        )
+    )
+    plant = LinearPlant(
+        boom=model.discretise(rate),
+        nominal=model,
+        delay=model.delay(rate, true_delay_s),
+        angle_deg=45.0,
+        fixed_angle=True,
+        gain=plant_gain,
+    )
+    state = smith.initial_state(angle_deg=45.0)
+    peak = 0.0
+    for k in range(int((step_at_s + 60.0) * rate)):
+        t = k / rate
+        q, theta, _ = plant.measure()
+        sp = 2000.0 if t >= step_at_s else 1500.0 * min(1.0, t / 5.0)
+        state, out = smith.step(state, SmithInputs(sp, q, theta))
+        plant.apply(out.current_ma)
+        if t >= step_at_s:
+            peak = max(peak, q)
+    return state, peak / 2000.0 - 1.0
+
+
 @pytest.mark.parametrize("plant_gain", [0.85, 1.2])
 def test_gain_adaptation_learns_the_gain_error_and_removes_the_step_overshoot(
     model: NominalModel, plant_gain: float
 ) -> None:
     """A plant whose gain is off: after steady reclaiming the adapted predictor knows the
     gain, so the next set-point step overshoots far less than with the fixed nominal gain."""
-    rate = 50.0
-    params = replace(template_params(rate), setpoint_ramp_t_h_s=math.inf)
-
-    def run(adapt_s: float) -> tuple[float, float]:
-        smith = SmithPredictor(SmithParams.build(model, params, gain_adaptation_s=adapt_s))
-        plant = LinearPlant(
-            boom=model.discretise(rate),
-            nominal=model,
-            delay=model.delay(rate),
-            angle_deg=45.0,
-            fixed_angle=True,
-            gain=plant_gain,
-        )
-        state = smith.initial_state(angle_deg=45.0)
-        peak = 0.0
-        for k in range(int(400 * rate)):
-            t = k / rate
-            q, theta, _ = plant.measure()
-            state, out = smith.step(state, SmithInputs(1500.0 if t < 300 else 2000.0, q, theta))
-            plant.apply(out.current_ma)
-            if t > 300:
-                peak = max(peak, q)
-        return state.gain_estimate, peak
-
-    g_fixed, peak_fixed = run(0.0)
-    g_adapted, peak_adapted = run(30.0)
-    assert g_fixed == 1.0
-    assert g_adapted == pytest.approx(plant_gain, rel=0.01)
-    overshoot_fixed = peak_fixed / 2000.0 - 1.0
-    overshoot_adapted = peak_adapted / 2000.0 - 1.0
+    fixed, overshoot_fixed = _adaptive_run(
+        model, plant_gain=plant_gain, gain_adaptation_s=0.0, step_at_s=300.0
+    )
+    adapted, overshoot_adapted = _adaptive_run(
+        model, plant_gain=plant_gain, gain_adaptation_s=30.0, step_at_s=300.0
+    )
+    assert fixed.gain_estimate == 1.0
+    assert adapted.gain_estimate == pytest.approx(plant_gain, rel=0.01)
     assert overshoot_adapted < 0.01
     if plant_gain > 1.0:
         # More gain than the model: until the measurement arrives the fixed predictor acts on
@@ -334,45 +356,16 @@ def test_gain_adaptation_learns_the_gain_error_and_removes_the_step_overshoot(
         assert overshoot_adapted < 0.5 * overshoot_fixed
 
 
-def _delay_run(
-    model: NominalModel, true_delay_s: float, range_s: float, gain: float = 1.0
-) -> tuple[float | None, float]:
-    """Ramp up to 1500 t/h (the excitation), settle, step to 2000 t/h at 100 s; returns the
-    final delay estimate (s) and the step's overshoot (fraction of 2000 t/h)."""
-    rate = 50.0
-    params = replace(template_params(rate), setpoint_ramp_t_h_s=math.inf)
-    smith = SmithPredictor(
-        SmithParams.build(model, params, gain_adaptation_s=60.0, delay_adaptation_range_s=range_s)
-    )
-    plant = LinearPlant(
-        boom=model.discretise(rate),
-        nominal=model,
-        delay=model.delay(rate, true_delay_s),
-        angle_deg=45.0,
-        fixed_angle=True,
-        gain=gain,
-    )
-    state = smith.initial_state(angle_deg=45.0)
-    peak = 0.0
-    for k in range(int(160 * rate)):
-        t = k / rate
-        q, theta, _ = plant.measure()
-        sp = 2000.0 if t >= 100 else 1500.0 * min(1.0, t / 5.0)
-        state, out = smith.step(state, SmithInputs(sp, q, theta))
-        plant.apply(out.current_ma)
-        if t >= 100:
-            peak = max(peak, q)
-    return state.delay_estimate_s, peak / 2000.0 - 1.0
-
-
 def test_delay_adaptation_finds_a_longer_delay_and_removes_the_overshoot(
     model: NominalModel,
 ) -> None:
     true_delay = 1.05 * model.delay_s
-    fixed_estimate, fixed_overshoot = _delay_run(model, true_delay, range_s=0.0, gain=1.08)
-    estimate, overshoot = _delay_run(model, true_delay, range_s=2.0, gain=1.08)
-    assert fixed_estimate is None
-    assert estimate == pytest.approx(true_delay, abs=0.05)
+    fixed, fixed_overshoot = _adaptive_run(model, plant_gain=1.08, true_delay_s=true_delay)
+    adapted, overshoot = _adaptive_run(
+        model, plant_gain=1.08, true_delay_s=true_delay, delay_range_s=2.0
+    )
+    assert fixed.delay_estimate_s is None
+    assert adapted.delay_estimate_s == pytest.approx(true_delay, abs=0.05)
     assert fixed_overshoot > 0.03
     assert overshoot < 0.01
 
@@ -380,8 +373,9 @@ def test_delay_adaptation_finds_a_longer_delay_and_removes_the_overshoot(
 def test_delay_estimate_stays_put_with_a_perfect_model_and_within_its_range(
     model: NominalModel,
 ) -> None:
-    estimate, overshoot = _delay_run(model, model.delay_s, range_s=2.0)
-    assert estimate == pytest.approx(model.delay_s, abs=1.0 / 50.0)
+    state, overshoot = _adaptive_run(model, delay_range_s=2.0)
+    assert state.delay_estimate_s == pytest.approx(model.delay_s, abs=1.0 / 50.0)
     assert overshoot < 0.01
-    far, _ = _delay_run(model, model.delay_s + 3.0, range_s=0.5)
-    assert far is not None and far <= model.delay_s + 0.5 + 1e-9
+    far, _ = _adaptive_run(model, true_delay_s=model.delay_s + 3.0, delay_range_s=0.5)
+    assert far.delay_estimate_s is not None
+    assert far.delay_estimate_s <= model.delay_s + 0.5 + 1e-9
