@@ -41,7 +41,7 @@ from gateway.control.reclaim import (
     ReclaimParams,
 )
 from gateway.errors import GatewayError, SafetyError
-from gateway.inputs import Snapshot
+from gateway.inputs import HEARTBEAT_NODES, Snapshot
 from gateway.loop import Clock, Loop, MonotonicClock, Tick, TickCallbacks, TickStats
 from gateway.receiver import Receiver, ReceiveThread
 from gateway.safety import (
@@ -72,7 +72,7 @@ _DEVICE_TOPICS = {
     "loadcell": "/devices/loadcell",
     "valve": "/devices/valve",
     "plc": "/devices/plc",
-    **{f"heartbeat.{n}": "/devices/heartbeat" for n in ("encoder", "loadcell", "valve", "plc")},
+    **{f"heartbeat.{n}": "/devices/heartbeat" for n in HEARTBEAT_NODES},
 }
 
 

@@ -99,19 +99,15 @@ class Tracker:
 
     delay_s: float = 7.8
     settle_s: float = 30.0
-    reports: int = 0
     auto_since_s: float | None = None
     last_reversal_s: float = -math.inf
     all: ErrorStats = field(default_factory=ErrorStats)
     steady: ErrorStats = field(default_factory=ErrorStats)
     max_current_ma: float = 0.0
     states: dict[str, int] = field(default_factory=dict)
-    last: TickReport | None = None
 
     def add(self, r: TickReport) -> None:
         """Fold in one tick."""
-        self.reports += 1
-        self.last = r
         self.states[r.state.name] = self.states.get(r.state.name, 0) + 1
         self.max_current_ma = max(self.max_current_ma, abs(r.command_ma))
         if r.state != State.AUTO:

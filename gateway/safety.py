@@ -21,11 +21,12 @@ moving the boom on its own.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from enum import Enum, IntEnum
 from typing import TYPE_CHECKING
 
 from drivers.plc import PlcMode
+from gateway.inputs import HEARTBEAT_NODES
 
 if TYPE_CHECKING:
     from gateway.config import GatewayConfig, SafetyConfig
@@ -239,7 +240,7 @@ class Limits:
     arc_max_deg: float
     invalid_streak: int = 3
     send_failure_streak: int = 5
-    heartbeat_nodes: tuple[str, ...] = field(default=("encoder", "loadcell", "valve", "plc"))
+    heartbeat_nodes: tuple[str, ...] = HEARTBEAT_NODES
 
     @classmethod
     def from_config(cls, cfg: GatewayConfig) -> Limits:

@@ -26,7 +26,6 @@ from typing import Any
 import can
 import pytest
 
-from drivers.encoder import EncoderReading
 from drivers.loadcell import LoadCellReading
 from drivers.plc import PlcMode
 from drivers.valve import ValveCommand
@@ -590,11 +589,6 @@ def test_missing_bus_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> Non
     err = capsys.readouterr().err
     assert "interface='socketcan'" in err and "can_missing9" in err
     assert "Traceback" not in err
-
-
-def test_encoder_reading_type_is_used() -> None:
-    # keeps the import honest for the out-of-range case factories above
-    assert EncoderReading(0.0, 1.0, 0.0).angle_deg == 1.0
 
 
 def test_every_trip_code_has_a_reliability_case() -> None:
