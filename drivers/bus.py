@@ -9,20 +9,45 @@ from __future__ import annotations
 import logging
 import socket
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import can
 
-from gateway.errors import BusError
-
-if TYPE_CHECKING:
-    from gateway.config import BusConfig
+from drivers.errors import BusError
 
 log = logging.getLogger(__name__)
 
 
+class BusSettings(Protocol):
+    """What :func:`open_bus` reads of the bus configuration (``gateway.config.BusConfig``)."""
+
+    @property
+    def interface(self) -> str:
+        """python-can interface name."""
+
+    @property
+    def channel(self) -> str:
+        """python-can channel."""
+
+    @property
+    def bitrate_bit_s(self) -> int:
+        """Nominal bit rate, in bit/s."""
+
+    @property
+    def fd(self) -> bool:
+        """CAN FD mode."""
+
+    @property
+    def data_bitrate_bit_s(self) -> int | None:
+        """CAN FD data-phase bit rate, in bit/s, or None."""
+
+    @property
+    def receive_buffer_bytes(self) -> int:
+        """SO_RCVBUF to request, in bytes."""
+
+
 def open_bus(
-    cfg: BusConfig,
+    cfg: BusSettings,
     *,
     interface: str | None = None,
     channel: str | None = None,

@@ -8,7 +8,8 @@ path and the ``decode`` view turn any frame into a reading or an :class:`Invalid
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
+from pathlib import Path
+from typing import Protocol
 
 import can
 import cantools.database
@@ -25,9 +26,6 @@ from drivers.plc import (
     PlcCommandCodec,
 )
 from drivers.valve import ValveCommand, ValveCommandCodec, ValveStatus, ValveStatusCodec
-
-if TYPE_CHECKING:
-    from gateway.config import GatewayConfig
 
 Reading = (
     EncoderReading
@@ -119,7 +117,32 @@ def build_codecs_from_db(
     return codecs
 
 
-def build_codecs(cfg: GatewayConfig) -> Codecs:
+class _NodeSettings(Protocol):
+    def by_name(self) -> dict[str, int]: ...
+
+
+class _PlantSettings(Protocol):
+    @property
+    def encoder_counts_per_turn(self) -> int: ...
+
+
+class CodecSettings(Protocol):
+    """What :func:`build_codecs` reads of a configuration (``gateway.config.GatewayConfig``)."""
+
+    @property
+    def dbc_path(self) -> Path:
+        """Absolute path of the DBC file."""
+
+    @property
+    def nodes(self) -> _NodeSettings:
+        """Node ids; ``by_name()`` gives them keyed by device name."""
+
+    @property
+    def plant(self) -> _PlantSettings:
+        """The plant section; ``encoder_counts_per_turn`` is the encoder resolution."""
+
+
+def build_codecs(cfg: CodecSettings) -> Codecs:
     """All codecs for a configuration (its DBC, node ids and encoder resolution).
 
     Raises:

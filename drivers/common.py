@@ -2,7 +2,7 @@
 
 A codec never raises while decoding: a frame with the wrong id, length or flags, or a signal
 outside its DBC range, decodes to :class:`Invalid` with the reason. Encoding a value outside a
-signal's range raises :class:`~gateway.errors.DriverError`; it is never silently clamped.
+signal's range raises :class:`~drivers.errors.DriverError`; it is never silently clamped.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import can
 import cantools.database
 from cantools.database.can import Message as DbcMessage
 
-from gateway.errors import DriverError
+from drivers.errors import DriverError
 
 #: CANopen: the function code occupies the upper four bits of the 11-bit COB-ID.
 FUNCTION_CODE_MASK = 0x780

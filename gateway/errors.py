@@ -1,14 +1,15 @@
 """The one exception tree raised outside the control loop.
 
 Inside the loop errors are values (see :mod:`drivers.common`); outside it every failure is a
-:class:`GatewayError` subclass, raised ``from`` its cause.
+:class:`GatewayError` subclass, raised ``from`` its cause. The root, :class:`DriverError` and
+:class:`BusError` are defined in :mod:`drivers.errors` and re-exported here.
 """
 
 from __future__ import annotations
 
-
-class GatewayError(Exception):
-    """Root of every error the gateway raises on purpose."""
+# The root and the driver errors live in drivers/ (which imports nothing of gateway/); they are
+# re-exported here unchanged, so there is one tree and one class object per error.
+from drivers.errors import BusError, DriverError, GatewayError
 
 
 class ConfigError(GatewayError):
@@ -22,14 +23,6 @@ class ConfigError(GatewayError):
         super().__init__("\n".join(self.problems))
 
 
-class DriverError(GatewayError):
-    """A codec cannot be built (bad DBC, missing message or signal)."""
-
-
-class BusError(GatewayError):
-    """A CAN bus cannot be opened or has failed."""
-
-
 class ControlError(GatewayError):
     """A controller cannot be designed or discretised from the given model."""
 
@@ -40,3 +33,14 @@ class RecordingError(GatewayError):
 
 class SafetyError(GatewayError):
     """The safety layer cannot put the valve into its safe state."""
+
+
+__all__ = [
+    "BusError",
+    "ConfigError",
+    "ControlError",
+    "DriverError",
+    "GatewayError",
+    "RecordingError",
+    "SafetyError",
+]
