@@ -88,7 +88,6 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from gateway.config import GatewayConfig, load_config, parse_config
 from gateway.control.closedloop import (
     ClosedLoopTrace,
     Eq32Plant,
@@ -112,6 +111,7 @@ from gateway.control.model import DelaySpec, DiscreteBoomModel, NominalModel
 from gateway.control.pid import PidGains, PidParams
 from gateway.control.reclaim import ReclaimController, ReclaimParams
 from gateway.control.smith import SmithParams
+from gateway.sim.composed import SimGatewayConfig, load_sim_config, parse_sim_config
 from gateway.sim.config import SimConfig
 from gateway.sim.faults import DensityStep, FaultSchedule
 from gateway.sim.plant import SimulatedReclaimer
@@ -147,13 +147,13 @@ SWEEP_MARGINS: tuple[float | None, ...] = (1.0, 2.0, None)  # None: criterion of
 # configuration variants
 
 
-def _variant(cfg: GatewayConfig, edit: Callable[[dict[str, Any]], None]) -> GatewayConfig:
+def _variant(cfg: SimGatewayConfig, edit: Callable[[dict[str, Any]], None]) -> SimGatewayConfig:
     data = cfg.model_dump(mode="json")
     edit(data)
-    return parse_config(data, base_dir=cfg.base_dir)
+    return parse_sim_config(data, base_dir=cfg.base_dir)
 
 
-def bench_config(cfg: GatewayConfig) -> GatewayConfig:
+def bench_config(cfg: SimGatewayConfig) -> SimGatewayConfig:
     """``cfg`` with the true belt delay ``TRUE_DELAY_FACTOR`` times the nominal one."""
 
     def edit(d: dict[str, Any]) -> None:
@@ -162,7 +162,7 @@ def bench_config(cfg: GatewayConfig) -> GatewayConfig:
     return _variant(cfg, edit)
 
 
-def sim_variant(cfg: GatewayConfig, *, initial_angle_deg: float, random_pile: bool) -> SimConfig:
+def sim_variant(cfg: SimGatewayConfig, *, initial_angle_deg: float, random_pile: bool) -> SimConfig:
     """The bench's ``sim`` section starting at ``initial_angle_deg`` (deg), at rest; without
     ``random_pile`` the density and bench height do not vary along the pile."""
 
@@ -352,7 +352,7 @@ class Truth:
     damping: float
 
 
-def linearised_truth(cfg: GatewayConfig, rate_t_h: float, theta_op_deg: float) -> Truth:
+def linearised_truth(cfg: SimGatewayConfig, rate_t_h: float, theta_op_deg: float) -> Truth:
     """Linearise ``cfg.sim`` at ``rate_t_h`` (t/h) and ``theta_op_deg`` (deg)."""
     import control
     from scipy.optimize import brentq
@@ -439,12 +439,12 @@ class Setting:
 
     name: str
     description: str
-    cfg: GatewayConfig
+    cfg: SimGatewayConfig
     loadcell_rate_hz: float | None
     lags_s: tuple[float, ...]
 
 
-def settings(cfg: GatewayConfig) -> dict[str, Setting]:
+def settings(cfg: SimGatewayConfig) -> dict[str, Setting]:
     """The benchmark plant and the paper's setting (no measurement lags)."""
 
     def no_lags(d: dict[str, Any]) -> None:
@@ -728,7 +728,7 @@ def response_metrics(
 
 
 def pass_metrics(
-    tr: ClosedLoopTrace, sc: Scenario, cfg: GatewayConfig, delay_s: float
+    tr: ClosedLoopTrace, sc: Scenario, cfg: SimGatewayConfig, delay_s: float
 ) -> dict[str, Any]:
     """Metrics of the slew pass: start-up (rise, settling, overshoot, stability up to the end
     of the pass), IAE over the whole run, rms error while cutting, the reversal (gap, recovery,
@@ -870,7 +870,7 @@ def _pid_info(p: PidParams) -> dict[str, float]:
 
 
 def build_specs(
-    cfg: GatewayConfig, shipped: ReclaimController, truth: Truth
+    cfg: SimGatewayConfig, shipped: ReclaimController, truth: Truth
 ) -> tuple[dict[str, ControllerSpec], dict[str, Any]]:
     """Tune and build every controller (see the module docstring); also the tuning record."""
     rate_hz = float(cfg.loop.rate_hz)
@@ -1001,7 +1001,7 @@ def build_specs(
 def main() -> None:
     """Run the benchmark and write the JSON and the PNG."""
     t_start = time.perf_counter()
-    cfg = bench_config(load_config())
+    cfg = bench_config(load_sim_config())
     rate_hz = float(cfg.loop.rate_hz)
     nominal = NominalModel.from_config(cfg)
     shipped = ReclaimController(ReclaimParams.from_config(cfg))
@@ -1172,7 +1172,7 @@ def _criterion_free_note(truth: Truth, peak: tuple[float, float], stable_with: b
 
 def build_report(
     *,
-    cfg: GatewayConfig,
+    cfg: SimGatewayConfig,
     truth: Truth,
     eq32: Eq32Plant,
     specs: dict[str, ControllerSpec],

@@ -273,10 +273,10 @@ class GatewaySut:
 
     def start(self) -> TickHandler:
         from drivers.codecs import build_codecs
-        from gateway.config import load_config
         from gateway.daemon import Gateway
+        from gateway.sim.composed import load_sim_config
 
-        cfg = load_config()
+        cfg = load_sim_config()
         self.codecs = build_codecs(cfg)
         # The feed is synthetic and a stalled VM makes it late: trips here are not news.
         logging.getLogger("gateway").setLevel(logging.ERROR)

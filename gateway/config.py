@@ -7,22 +7,31 @@ checked after the fields themselves.
 
 :func:`load_config` is the only entry point that reads a file. It raises
 :class:`~gateway.errors.ConfigError` whose ``problems`` are ``"yaml.path: message"`` lines, one
-per problem, for a missing or unreadable file, a YAML syntax error (with its line), unknown keys,
-wrong types, out-of-range values and broken cross-field rules.
+per problem, for a missing, unreadable, non-regular, oversized, empty or binary file, a YAML
+error (with its line), duplicate keys, unknown keys, wrong types, out-of-range values and broken
+cross-field rules. The file is read by :mod:`gateway.strictyaml` (YAML 1.2 core scalars, unique
+string keys, bounded depth, aliases and size) and validated in pydantic's strict mode on the
+JSON data model: a number is a number (an integer field takes only an integer, a float field an
+integer or a float, never a bool or a string) and a boolean is ``true``/``false``.
+
+This schema is the production one and knows nothing of the simulator: the ``sim:`` section is
+composed in where the simulator runs (:mod:`gateway.sim.composed`), by passing that schema to
+:func:`load_config` / :func:`parse_config`.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Self, TypeVar, overload
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
 
 from gateway.errors import ConfigError
-from gateway.sim.config import SimConfig
+from gateway.strictyaml import StrictYamlError, format_path, read_config_file
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "config" / "reclaimer.yaml"
 """The shipped configuration: the simulated reclaimer, the default everywhere."""
@@ -32,7 +41,9 @@ MAX_DELAY_TICKS = 20_000
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
+    )
 
 
 NodeId = Annotated[int, Field(ge=1, le=127)]
@@ -451,12 +462,11 @@ class GatewayConfig(_Section):
     )
     safety: SafetyConfig = Field(default_factory=SafetyConfig, description="interlocks")
     recording: RecordingConfig = Field(default_factory=RecordingConfig, description="MCAP recorder")
-    sim: SimConfig = Field(default_factory=SimConfig, description="simulated reclaimer")
 
     _base_dir: Path = PrivateAttr(default_factory=lambda: DEFAULT_CONFIG_PATH.parent)
 
     @model_validator(mode="after")
-    def _cross_field(self) -> GatewayConfig:
+    def _cross_field(self) -> Self:
         problems: list[str] = []
         p, s = self.plant, self.safety
         if s.soft_limit_min_deg <= p.arc_min_deg:
@@ -490,12 +500,6 @@ class GatewayConfig(_Section):
             if node in seen:
                 problems.append(f"nodes.{name}_id: {node} is already used by nodes.{seen[node]}_id")
             seen.setdefault(node, name)
-        if self.sim.encoder.counts_per_turn != p.encoder_counts_per_turn:
-            problems.append(
-                f"sim.encoder.counts_per_turn: {self.sim.encoder.counts_per_turn} differs from "
-                f"plant.encoder_counts_per_turn ({p.encoder_counts_per_turn}): the simulated "
-                "encoder would be decoded with the wrong resolution"
-            )
         if self.bus.data_bitrate_bit_s is not None and not self.bus.fd:
             problems.append("bus.data_bitrate_bit_s: only allowed with bus.fd: true")
         c = self.controller
@@ -531,7 +535,7 @@ class GatewayConfig(_Section):
         """Absolute path of the recording directory."""
         return (self._base_dir / self.recording.directory).resolve()
 
-    def with_base_dir(self, base_dir: Path) -> GatewayConfig:
+    def with_base_dir(self, base_dir: Path) -> Self:
         """The same config with relative paths resolving against ``base_dir``."""
         copy = self.model_copy()
         copy._base_dir = Path(base_dir).resolve()
@@ -548,14 +552,33 @@ class GatewayConfig(_Section):
 # Loading and error formatting
 
 
+#: Most problem lines reported for one file; the rest are counted in one last line.
+MAX_PROBLEMS = 100
+
+ConfigT = TypeVar("ConfigT", bound=GatewayConfig)
+
+
 def _format_loc(loc: tuple[int | str, ...]) -> str:
-    out = ""
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        else:
-            out += ("." if out else "") + str(part)
-    return out or "(top level)"
+    return format_path([p if isinstance(p, int) else str(p)[:60] for p in loc])
+
+
+def _shown(value: Any) -> str:
+    """A short description of a bad input value; never ``repr()`` of a whole structure."""
+    if isinstance(value, str):
+        text = repr(value[:40])
+        return text[:-1] + "...'" if len(value) > 40 else text
+    if isinstance(value, bool) or value is None:
+        return "true" if value is True else "false" if value is False else "null"
+    if isinstance(value, int):
+        text = str(value) if value.bit_length() < 128 else f"an integer of {len(str(value))} digits"
+        return text
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, dict):
+        return f"a mapping of {len(value)} key(s)"
+    if isinstance(value, list | tuple):
+        return f"a list of {len(value)} item(s)"
+    return f"a {type(value).__name__}"
 
 
 def _describe(err: Any) -> list[str]:
@@ -569,7 +592,7 @@ def _describe(err: Any) -> list[str]:
         lines = text.splitlines()
         if all(": " in line and not line.startswith(" ") for line in lines):
             return lines  # cross-field messages carry their own YAML paths
-        return [f"{path}: {text}"]
+        return [f"{path}: {' '.join(text.split())}"]
     messages = {
         "extra_forbidden": "unknown key",
         "missing": "required key is missing",
@@ -601,88 +624,133 @@ def _describe(err: Any) -> list[str]:
     }
     template = messages.get(kind)
     if template is None:
-        message = err["msg"]
+        message = " ".join(str(err["msg"]).split())[:200]
     else:
         try:
             message = template.format(**ctx)
         except (KeyError, IndexError):
-            message = err["msg"]
-    if kind not in ("extra_forbidden", "missing", "model_type", "model_attributes_type"):
-        shown = repr(value)
-        if len(shown) > 40:
-            shown = shown[:37] + "..."
-        message += f" (got {shown})"
+            message = " ".join(str(err["msg"]).split())[:200]
+    if kind not in ("extra_forbidden", "missing"):
+        message += f" (got {_shown(value)})"
     return [f"{path}: {message}"]
 
 
 def validation_problems(exc: ValidationError) -> list[str]:
-    """One ``yaml.path: message`` line per problem in a pydantic ValidationError."""
+    """One ``yaml.path: message`` line per problem in a pydantic ValidationError (at most
+    :data:`MAX_PROBLEMS`, then one line counting the rest)."""
     lines: list[str] = []
-    for err in exc.errors(include_url=False):
+    errors = exc.errors(include_url=False, include_context=True, include_input=True)
+    for err in errors:
         lines.extend(_describe(err))
+    if len(lines) > MAX_PROBLEMS:
+        rest = len(lines) - MAX_PROBLEMS
+        lines = [*lines[:MAX_PROBLEMS], f"(top level): {rest} more problem(s) not shown"]
     return lines
 
 
-def parse_config(data: Any, base_dir: Path | None = None) -> GatewayConfig:
-    """Validate an already-parsed YAML document.
+@overload
+def parse_config(data: Any, base_dir: Path | None = None) -> GatewayConfig: ...
+@overload
+def parse_config(data: Any, base_dir: Path | None, schema: type[ConfigT]) -> ConfigT: ...
+@overload
+def parse_config(data: Any, base_dir: Path | None = None, *, schema: type[ConfigT]) -> ConfigT: ...
+
+
+def parse_config(
+    data: Any, base_dir: Path | None = None, schema: type[GatewayConfig] = GatewayConfig
+) -> GatewayConfig:
+    """Validate an already-parsed YAML document, strictly.
+
+    The document is validated as its JSON data model in pydantic's strict mode, so a value
+    written in Python (a tuple, an enum member) means what it would in the file, and a string is
+    never taken as a number or a boolean.
 
     Args:
-        data: the document (a mapping, or None for an empty file meaning all defaults).
+        data: the document: a mapping of sections (None, an empty document, is an error).
         base_dir: directory that relative paths resolve against (the config file's folder).
+        schema: the model to validate against: :class:`GatewayConfig` (production), or a
+            subclass that composes more sections in (``gateway.sim.composed.SimGatewayConfig``).
 
     Raises:
         ConfigError: with one line per problem.
     """
     if data is None:
-        data = {}
+        raise ConfigError(
+            [
+                "(top level): the config is empty; a config file must hold its sections (bus, "
+                "nodes, ...): an empty file never means 'all defaults'"
+            ]
+        )
     if not isinstance(data, dict):
         raise ConfigError(
             [f"(top level): must be a mapping of sections (got {type(data).__name__})"]
         )
     for key in data:
         if not isinstance(key, str):
-            raise ConfigError([f"{key!r}: keys must be strings"])
+            raise ConfigError([f"(top level): keys must be strings (got {_shown(key)})"])
     try:
-        cfg = GatewayConfig.model_validate(data)
+        document = json.dumps(data, allow_nan=True)
+    except (TypeError, ValueError, RecursionError) as e:
+        raise ConfigError(
+            [f"(top level): not plain YAML data ({' '.join(str(e).split())[:120]})"]
+        ) from e
+    try:
+        cfg = schema.model_validate_json(document, strict=True)
     except ValidationError as e:
         raise ConfigError(validation_problems(e)) from e
     return cfg.with_base_dir(base_dir if base_dir is not None else DEFAULT_CONFIG_PATH.parent)
 
 
-def load_config(path: str | Path | None = None) -> GatewayConfig:
+@overload
+def load_config(path: str | Path | None = None) -> GatewayConfig: ...
+@overload
+def load_config(path: str | Path | None, schema: type[ConfigT]) -> ConfigT: ...
+@overload
+def load_config(path: str | Path | None = None, *, schema: type[ConfigT]) -> ConfigT: ...
+
+
+def load_config(
+    path: str | Path | None = None, schema: type[GatewayConfig] = GatewayConfig
+) -> GatewayConfig:
     """Read and validate a YAML config file (default: the shipped ``config/reclaimer.yaml``).
 
+    Args:
+        path: the file; None for the shipped config.
+        schema: the model to validate against (see :func:`parse_config`).
+
     Raises:
-        ConfigError: the file is missing, unreadable, not YAML, or violates the schema.
+        ConfigError: the file is missing, not a regular file, unreadable, too large, empty, not
+            UTF-8, binary, not strict YAML, or violates the schema.
     """
     file = Path(path) if path is not None else DEFAULT_CONFIG_PATH
     try:
-        text = file.read_text(encoding="utf-8")
-    except FileNotFoundError as e:
-        raise ConfigError([f"{file}: no such file"]) from e
-    except IsADirectoryError as e:
-        raise ConfigError([f"{file}: is a directory, not a config file"]) from e
-    except PermissionError as e:
-        raise ConfigError([f"{file}: permission denied"]) from e
-    except UnicodeDecodeError as e:
-        raise ConfigError([f"{file}: not UTF-8 text ({e.reason} at byte {e.start})"]) from e
-    except OSError as e:
-        raise ConfigError([f"{file}: cannot read ({e.strerror})"]) from e
+        data = read_config_file(file)
+    except StrictYamlError as e:
+        raise ConfigError([e.line]) from e
+    if data is None:
+        raise ConfigError(
+            [
+                f"{file}: the file is empty (no YAML document, or only comments); a config "
+                "file must hold its sections: an empty file never means 'all defaults'"
+            ]
+        )
+    if data == {}:
+        raise ConfigError(
+            [f"{file}: the file is an empty mapping ({{}}); a config file must set its sections"]
+        )
     try:
-        data = yaml.safe_load(text)
-    except yaml.MarkedYAMLError as e:
-        mark = e.problem_mark
-        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else "?"
-        raise ConfigError([f"{file}: YAML syntax error at {where}: {e.problem}"]) from e
-    except yaml.YAMLError as e:
-        raise ConfigError([f"{file}: YAML error: {e}"]) from e
-    return parse_config(data, base_dir=file.resolve().parent)
+        base_dir = file.resolve().parent
+    except (OSError, RuntimeError) as e:
+        raise ConfigError([f"{file}: cannot resolve its directory ({e})"]) from e
+    return parse_config(data, base_dir, schema)
 
 
 __all__ = [
     "DEFAULT_CONFIG_PATH",
+    "MAX_PROBLEMS",
     "ArxConfig",
     "BusConfig",
+    "ConfigT",
     "ControllerConfig",
     "DbcConfig",
     "GatewayConfig",

@@ -18,9 +18,9 @@ from dataclasses import dataclass
 import can
 
 from drivers.codecs import build_codecs
-from gateway.config import GatewayConfig
 from gateway.daemon import FrameSink, Gateway, TickReport
 from gateway.safety import SafetyEvent
+from gateway.sim.composed import SimGatewayConfig
 from gateway.sim.devices import SimDevices, SimPanel
 from gateway.sim.faults import FaultSchedule
 from gateway.sim.plant import SimulatedReclaimer
@@ -81,7 +81,7 @@ class CoSimClock:
 class CoSim:
     """A gateway and a simulated reclaimer wired together on virtual channel ``channel``."""
 
-    cfg: GatewayConfig
+    cfg: SimGatewayConfig
     gateway: Gateway
     plant: SimulatedReclaimer
     devices: SimDevices
@@ -104,7 +104,7 @@ class CoSim:
 
 @contextmanager
 def cosim(
-    cfg: GatewayConfig,
+    cfg: SimGatewayConfig,
     *,
     faults: FaultSchedule | None = None,
     recorder: FrameSink | None = None,

@@ -18,16 +18,18 @@ from typing import Any, TextIO
 import can
 
 from drivers.plc import PlcMode
-from gateway.config import GatewayConfig, parse_config
 from gateway.daemon import FrameSink, Gateway, TickReport
 from gateway.safety import SafetyEvent, State
+from gateway.sim.composed import SimGatewayConfig, parse_sim_config
 from gateway.sim.faults import DensityStep, FaultSchedule
 
 AUTO_AT_S = 3.0
 """The operator requests AUTO this long after start (after a STOP, as safety demands)."""
 
 
-def demo_config(base: GatewayConfig, duration_s: float, realtime: bool = False) -> GatewayConfig:
+def demo_config(
+    base: SimGatewayConfig, duration_s: float, realtime: bool = False
+) -> SimGatewayConfig:
     """The shipped config with the demo's scenario: start near an arc end, a set-point
     schedule over ``duration_s`` (s).
 
@@ -51,7 +53,7 @@ def demo_config(base: GatewayConfig, duration_s: float, realtime: bool = False) 
         [0.40 * duration_s, 2300.0],
         [0.75 * duration_s, 1900.0],
     ]
-    return parse_config(data, base_dir=base.base_dir)
+    return parse_sim_config(data, base_dir=base.base_dir)
 
 
 def demo_faults(duration_s: float) -> FaultSchedule:
@@ -152,7 +154,7 @@ def _status_line(r: TickReport, t_s: float, duration_s: float, trips: int, tty: 
 
 
 def run_fast(
-    cfg: GatewayConfig,
+    cfg: SimGatewayConfig,
     duration_s: float,
     out: TextIO,
     recorder: FrameSink | None = None,
@@ -200,7 +202,7 @@ def run_fast(
 
 
 def run_realtime(
-    cfg: GatewayConfig,
+    cfg: SimGatewayConfig,
     duration_s: float,
     out: TextIO,
     recorder: FrameSink | None = None,

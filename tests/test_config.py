@@ -11,15 +11,16 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from gateway.config import DEFAULT_CONFIG_PATH, GatewayConfig, load_config, parse_config
+from gateway.config import DEFAULT_CONFIG_PATH
 from gateway.errors import ConfigError
+from gateway.sim.composed import SimGatewayConfig, load_sim_config, parse_sim_config
 
 SHIPPED: dict[str, Any] = yaml.safe_load(DEFAULT_CONFIG_PATH.read_text())
 
 
 def problems_of(data: Any) -> list[str]:
     with pytest.raises(ConfigError) as info:
-        parse_config(data)
+        parse_sim_config(data)
     return info.value.problems
 
 
@@ -34,7 +35,7 @@ def mutated(path: str, value: Any) -> dict[str, Any]:
 
 
 def test_shipped_config_loads_with_paper_defaults() -> None:
-    cfg = load_config()
+    cfg = load_sim_config()
     assert cfg.plant.arx.a1 == -0.2592 and cfg.plant.arx.a0 == 0.2166
     assert cfg.plant.arx.b0 == 0.1429 and cfg.plant.arx.sample_rate_hz == 15.0
     assert cfg.plant.delay_s == 7.8
@@ -66,7 +67,7 @@ def test_shipped_file_states_every_field() -> None:
         return out
 
     shipped_keys = yaml_keys(SHIPPED)
-    schema_keys = keys(GatewayConfig())
+    schema_keys = keys(SimGatewayConfig())
     assert schema_keys == shipped_keys
     text = DEFAULT_CONFIG_PATH.read_text()
     for line in text.splitlines():
@@ -84,19 +85,25 @@ def test_every_field_has_description_and_bound() -> None:
             if sub is not None:
                 walk(ann, f"{prefix}{name}.")
 
-    walk(GatewayConfig)
+    walk(SimGatewayConfig)
 
 
 def test_effective_config_round_trips() -> None:
-    cfg = load_config()
-    again = parse_config(yaml.safe_load(cfg.to_yaml()), base_dir=cfg.base_dir)
+    cfg = load_sim_config()
+    again = parse_sim_config(yaml.safe_load(cfg.to_yaml()), base_dir=cfg.base_dir)
     assert again == cfg
 
 
-def test_empty_file_means_defaults(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    "text", ["", "\n\n", "# only a comment\n", "~\n", "null\n", "---\n", "{}\n"]
+)
+def test_empty_file_is_an_error_not_all_defaults(tmp_path: Path, text: str) -> None:
     f = tmp_path / "empty.yaml"
-    f.write_text("")
-    assert load_config(f).plant.delay_s == 7.8
+    f.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_sim_config(f)
+    (line,) = info.value.problems
+    assert line.startswith(f"{f}: ") and "empty" in line
 
 
 @pytest.mark.parametrize(
@@ -170,24 +177,24 @@ def mutated_in(data: dict[str, Any], path: str, value: Any) -> dict[str, Any]:
 
 def test_missing_file(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as info:
-        load_config(tmp_path / "nope.yaml")
+        load_sim_config(tmp_path / "nope.yaml")
     assert info.value.problems == [f"{tmp_path / 'nope.yaml'}: no such file"]
 
 
 def test_directory_and_unreadable(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="is a directory"):
-        load_config(tmp_path)
+        load_sim_config(tmp_path)
     f = tmp_path / "bin.yaml"
     f.write_bytes(b"\xff\xfe\x00garbage")
     with pytest.raises(ConfigError, match="not UTF-8"):
-        load_config(f)
+        load_sim_config(f)
 
 
 def test_yaml_syntax_error_names_line(tmp_path: Path) -> None:
     f = tmp_path / "bad.yaml"
     f.write_text("bus:\n  interface: virtual\n  channel: [unclosed\nloop:\n  rate_hz: 5\n")
     with pytest.raises(ConfigError) as info:
-        load_config(f)
+        load_sim_config(f)
     (line,) = info.value.problems
     assert "YAML syntax error at line" in line and str(f) in line
 
@@ -197,7 +204,7 @@ def test_top_level_must_be_mapping() -> None:
 
 
 def test_frozen() -> None:
-    cfg = load_config()
+    cfg = load_sim_config()
     with pytest.raises(Exception, match="frozen"):
         cfg.loop.rate_hz = 10  # type: ignore[misc]
 
@@ -252,7 +259,7 @@ def test_mutations_never_traceback(edits: list[tuple[tuple[str, ...], str, Any]]
         else:
             node[path[-1] + "_x"] = node.pop(path[-1])
     try:
-        parse_config(data)
+        parse_sim_config(data)
     except ConfigError as e:
         assert e.problems
         for line in e.problems:

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import io
 
-from gateway.config import load_config
 from gateway.demo import demo_config, print_summary, run_fast, summary_rows
+from gateway.sim.composed import load_sim_config
 
 
 def test_fast_demo_reclaims_reverses_and_summarises() -> None:
     duration = 150.0
-    cfg = demo_config(load_config(), duration)
+    cfg = demo_config(load_sim_config(), duration)
     out = io.StringIO()
     result = run_fast(cfg, duration, out)
     assert result.reversals >= 1
@@ -38,7 +38,7 @@ def test_realtime_demo_runs_threads_and_reports_timing() -> None:
     from gateway.demo import run_realtime
 
     duration = 6.0
-    cfg = demo_config(load_config(), 240.0, realtime=True)
+    cfg = demo_config(load_sim_config(), 240.0, realtime=True)
     out = io.StringIO()
     result = run_realtime(cfg, duration, out)
     assert result.gateway.counters.trips == 0

@@ -30,11 +30,11 @@ from drivers.loadcell import LoadCellReading
 from drivers.plc import PlcMode
 from drivers.valve import ValveCommand
 from gateway.cli.main import main
-from gateway.config import GatewayConfig, load_config, parse_config
 from gateway.cosim import CoSim, cosim
 from gateway.daemon import Gateway, TickReport
 from gateway.loop import TickCallbacks
 from gateway.safety import SafetyEvent, State, TripCode
+from gateway.sim.composed import SimGatewayConfig, load_sim_config, parse_sim_config
 from gateway.sim.faults import Bias as BiasFault
 from gateway.sim.faults import (
     CommandInjection,
@@ -46,14 +46,14 @@ from gateway.sim.faults import (
     ValveAmpFault,
 )
 
-SHIPPED = load_config()
+SHIPPED = load_sim_config()
 T_STOP, T_AUTO = 1.0, 2.0
 T_FAULT, T_CLEAR, T_RESET = 20.0, 26.0, 30.0
 T_STOP2, T_AUTO2, T_END = 32.0, 33.0, 40.0
 PERIOD = 1.0 / SHIPPED.loop.rate_hz
 
 
-def make_cfg(changes: dict[str, Any] | None = None) -> GatewayConfig:
+def make_cfg(changes: dict[str, Any] | None = None) -> SimGatewayConfig:
     """The shipped config, the panel starting in STOP, plus dotted-path changes."""
     data = copy.deepcopy(SHIPPED.model_dump(mode="json"))
     data["sim"]["panel"]["mode"] = "stop"
@@ -66,14 +66,14 @@ def make_cfg(changes: dict[str, Any] | None = None) -> GatewayConfig:
         for p in parents:
             node = node[p]
         node[leaf] = value
-    return parse_config(data, base_dir=SHIPPED.base_dir)
+    return parse_sim_config(data, base_dir=SHIPPED.base_dir)
 
 
 @dataclass
 class Run:
     """What a scenario produced."""
 
-    cfg: GatewayConfig
+    cfg: SimGatewayConfig
     reports: list[TickReport] = field(default_factory=list)
     events: list[SafetyEvent] = field(default_factory=list)
     sent: list[tuple[float, ValveCommand]] = field(default_factory=list)
@@ -121,7 +121,7 @@ def _bus(channel: str) -> Iterator[can.BusABC]:
 
 
 def scenario(
-    cfg: GatewayConfig,
+    cfg: SimGatewayConfig,
     faults: list[Fault] = (),  # type: ignore[assignment]
     actions: list[tuple[float, Action]] = (),  # type: ignore[assignment]
     end_s: float = T_END,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
+from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_checked_or_report
 
 HELP = "validate a config file; print the effective config (defaults included) or its errors"
 
@@ -17,9 +17,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Print the effective config and return 0, or its problems and return 2."""
+    """Print the effective config and return 0, or its problems and return 2.
+
+    The checks are ``run``'s own (the schema, the DBC against the codecs, the bus interface
+    against python-can, the recording directory), so 0 means ``run`` will start."""
     path = args.config_opt or args.config
-    cfg = load_or_report(path)
+    cfg = load_checked_or_report(path)
     if cfg is None:
         return EXIT_BAD_INPUT
     sys.stdout.write(f"# effective config of {path or 'the shipped config/reclaimer.yaml'}\n")

@@ -7,7 +7,7 @@ import sys
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from gateway.config import GatewayConfig
+    from gateway.sim.composed import SimGatewayConfig
 
 EXIT_BAD_INPUT = 2
 
@@ -22,14 +22,41 @@ def add_config_argument(parser: argparse.ArgumentParser, *, positional: bool = F
         )
 
 
-def load_or_report(path: str | None) -> GatewayConfig | None:
-    """Load the config; on failure print one line per problem to stderr and return None."""
-    from gateway.config import load_config
+def report(problems: list[str]) -> None:
+    """Print one line per problem to stderr."""
+    for line in problems:
+        print(line, file=sys.stderr)
+
+
+def load_or_report(path: str | None) -> SimGatewayConfig | None:
+    """Load the config; on failure print one line per problem to stderr and return None.
+
+    The whole file is validated: the production sections and its ``sim:`` section (the file
+    format carries the simulated reclaimer; see :mod:`gateway.sim.composed`).
+    """
     from gateway.errors import ConfigError
+    from gateway.sim.composed import load_sim_config
 
     try:
-        return load_config(path)
+        return load_sim_config(path)
     except ConfigError as e:
-        for line in e.problems:
-            print(line, file=sys.stderr)
+        report(e.problems)
         return None
+
+
+def load_checked_or_report(
+    path: str | None, *, interface: str | None = None, record: bool = True
+) -> SimGatewayConfig | None:
+    """:func:`load_or_report`, then the checks against the machine (DBC, bus interface,
+    recording directory; :mod:`gateway.preflight`). ``check-config`` and ``run`` both load
+    through this one path, so that ``check-config`` exiting 0 means ``run`` starts."""
+    cfg = load_or_report(path)
+    if cfg is None:
+        return None
+    from gateway.preflight import preflight_problems
+
+    problems = preflight_problems(cfg, interface=interface, record=record)
+    if problems:
+        report(problems)
+        return None
+    return cfg

@@ -10,7 +10,7 @@ import threading
 import time
 from types import FrameType
 
-from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
+from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_checked_or_report
 
 HELP = "run the gateway: control the reclaimer over CAN until SIGTERM/SIGINT"
 
@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    cfg = load_or_report(args.config)
+    cfg = load_checked_or_report(args.config, interface=args.interface, record=not args.no_record)
     if cfg is None:
         return EXIT_BAD_INPUT
     from drivers.bus import open_bus
@@ -59,7 +59,11 @@ def run(args: argparse.Namespace) -> int:
         if cfg.recording.enabled and not args.no_record:
             from gateway.recording.sink import open_recorder
 
-            recorder = open_recorder(cfg)
+            try:
+                recorder = open_recorder(cfg)
+            except OSError as e:
+                print(f"recording.directory: {cfg.recording_dir}: {e.strerror}", file=sys.stderr)
+                return EXIT_BAD_INPUT
         stop = threading.Event()
         interval = watchdog_interval_ns()
         period_ns = round(1e9 / cfg.loop.rate_hz)

@@ -10,16 +10,17 @@ import pytest
 import yaml
 
 from gateway.cli.main import main
-from gateway.config import DEFAULT_CONFIG_PATH, GatewayConfig
+from gateway.config import DEFAULT_CONFIG_PATH
+from gateway.sim.composed import SimGatewayConfig
 
 
 def test_prints_shipped_config_in_full(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["check-config", str(DEFAULT_CONFIG_PATH)]) == 0
     out = capsys.readouterr().out
     printed = yaml.safe_load(out)
-    assert printed == GatewayConfig().model_dump(mode="json")
+    assert printed == SimGatewayConfig().model_dump(mode="json")
     # defaults the file never states are printed too, e.g. every sim parameter
-    assert set(printed) == set(GatewayConfig.model_fields)
+    assert set(printed) == set(SimGatewayConfig.model_fields)
 
 
 def test_bad_file_exit_2_with_paths(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

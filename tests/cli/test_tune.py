@@ -8,10 +8,11 @@ import pytest
 import yaml
 
 from gateway.cli.main import main
-from gateway.config import DEFAULT_CONFIG_PATH, load_config
+from gateway.config import DEFAULT_CONFIG_PATH
 from gateway.control.design import robust_check_pid
 from gateway.control.model import NominalModel
 from gateway.control.pid import PidGains, PidParams
+from gateway.sim.composed import load_sim_config
 
 
 def test_prints_gains_that_meet_the_margin(capsys: pytest.CaptureFixture[str]) -> None:
@@ -29,7 +30,7 @@ def test_prints_gains_that_meet_the_margin(capsys: pytest.CaptureFixture[str]) -
         assert key in out
     assert out["worst_robust_margin"] <= 0.5
     # The printed (rounded) gains really give that margin on the config's model.
-    cfg = load_config(DEFAULT_CONFIG_PATH)
+    cfg = load_sim_config(DEFAULT_CONFIG_PATH)
     params = PidParams.from_config(cfg).with_gains(
         PidGains(
             out["kp_ma_per_t_h"],

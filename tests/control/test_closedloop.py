@@ -11,7 +11,6 @@ import control
 import numpy as np
 import pytest
 
-from gateway.config import GatewayConfig, load_config
 from gateway.control.closedloop import (
     DiscreteFilter,
     LaggedPredictionAdapter,
@@ -30,14 +29,15 @@ from gateway.control.pid import Pid, PidInputs
 from gateway.control.reclaim import ReclaimController, ReclaimParams
 from gateway.control.smith import SmithInputs, SmithPredictor
 from gateway.errors import ControlError
+from gateway.sim.composed import SimGatewayConfig, load_sim_config
 from gateway.sim.plant import SimulatedReclaimer
 from tests.control.plant import LinearPlant
 
 
 @pytest.fixture(scope="module")
-def cfg() -> GatewayConfig:
+def cfg() -> SimGatewayConfig:
     """The shipped configuration."""
-    return load_config()
+    return load_sim_config()
 
 
 def _impulse(sys: control.TransferFunction | control.StateSpace, n: int) -> np.ndarray:
@@ -87,7 +87,7 @@ def test_discrete_filter_matches_python_control() -> None:
     assert f.output(f.steady_state(2.0), 2.0) == pytest.approx(2.0)
 
 
-def test_without_predictor_is_the_plain_pid_on_the_measurement(cfg: GatewayConfig) -> None:
+def test_without_predictor_is_the_plain_pid_on_the_measurement(cfg: SimGatewayConfig) -> None:
     smith = ReclaimController(ReclaimParams.from_config(cfg)).params.smith
     sp = SmithPredictor(without_predictor(smith))
     pid = Pid(smith.pid)
@@ -106,7 +106,7 @@ def test_without_predictor_is_the_plain_pid_on_the_measurement(cfg: GatewayConfi
 
 
 def test_lagged_prediction_adapter_makes_a_lagged_plant_perfectly_predicted(
-    cfg: GatewayConfig,
+    cfg: SimGatewayConfig,
 ) -> None:
     """Defining property: with the exact lags on the delayed branch the prediction error of a
     lagged plant is zero, so the currents equal those for the same plant without the lags."""
@@ -157,7 +157,7 @@ def _zero(t_s: float) -> float:
     return 0.0
 
 
-def test_open_loop_run_matches_driving_the_simulator_directly(cfg: GatewayConfig) -> None:
+def test_open_loop_run_matches_driving_the_simulator_directly(cfg: SimGatewayConfig) -> None:
     direct = SimulatedReclaimer(cfg.sim)
     angles, frames = [], []
 
@@ -194,7 +194,7 @@ def test_open_loop_run_matches_driving_the_simulator_directly(cfg: GatewayConfig
 
 
 def test_speed_perturbation_adds_g_delta_to_the_speed_and_reaches_the_load_cell(
-    cfg: GatewayConfig,
+    cfg: SimGatewayConfig,
 ) -> None:
     eq = eq32_plant(NominalModel.from_config(cfg))
     step = _constant(2.0, switch_s=3.0, then_ma=2.5)
@@ -229,7 +229,7 @@ def test_speed_perturbation_adds_g_delta_to_the_speed_and_reaches_the_load_cell(
     assert np.max(np.abs(pert.measured_t_h - plain.measured_t_h)[t > delay + 0.2]) > 10.0
 
 
-def test_input_filter_shapes_the_valve_current(cfg: GatewayConfig) -> None:
+def test_input_filter_shapes_the_valve_current(cfg: SimGatewayConfig) -> None:
     eq = eq32_plant(NominalModel.from_config(cfg))
     _, tr = run_closed_loop(
         SimulatedReclaimer(cfg.sim),
@@ -248,7 +248,7 @@ def test_input_filter_shapes_the_valve_current(cfg: GatewayConfig) -> None:
     assert tr.valve_ma[-1] == pytest.approx(1.0, abs=1e-3)
 
 
-def test_shipped_controller_reaches_the_setpoint_on_the_simulator(cfg: GatewayConfig) -> None:
+def test_shipped_controller_reaches_the_setpoint_on_the_simulator(cfg: SimGatewayConfig) -> None:
     controller = ReclaimController(ReclaimParams.from_config(cfg))
     adapter = ReclaimAdapter(controller)
     sim = SimulatedReclaimer(cfg.sim)

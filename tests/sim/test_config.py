@@ -6,8 +6,8 @@ import annotated_types
 import pytest
 from pydantic import BaseModel, ValidationError
 
-from gateway.config import GatewayConfig, parse_config
 from gateway.errors import ConfigError
+from gateway.sim.composed import SimGatewayConfig, parse_sim_config
 from gateway.sim.config import SimConfig
 
 
@@ -37,7 +37,7 @@ def test_every_field_has_a_description_and_numeric_bounds() -> None:
 
 
 def test_defaults_are_the_simulated_reclaimer_and_mounted_in_the_gateway_config() -> None:
-    cfg = GatewayConfig()
+    cfg = SimGatewayConfig()
     assert isinstance(cfg.sim, SimConfig)
     assert cfg.sim == SimConfig()
     # the true plant defaults to the nominal one
@@ -53,10 +53,10 @@ def test_defaults_are_the_simulated_reclaimer_and_mounted_in_the_gateway_config(
 
 
 def test_yaml_section_parses_and_rejects_problems() -> None:
-    cfg = parse_config({"sim": {"seed": 7, "belt": {"delay_s": 9.0}}})
+    cfg = parse_sim_config({"sim": {"seed": 7, "belt": {"delay_s": 9.0}}})
     assert cfg.sim.seed == 7 and cfg.sim.belt.delay_s == 9.0
     with pytest.raises(ConfigError) as e:
-        parse_config({"sim": {"belt": {"delay_s": 40.0, "max_delay_s": 30.0}, "whatever": 1}})
+        parse_sim_config({"sim": {"belt": {"delay_s": 40.0, "max_delay_s": 30.0}, "whatever": 1}})
     text = "\n".join(e.value.problems)
     assert "sim.whatever: unknown key" in text
     assert "sim.belt.delay_s" in text
