@@ -5,7 +5,8 @@ against the machine, so that ``check-config`` exiting 0 means ``run`` will start
 
 - the DBC file is a regular file that loads and carries every message and signal the codecs
   speak (:func:`drivers.codecs.build_codecs` is the check: the very codecs ``run`` builds);
-- the bus interface is one python-can knows (``can.interfaces.VALID_INTERFACES``);
+- the bus interface is one python-can knows (``can.interfaces.VALID_INTERFACES``) and, on
+  socketcan, the channel names a network interface of this machine;
 - the recording directory, when recording, is a directory or can be created as one, and is
   writable.
 
@@ -15,6 +16,7 @@ Each problem is one ``"yaml.path: message"`` line.
 from __future__ import annotations
 
 import os
+import socket
 from pathlib import Path
 
 import can
@@ -71,6 +73,26 @@ def interface_problems(cfg: GatewayConfig, override: str | None = None) -> list[
     ]
 
 
+def channel_problems(
+    cfg: GatewayConfig, interface: str | None = None, channel: str | None = None
+) -> list[str]:
+    """On socketcan, the channel must name a network interface of this machine (checked by
+    name, without opening it). Other interfaces' channels are checked when the bus opens."""
+    iface = interface if interface is not None else cfg.bus.interface
+    chan = channel if channel is not None else cfg.bus.channel
+    if iface != "socketcan":
+        return []
+    where = "--channel" if channel is not None else "bus.channel"
+    try:
+        socket.if_nametoindex(chan)
+    except (OSError, ValueError):
+        return [
+            f"{where}: interface='socketcan' channel={chan[:40]!r}: no such network interface "
+            "on this machine"
+        ]
+    return []
+
+
 def recording_problems(cfg: GatewayConfig) -> list[str]:
     """The recording directory is not a directory, cannot be created or is not writable."""
     if not cfg.recording.enabled:
@@ -99,17 +121,23 @@ def recording_problems(cfg: GatewayConfig) -> list[str]:
 
 
 def preflight_problems(
-    cfg: GatewayConfig, *, interface: str | None = None, record: bool = True
+    cfg: GatewayConfig,
+    *,
+    interface: str | None = None,
+    channel: str | None = None,
+    record: bool = True,
 ) -> list[str]:
     """Every problem that would stop ``run`` from starting with ``cfg``.
 
     Args:
         cfg: a validated config.
         interface: the ``--interface`` override of ``run``, if any.
+        channel: the ``--channel`` override of ``run``, if any.
         record: whether ``run`` records (False with ``--no-record``).
     """
     problems, _ = dbc_problems(cfg)
-    problems += interface_problems(cfg, interface)
+    unknown = interface_problems(cfg, interface)
+    problems += unknown or channel_problems(cfg, interface, channel)
     if record:
         problems += recording_problems(cfg)
     return problems
@@ -117,6 +145,7 @@ def preflight_problems(
 
 __all__ = [
     "MAX_DBC_BYTES",
+    "channel_problems",
     "dbc_problems",
     "interface_problems",
     "known_interfaces",

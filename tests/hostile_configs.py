@@ -321,6 +321,11 @@ def _encoder_mismatch(data: dict[str, Any], directory: Path) -> None:
     data["sim"]["encoder"]["counts_per_turn"] = 1 << 20
 
 
+def _socketcan_missing(data: dict[str, Any], directory: Path) -> None:
+    data["bus"]["interface"] = "socketcan"
+    data["bus"]["channel"] = "can_nope9"
+
+
 def _fd_rate_without_fd(data: dict[str, Any], directory: Path) -> None:
     data["bus"]["data_bitrate_bit_s"] = 2_000_000
 
@@ -498,6 +503,7 @@ def cases() -> list[Case]:
         # -- bus interface
         c("interface_unknown", "bus", "bus.interface", value("bus.interface", "socketcann")),
         c("interface_bad_pattern", "bus", "bus.interface", value("bus.interface", "SocketCAN")),
+        c("socketcan_missing_channel", "bus", "bus.channel", edit(_socketcan_missing)),
         c("interface_empty", "bus", "bus.interface", value("bus.interface", "")),
         # -- the DBC
         c("dbc_missing", "dbc", "dbc.path", value("dbc.path", "/nonexistent/reclaimer.dbc")),

@@ -45,7 +45,11 @@ def load_or_report(path: str | None) -> SimGatewayConfig | None:
 
 
 def load_checked_or_report(
-    path: str | None, *, interface: str | None = None, record: bool = True
+    path: str | None,
+    *,
+    interface: str | None = None,
+    channel: str | None = None,
+    record: bool = True,
 ) -> SimGatewayConfig | None:
     """:func:`load_or_report`, then the checks against the machine (DBC, bus interface,
     recording directory; :mod:`gateway.preflight`). ``check-config`` and ``run`` both load
@@ -55,7 +59,7 @@ def load_checked_or_report(
         return None
     from gateway.preflight import preflight_problems
 
-    problems = preflight_problems(cfg, interface=interface, record=record)
+    problems = preflight_problems(cfg, interface=interface, channel=channel, record=record)
     if problems:
         report(problems)
         return None

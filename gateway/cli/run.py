@@ -34,13 +34,15 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    cfg = load_checked_or_report(args.config, interface=args.interface, record=not args.no_record)
+    cfg = load_checked_or_report(
+        args.config, interface=args.interface, channel=args.channel, record=not args.no_record
+    )
     if cfg is None:
         return EXIT_BAD_INPUT
     from drivers.bus import open_bus
     from drivers.codecs import build_codecs
     from gateway.daemon import Gateway, TickReport
-    from gateway.errors import GatewayError
+    from gateway.errors import DriverError, GatewayError
     from gateway.realtime import options_from_config, realtime
     from gateway.systemd import Notifier, WatchdogPolicy, watchdog_interval_ns
 
@@ -50,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
             cfg.bus, interface=args.interface, channel=args.channel, can_filters=codecs.filters()
         )
     except GatewayError as e:
-        print(f"error: {e}", file=sys.stderr)
+        where = "dbc.path" if isinstance(e, DriverError) else "bus"
+        print(f"{where}: {' '.join(str(e).split())}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
     notifier = Notifier()
