@@ -570,8 +570,9 @@ def _shown(value: Any) -> str:
     if isinstance(value, bool) or value is None:
         return "true" if value is True else "false" if value is False else "null"
     if isinstance(value, int):
-        text = str(value) if value.bit_length() < 128 else f"an integer of {len(str(value))} digits"
-        return text
+        if value.bit_length() < 128:
+            return str(value)
+        return f"an integer of about {int(value.bit_length() * 0.30103) + 1} digits"
     if isinstance(value, float):
         return repr(value)
     if isinstance(value, dict):
