@@ -4,8 +4,10 @@ Every case of :mod:`tests.hostile_configs` is written into its own directory and
 a separate process with a timeout, to ``reclaimer-gateway check-config FILE`` and to
 ``reclaimer-gateway run --config FILE --duration 1``. A case is *handled* by a command when it
 exits 2 within the timeout, prints no traceback, prints only ``path: message`` lines, and one
-line names the case's expected YAML path or file problem. Anything else (exit 0, another code,
-a traceback, a hang, no path) is *mishandled*, with the reason kept. The controls (odd but valid
+line names the case's expected YAML path or file problem (for the baseline, whose wording
+differs, exit 2 with ``path: message`` lines and no traceback or hang is enough). Anything
+else (exit 0, another code, a traceback, a hang, no path) is *mishandled*, with the reason
+kept. The controls (odd but valid
 files) must give ``check-config`` exit 0; a refused control counts as mishandled too.
 
 Baseline, measured in the same run on the same files: the config loader this change replaced
@@ -73,7 +75,12 @@ class Outcome:
     first_line: str
 
 
-def _judge(case: Case, code: int | None, stderr: str, control: bool) -> tuple[bool, str]:
+def _judge(
+    case: Case, code: int | None, stderr: str, control: bool, wording: bool = True
+) -> tuple[bool, str]:
+    """(handled, reason). ``wording=False`` (the baseline) does not ask for the expected text,
+    only for exit 2 with ``path: message`` lines and no traceback or hang: the old loader's
+    messages are worded differently, and that alone is not mishandling."""
     if code is None:
         return False, "timeout (hang)"
     if "Traceback" in stderr:
@@ -90,7 +97,7 @@ def _judge(case: Case, code: int | None, stderr: str, control: bool) -> tuple[bo
     bad = [line for line in lines if ": " not in line]
     if bad:
         return False, f"not a 'path: message' line: {bad[0][:80]!r}"
-    if not any(case.expect in line for line in lines):
+    if wording and not any(case.expect in line for line in lines):
         return False, f"no line names {case.expect!r}"
     return True, ""
 
@@ -122,7 +129,7 @@ def _run(case: Case, command: str, argv: list[str], timeout_s: float, control: b
             raw = e.stderr or b""
             stderr = raw.decode(errors="replace") if isinstance(raw, bytes) else raw
         seconds = time.monotonic() - t0
-    handled, reason = _judge(case, code, stderr, control)
+    handled, reason = _judge(case, code, stderr, control, wording=command != "baseline")
     lines = stderr.splitlines()
     return Outcome(
         case.name,
