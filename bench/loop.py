@@ -325,7 +325,8 @@ class GatewaySut:
             out.append(c.valve_status.encode(status))
         if k % 100 == 0:
             mode = PlcMode.STOP if t_s < 0.5 else PlcMode.AUTO
-            out.append(c.plc_command.encode(PlcCommand(t_s, mode, 2000.0)))
+            counter = (k // 100) % 16  # the E2E alive counter, +1 per frame
+            out.append(c.plc_command.encode(PlcCommand(t_s, mode, 2000.0, counter=counter)))
         if k % 200 == 0:
             for name in ("encoder", "loadcell", "valve", "plc"):
                 hb = c.heartbeat[name]

@@ -87,6 +87,18 @@ safety:                       # interlocks; every trip latches until a reset onc
   overrun_streak_ticks: 5     # consecutive loop overruns that trip
   invalid_frames_trip: 3      # consecutive invalid encoder or load-cell frames that trip
   send_failure_streak_ticks: 5  # consecutive ticks whose valve command could not be sent that trip
+  e2e_max_delta_counter: 2    # PLC alive counter: largest accepted increment (1 = no lost frame)
+  e2e_errors_trip: 3          # PLC E2E errors (CRC, repeated/skipped counter) in the window -> FOREIGN_PLC
+  e2e_error_window_s: 1.0     # window of the E2E error count, s
+  plc_max_rate_hz: 15.0       # PLC command frames/s above this -> FOREIGN_PLC (the PLC sends 10 Hz)
+  plc_rate_window_s: 1.0      # window of the PLC frame-rate check, s
+  estop_release_s: 0.3        # an e-stop bit seen within this keeps the e-stop cause present, s
+  encoder_frozen_deadband_deg: 0.01  # angle change not counted as motion (+-1 count dither), deg
+  encoder_plausibility_window_s: 0.5  # angle change vs integral of reported speed, window, s
+  encoder_plausibility_deg: 0.05      # their difference that trips ENCODER_IMPLAUSIBLE, deg
+  motion_following_deg_s: 0.08  # |measured - model speed| tolerance, deg/s (+ rel part below)
+  motion_following_rel: 0.3     # part of |model speed| added to the tolerance
+  motion_following_s: 2.0       # motion-following error this long trips MOTION_FOLLOWING, s
 
 recording:                    # MCAP flight recorder
   enabled: true               # record every frame and tick
@@ -153,6 +165,9 @@ sim:                          # the simulated reclaimer (the TRUE plant; may dif
     current_loop_time_constant_s: 0.002  # first-order lag of the current loop, in s
     watchdog_timeout_s: 0.1     # no command frame for this long -> null current and disabled, in s
     watchdog_latches_fault: false  # a watchdog expiry latches a fault (needs FaultReset) instead of merely disabling
+    e2e_max_delta_counter: 2    # valve command alive counter: largest accepted increment
+    e2e_errors_fault: 3         # E2E errors (CRC, repeated/skipped counter) in the window -> amplifier fault
+    e2e_error_window_s: 1.0     # window of the E2E error count, s
   devices:                      # CAN transmit rates
     encoder_rate_hz: 100.0      # encoder TPDO1, Hz
     loadcell_rate_hz: 20.0      # load-cell TPDO1, Hz

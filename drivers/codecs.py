@@ -14,6 +14,7 @@ import can
 import cantools.database
 
 from drivers.common import Invalid, load_dbc
+from drivers.contracts import Device, Node
 from drivers.encoder import EncoderCodec, EncoderReading
 from drivers.heartbeat import Heartbeat, HeartbeatCodec
 from drivers.loadcell import LoadCellCodec, LoadCellReading
@@ -53,7 +54,7 @@ class Codecs:
     Attributes:
         encoder, loadcell, valve_command, valve_status, plc_command, gateway_status: the codecs.
         heartbeat: heartbeat codec per node name (gateway, encoder, loadcell, valve, plc).
-        routes: frame id -> (device name, codec); every id the gateway knows.
+        routes: frame id -> (device, codec); every id the gateway knows.
     """
 
     db: cantools.database.can.Database
@@ -64,17 +65,17 @@ class Codecs:
     plc_command: PlcCommandCodec
     gateway_status: GatewayStatusCodec
     heartbeat: dict[str, HeartbeatCodec]
-    routes: dict[int, tuple[str, _Decoder]] = field(default_factory=dict)
+    routes: dict[int, tuple[Device, _Decoder]] = field(default_factory=dict)
 
-    def decode(self, msg: can.Message) -> tuple[str, Reading | Invalid]:
-        """Route ``msg`` by id and decode it: ``(device name, reading or Invalid)``.
+    def decode(self, msg: can.Message) -> tuple[Device, Reading | Invalid]:
+        """Route ``msg`` by id and decode it: ``(device, reading or Invalid)``.
 
-        Unknown ids give ``("unknown", Invalid)``. Never raises.
+        Unknown ids give ``(Device.UNKNOWN, Invalid)``. Never raises.
         """
         route = None if msg.is_extended_id else self.routes.get(msg.arbitration_id)
         if route is None:
             kind = "extended " if msg.is_extended_id else ""
-            return "unknown", Invalid(
+            return Device.UNKNOWN, Invalid(
                 float(msg.timestamp),
                 msg.arbitration_id,
                 f"unknown {kind}id 0x{msg.arbitration_id:X}",
@@ -104,17 +105,17 @@ def build_codecs_from_db(
         gateway_status=GatewayStatusCodec(db, nodes["gateway"]),
         heartbeat=heartbeat,
     )
-    routes: dict[int, tuple[str, _Decoder]] = {
-        codecs.encoder.frame_id: ("encoder", codecs.encoder),
-        codecs.loadcell.frame_id: ("loadcell", codecs.loadcell),
-        codecs.valve_command.frame_id: ("valve_command", codecs.valve_command),
-        codecs.valve_status.frame_id: ("valve", codecs.valve_status),
-        codecs.plc_command.frame_id: ("plc", codecs.plc_command),
-        codecs.gateway_status.frame_id: ("gateway_status", codecs.gateway_status),
-        codecs.gateway_status.frame_id2: ("gateway_status", codecs.gateway_status),
+    routes: dict[int, tuple[Device, _Decoder]] = {
+        codecs.encoder.frame_id: (Device.ENCODER, codecs.encoder),
+        codecs.loadcell.frame_id: (Device.LOADCELL, codecs.loadcell),
+        codecs.valve_command.frame_id: (Device.VALVE_COMMAND, codecs.valve_command),
+        codecs.valve_status.frame_id: (Device.VALVE, codecs.valve_status),
+        codecs.plc_command.frame_id: (Device.PLC, codecs.plc_command),
+        codecs.gateway_status.frame_id: (Device.GATEWAY_STATUS, codecs.gateway_status),
+        codecs.gateway_status.frame_id2: (Device.GATEWAY_STATUS, codecs.gateway_status),
     }
     for name, hb in heartbeat.items():
-        routes[hb.frame_id] = (f"heartbeat.{name}", hb)
+        routes[hb.frame_id] = (Device.heartbeat(Node(name)), hb)
     codecs.routes.update(routes)
     return codecs
 

@@ -13,6 +13,7 @@ import can
 import cantools.database
 from cantools.database.can import Message as DbcMessage
 
+from drivers.e2e import frame_crc
 from gateway.errors import DriverError
 
 #: CANopen: the function code occupies the upper four bits of the 11-bit COB-ID.
@@ -51,7 +52,14 @@ class FrameCodec:
         node_id: the CANopen node id the COB-ID is re-based on.
     """
 
-    def __init__(self, db: cantools.database.can.Database, message_name: str, node_id: int) -> None:
+    def __init__(
+        self,
+        db: cantools.database.can.Database,
+        message_name: str,
+        node_id: int,
+        *,
+        crc_signal: str | None = None,
+    ) -> None:
         try:
             self.message: DbcMessage = db.get_message_by_name(message_name)
         except KeyError as e:
@@ -69,6 +77,15 @@ class FrameCodec:
             )
             for s in self.message.signals
         ]
+        # E2E: the byte carrying the CRC-8 (see drivers.e2e), None for unprotected frames.
+        self.crc_byte: int | None = None
+        if crc_signal is not None:
+            sig = next((s for s in self.message.signals if s.name == crc_signal), None)
+            if sig is None or sig.length != 8 or sig.start % 8 != 0:
+                raise DriverError(
+                    f"DBC message {message_name} needs an 8-bit, byte-aligned {crc_signal} signal"
+                )
+            self.crc_byte = sig.start // 8
 
     def require_signals(self, *names: str) -> None:
         """Raise DriverError unless the message carries every named signal."""
@@ -91,6 +108,8 @@ class FrameCodec:
             return Invalid(ts, msg.arbitration_id, f"{self.name}: error frame")
         if msg.is_remote_frame:
             return Invalid(ts, msg.arbitration_id, f"{self.name}: remote frame")
+        if msg.is_fd:
+            return Invalid(ts, msg.arbitration_id, f"{self.name}: CAN FD frame, expected classic")
         if len(msg.data) != self.length or msg.dlc != self.length:
             return Invalid(
                 ts,
@@ -98,6 +117,15 @@ class FrameCodec:
                 f"{self.name}: DLC {msg.dlc} with {len(msg.data)} data bytes, "
                 f"expected {self.length}",
             )
+        if self.crc_byte is not None:
+            want = frame_crc(self.frame_id, bytes(msg.data), self.crc_byte)
+            got = msg.data[self.crc_byte]
+            if got != want:
+                return Invalid(
+                    ts,
+                    msg.arbitration_id,
+                    f"{self.name}: E2E CRC 0x{got:02X}, expected 0x{want:02X}",
+                )
         try:
             raw = self.message.decode(bytes(msg.data), decode_choices=False, scaling=True)
         except Exception as e:  # cantools raises several types; a codec never raises
@@ -132,6 +160,10 @@ class FrameCodec:
             )
         except Exception as e:
             raise DriverError(f"{self.name}: cannot encode {values!r}: {e}") from e
+        if self.crc_byte is not None:
+            buf = bytearray(data)
+            buf[self.crc_byte] = frame_crc(self.frame_id, bytes(buf), self.crc_byte)
+            data = bytes(buf)
         return can.Message(
             timestamp=timestamp_s,
             arbitration_id=self.frame_id,

@@ -34,6 +34,8 @@ class PlcCommand:
         manual_current_ma: valve current for MANUAL mode, in mA.
         fault_reset: reset latched trips whose cause is gone.
         emergency_stop: emergency stop requested.
+        counter: E2E alive counter, 0..15 (see :mod:`drivers.e2e`); the sender increments it
+            with every frame, the CRC is computed by the codec.
     """
 
     timestamp_s: float
@@ -42,6 +44,7 @@ class PlcCommand:
     manual_current_ma: float = 0.0
     fault_reset: bool = False
     emergency_stop: bool = False
+    counter: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,14 +91,20 @@ class PlcCommandCodec:
     """Pure codec of the PLC's command frame."""
 
     def __init__(self, db: cantools.database.can.Database, node_id: int) -> None:
-        self._frame = FrameCodec(db, COMMAND_MESSAGE, node_id)
+        self._frame = FrameCodec(db, COMMAND_MESSAGE, node_id, crc_signal="Crc")
         self._frame.require_signals(
-            "ModeRequest", "FaultReset", "EmergencyStop", "RateSetpoint", "ManualCurrent"
+            "ModeRequest",
+            "FaultReset",
+            "EmergencyStop",
+            "RateSetpoint",
+            "ManualCurrent",
+            "AliveCounter",
+            "Crc",
         )
         self.frame_id = self._frame.frame_id
 
     def decode(self, msg: can.Message) -> PlcCommand | Invalid:
-        """Decode a PLC command frame; never raises."""
+        """Decode a PLC command frame (a wrong E2E CRC makes it Invalid); never raises."""
         v = self._frame.decode_values(msg)
         if isinstance(v, Invalid):
             return v
@@ -106,10 +115,26 @@ class PlcCommandCodec:
             manual_current_ma=v["ManualCurrent"],
             fault_reset=bool(v["FaultReset"]),
             emergency_stop=bool(v["EmergencyStop"]),
+            counter=int(v["AliveCounter"]),
         )
 
+    def raw_stop_bits(self, msg: can.Message) -> tuple[bool, bool]:
+        """(EmergencyStop set, ModeRequest STOP) read from the raw bits of any frame on this id,
+        whether or not it decodes (for fail-safe handling of corrupt or forged frames)."""
+        if msg.arbitration_id != self.frame_id or msg.is_extended_id or msg.is_remote_frame:
+            return False, False
+        data = bytes(msg.data)
+        sig = {s.name: s for s in self._frame.message.signals}
+        estop, mode = sig["EmergencyStop"], sig["ModeRequest"]
+        if len(data) * 8 < max(estop.start + 1, mode.start + mode.length):
+            return False, False
+        bits = int.from_bytes(data, "little")
+        estop_set = bool((bits >> estop.start) & 1)
+        mode_raw = (bits >> mode.start) & ((1 << mode.length) - 1)
+        return estop_set, mode_raw == int(PlcMode.STOP)
+
     def encode(self, command: PlcCommand) -> can.Message:
-        """Encode a PLC command. Raises DriverError out of range."""
+        """Encode a PLC command with its counter and E2E CRC. Raises DriverError out of range."""
         return self._frame.encode_values(
             {
                 "ModeRequest": int(command.mode),
@@ -117,6 +142,8 @@ class PlcCommandCodec:
                 "EmergencyStop": command.emergency_stop,
                 "RateSetpoint": command.setpoint_t_h,
                 "ManualCurrent": command.manual_current_ma,
+                "AliveCounter": command.counter,
+                "Crc": 0,
             },
             command.timestamp_s,
         )

@@ -22,12 +22,15 @@ class ValveCommand:
         enable: control word bit 0, output stage enabled.
         fault_reset: control word bit 7, reset a latched fault.
         current_ma: coil current set-point, in mA (signed).
+        counter: E2E alive counter, 0..15 (see :mod:`drivers.e2e`); the gateway increments it
+            with every frame it sends, the CRC is computed by the codec.
     """
 
     timestamp_s: float
     enable: bool
     fault_reset: bool
     current_ma: float
+    counter: int = 0
 
 
 def safe_command(timestamp_s: float = 0.0) -> ValveCommand:
@@ -58,12 +61,14 @@ class ValveCommandCodec:
     """Pure codec of the amplifier's RPDO1 (sent by the gateway, consumed by the amplifier)."""
 
     def __init__(self, db: cantools.database.can.Database, node_id: int) -> None:
-        self._frame = FrameCodec(db, COMMAND_MESSAGE, node_id)
-        self._frame.require_signals("Enable", "FaultReset", "CurrentSetpoint")
+        self._frame = FrameCodec(db, COMMAND_MESSAGE, node_id, crc_signal="Crc")
+        self._frame.require_signals(
+            "Enable", "FaultReset", "CurrentSetpoint", "AliveCounter", "Crc"
+        )
         self.frame_id = self._frame.frame_id
 
     def decode(self, msg: can.Message) -> ValveCommand | Invalid:
-        """Decode an RPDO1 frame; never raises."""
+        """Decode an RPDO1 frame (a wrong E2E CRC makes it Invalid); never raises."""
         v = self._frame.decode_values(msg)
         if isinstance(v, Invalid):
             return v
@@ -72,6 +77,7 @@ class ValveCommandCodec:
             enable=bool(v["Enable"]),
             fault_reset=bool(v["FaultReset"]),
             current_ma=v["CurrentSetpoint"],
+            counter=int(v["AliveCounter"]),
         )
 
     def encode(self, command: ValveCommand) -> can.Message:
@@ -81,6 +87,8 @@ class ValveCommandCodec:
                 "Enable": command.enable,
                 "FaultReset": command.fault_reset,
                 "CurrentSetpoint": command.current_ma,
+                "AliveCounter": command.counter,
+                "Crc": 0,
             },
             command.timestamp_s,
         )

@@ -392,6 +392,76 @@ class SafetyConfig(_Section):
     send_failure_streak_ticks: int = Field(
         5, ge=1, le=10_000, description="consecutive ticks without a sent valve command that trip"
     )
+    e2e_max_delta_counter: int = Field(
+        2,
+        ge=1,
+        le=7,
+        description="largest accepted PLC alive-counter increment (1 = no lost frame allowed); "
+        "a repeat or a larger jump is an E2E error",
+    )
+    e2e_errors_trip: int = Field(
+        3,
+        ge=1,
+        le=1000,
+        description="E2E errors on the PLC command (CRC, repeated or skipped counter) within "
+        "e2e_error_window_s that trip FOREIGN_PLC",
+    )
+    e2e_error_window_s: float = Field(
+        1.0, gt=0.0, le=60.0, description="window over which E2E errors are counted, in s"
+    )
+    plc_max_rate_hz: float = Field(
+        15.0,
+        gt=0.0,
+        le=1000.0,
+        description="PLC command frames per second above this (over plc_rate_window_s) trip "
+        "FOREIGN_PLC: a second sender; the PLC sends 10 Hz",
+    )
+    plc_rate_window_s: float = Field(
+        1.0, gt=0.0, le=60.0, description="window of the PLC frame-rate check, in s"
+    )
+    estop_release_s: float = Field(
+        0.3,
+        gt=0.0,
+        le=10.0,
+        description="an e-stop bit seen within this long keeps the e-stop cause present (a reset "
+        "cannot clear it while the panel still sends e-stop), in s",
+    )
+    encoder_frozen_deadband_deg: float = Field(
+        0.01,
+        ge=0.0,
+        le=1.0,
+        description="angle change at most this large does not count as motion (a frozen "
+        "encoder dithering +-1 count), in deg",
+    )
+    encoder_plausibility_window_s: float = Field(
+        0.5,
+        gt=0.0,
+        le=10.0,
+        description="window over which the angle change must agree with the reported speed, s",
+    )
+    encoder_plausibility_deg: float = Field(
+        0.05,
+        gt=0.0,
+        le=10.0,
+        description="|angle change - integral of reported speed| over the window that trips "
+        "ENCODER_IMPLAUSIBLE (replayed or inconsistent frames), in deg",
+    )
+    motion_following_deg_s: float = Field(
+        0.08,
+        gt=0.0,
+        le=20.0,
+        description="|measured - model-predicted slew speed| beyond this is a motion-following "
+        "error (the commanded current through the nominal boom model), in deg/s",
+    )
+    motion_following_rel: float = Field(
+        0.3,
+        ge=0.0,
+        le=10.0,
+        description="part of |predicted speed| added to motion_following_deg_s (model error)",
+    )
+    motion_following_s: float = Field(
+        2.0, gt=0.0, le=60.0, description="motion-following error this long trips, in s"
+    )
 
     @model_validator(mode="after")
     def _order(self) -> SafetyConfig:

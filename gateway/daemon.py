@@ -22,13 +22,15 @@ import math
 import threading
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import can
 
 from drivers.codecs import Codecs, build_codecs
 from drivers.common import Invalid
+from drivers.contracts import Device, Direction, EventKind
+from drivers.e2e import next_counter
 from drivers.heartbeat import Heartbeat, NmtState
 from drivers.plc import GatewayStatus, GatewayStatus2
 from drivers.valve import ValveCommand, safe_command
@@ -45,6 +47,8 @@ from gateway.inputs import HEARTBEAT_NODES, Snapshot
 from gateway.loop import Clock, Loop, MonotonicClock, Tick, TickCallbacks, TickStats
 from gateway.receiver import Receiver, ReceiveThread
 from gateway.safety import (
+    COMMANDING,
+    Alarm,
     Limits,
     SafetyEvent,
     SafetyInputs,
@@ -60,19 +64,19 @@ log = logging.getLogger(__name__)
 STATUS_RATE_HZ = 10.0
 HEARTBEAT_RATE_HZ = 5.0
 
-ALARM_RECORDING_DEGRADED = 1 << 0
-ALARM_RECORDER_OVERFLOW = 1 << 1
-ALARM_RX_OVERFLOW = 1 << 2
-ALARM_LOOP_OVERRUN = 1 << 3
-ALARM_SEND_FAILURE = 1 << 4
+ALARM_RECORDING_DEGRADED = Alarm.RECORDING_DEGRADED
+ALARM_RECORDER_OVERFLOW = Alarm.RECORDER_OVERFLOW
+ALARM_RX_OVERFLOW = Alarm.RX_OVERFLOW
+ALARM_LOOP_OVERRUN = Alarm.LOOP_OVERRUN
+ALARM_SEND_FAILURE = Alarm.SEND_FAILURE
 
-# Receive-path device names -> the recorder's /devices topics.
-_DEVICE_TOPICS = {
-    "encoder": "/devices/encoder",
-    "loadcell": "/devices/loadcell",
-    "valve": "/devices/valve",
-    "plc": "/devices/plc",
-    **{f"heartbeat.{n}": "/devices/heartbeat" for n in HEARTBEAT_NODES},
+# Receive-path devices -> the recorder's /devices topics.
+_DEVICE_TOPICS: dict[Device, str] = {
+    Device.ENCODER: "/devices/encoder",
+    Device.LOADCELL: "/devices/loadcell",
+    Device.VALVE: "/devices/valve",
+    Device.PLC: "/devices/plc",
+    **{Device(f"heartbeat.{n}"): "/devices/heartbeat" for n in HEARTBEAT_NODES},
 }
 
 
@@ -90,8 +94,8 @@ class FrameSink(Protocol):
     """Where frames, readings, ticks and events go (the MCAP recorder, see
     :class:`gateway.recording.recorder.Recorder`). No method may block."""
 
-    def record_frame(self, msg: can.Message, direction: str, channel: str) -> None:
-        """One CAN frame, ``direction`` 'rx' or 'tx'."""
+    def record_frame(self, msg: can.Message, direction: Direction, channel: str) -> None:
+        """One CAN frame, as received (Direction.RX) or sent (Direction.TX)."""
 
     def record(self, topic: str, value: Any, log_time_ns: int | None = None) -> None:
         """One message on ``topic`` (e.g. /gateway/control) at ``log_time_ns`` (ns)."""
@@ -104,7 +108,8 @@ class FrameSink(Protocol):
 
     @property
     def failed(self) -> bool:
-        """Writing has failed (disk full, I/O error)."""
+        """Writing has failed (disk full, I/O error), as of the last poll(); reading it
+        changes nothing."""
 
     @property
     def dropped(self) -> int:
@@ -209,7 +214,10 @@ class Gateway:
         self.threaded_rx = threaded_rx
         self.channel = str(cfg.bus.channel)
         self.receiver = Receiver(
-            self.codecs, self._now_s, self._record_rx if recorder is not None else None
+            self.codecs,
+            self._now_s,
+            self._record_rx if recorder is not None else None,
+            e2e_max_delta=cfg.safety.e2e_max_delta_counter,
         )
         self.limits = Limits.from_config(cfg)
         self.safety = SafetyState()
@@ -227,6 +235,8 @@ class Gateway:
         self.command: ValveCommand = safe_command()
         self.last_sent: ValveCommand = safe_command()
         self.send_failure_streak = 0
+        self.valve_counter = 0
+        """E2E alive counter of the next valve command frame (0..15)."""
         self.last_report: TickReport | None = None
         self._safe_stopped = False
         self.loop = Loop(
@@ -258,6 +268,10 @@ class Gateway:
         """Safety decides the state; the controller computes the command if allowed."""
         snap = self.snapshot
         rec = self.recorder
+        if rec is not None:
+            # The one poll() per tick: every recorder event is logged, recorded and alarmed.
+            for rec_event in rec.poll():
+                self._recorder_alarm(rec_event.kind, rec_event.message)
         recording_failed = (
             rec is not None
             and rec.failed
@@ -320,8 +334,7 @@ class Gateway:
 
     def write(self, tick: Tick) -> None:
         """Send the valve command (every tick), status (10 Hz) and heartbeat (5 Hz)."""
-        if self._send(self.codecs.valve_command.encode(self.command)):
-            self.last_sent = self.command
+        if self._send_valve(self.command):
             self.send_failure_streak = 0
         else:
             self.send_failure_streak += 1
@@ -343,6 +356,15 @@ class Gateway:
             return NmtState.PRE_OPERATIONAL
         return NmtState.STOPPED if self.safety.state == State.ESTOP else NmtState.PRE_OPERATIONAL
 
+    def _send_valve(self, command: ValveCommand) -> bool:
+        """Send one valve command with the next E2E alive counter; True if it went out."""
+        cmd = replace(command, counter=self.valve_counter)
+        if not self._send(self.codecs.valve_command.encode(cmd)):
+            return False
+        self.valve_counter = next_counter(self.valve_counter)
+        self.last_sent = cmd
+        return True
+
     def _send(self, msg: can.Message) -> bool:
         try:
             self.bus.send(msg, timeout=0.0)
@@ -357,20 +379,20 @@ class Gateway:
         self.counters.sent += 1
         if self.recorder is not None:
             msg.timestamp = self._now_s()
-            self.recorder.record_frame(msg, "tx", self.channel)
+            self.recorder.record_frame(msg, Direction.TX, self.channel)
         return True
 
-    def _record_rx(self, msg: can.Message, name: str, reading: object) -> None:
+    def _record_rx(self, msg: can.Message, device: Device, reading: object) -> None:
         rec = self.recorder
         assert rec is not None
-        rec.record_frame(msg, "rx", self.channel)
-        topic = _DEVICE_TOPICS.get(name)
+        rec.record_frame(msg, Direction.RX, self.channel)
+        topic = _DEVICE_TOPICS.get(device)
         if topic is not None and not isinstance(reading, Invalid) and reading is not None:
             rec.record(topic, reading, round(float(msg.timestamp) * 1e9))
 
     def alarms(self) -> int:
-        """The alarm bit field of the status frame."""
-        bits = 0
+        """The alarm bit field of the status frame (:class:`~gateway.safety.Alarm`)."""
+        bits = Alarm(self.safety_out.alarms)
         rec = self.recorder
         if rec is not None and rec.failed:
             bits |= ALARM_RECORDING_DEGRADED
@@ -382,7 +404,7 @@ class Gateway:
             bits |= ALARM_LOOP_OVERRUN
         if self.send_failure_streak > 0:
             bits |= ALARM_SEND_FAILURE
-        return bits
+        return int(bits)
 
     def _predicted(self) -> tuple[float, float]:
         c = self.control_out
@@ -437,7 +459,7 @@ class Gateway:
         self._handle_event(
             SafetyEvent(
                 self.snapshot.now_s,
-                "alarm",
+                EventKind.ALARM,
                 TripCode.NONE,
                 state,
                 state,
@@ -447,12 +469,14 @@ class Gateway:
 
     def _handle_event(self, event: SafetyEvent) -> None:
         self.counters.events.append(event)
-        if event.kind == "trip":
+        if event.kind == EventKind.TRIP:
             self.counters.trips += 1
             log.warning("TRIP %s: %s", event.code.name, event.detail)
-        elif event.kind == "reset":
+        elif event.kind == EventKind.RESET:
             self.counters.resets += 1
             log.info("reset: %s", event.detail)
+        elif event.kind == EventKind.ALARM:
+            log.warning("ALARM %s: %s", event.alarm.name, event.detail)
         else:
             log.info(
                 "%s %s -> %s: %s",
@@ -491,8 +515,6 @@ class Gateway:
         self.last_report = report
         if self.recorder is not None:
             self.recorder.record("/gateway/control", report.as_record(), stats.wake_ns)
-            for event in self.recorder.poll():
-                self._recorder_alarm(event.kind, event.message)
         if self.on_tick is not None:
             self.on_tick(report)
 
@@ -506,11 +528,22 @@ class Gateway:
         """
         cmd = safe_command(self._now_s())
         self.command = cmd
-        sent = self._send(self.codecs.valve_command.encode(cmd))
-        if sent:
-            self.last_sent = cmd
-        else:
+        if not self._send_valve(cmd):
             log.error("could not send the safe valve command at %s", reason)
+        # The final status says the state the gateway leaves in: never AUTO or MANUAL.
+        leaving = self.safety.state
+        if leaving in COMMANDING:
+            self.safety = replace(self.safety, state=State.STANDBY)
+            self._handle_event(
+                SafetyEvent(
+                    self._now_s(),
+                    EventKind.TRANSITION,
+                    TripCode.NONE,
+                    leaving,
+                    State.STANDBY,
+                    f"gateway stopping ({reason}): valve in its safe state",
+                )
+            )
         try:
             self._send_status()
         except GatewayError as e:
@@ -561,7 +594,7 @@ def event_record(event: SafetyEvent) -> dict[str, Any]:
     """A safety event as the recorder's /gateway/events message (time in s)."""
     return {
         "time_s": event.time_s,
-        "kind": event.kind,
+        "kind": str(event.kind),
         "code": event.code.name,
         "code_value": int(event.code),
         "from_state": event.from_state.name,

@@ -80,6 +80,32 @@ class BusHealth:
 
 
 @dataclass(frozen=True, slots=True)
+class PlcTraffic:
+    """Everything seen on the PLC command id, frame by frame (cumulative since start).
+
+    The PLC slot keeps only the latest trusted frame; these counters let safety see what every
+    frame between two ticks said, so that a later frame never hides an earlier e-stop or STOP.
+
+    Attributes:
+        frames: frames received on the PLC command id, valid or not.
+        estop_frames: frames with the EmergencyStop bit set (raw bit, even in a frame that
+            fails its CRC or counter check: fail-safe).
+        last_estop_rx_s: receive time of the latest of those, in s on the loop clock, or None.
+        stop_frames: CRC-valid frames requesting STOP (even with a counter error).
+        e2e_errors: frames failing the E2E check: wrong CRC or length, repeated counter, or a
+            counter jump beyond the tolerance (see :mod:`drivers.e2e`).
+        last_e2e_error: the latest of those, in words.
+    """
+
+    frames: int = 0
+    estop_frames: int = 0
+    last_estop_rx_s: float | None = None
+    stop_frames: int = 0
+    e2e_errors: int = 0
+    last_e2e_error: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class Snapshot:
     """One consistent view of every slot, taken once per tick.
 
@@ -94,3 +120,6 @@ class Snapshot:
     plc: Slot[PlcCommand] = field(default_factory=Slot)
     heartbeats: dict[str, Slot[Heartbeat]] = field(default_factory=dict)
     health: BusHealth = field(default_factory=BusHealth)
+    plc_traffic: PlcTraffic = field(default_factory=PlcTraffic)
+    nmt_lost: dict[str, int] = field(default_factory=dict)
+    """Per node: heartbeats received reporting BOOTUP or STOPPED (the node lost its state)."""

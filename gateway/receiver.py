@@ -22,19 +22,21 @@ from typing import Any
 
 import can
 
+from drivers import e2e
 from drivers.codecs import Codecs
 from drivers.common import Invalid
+from drivers.contracts import Device
 from drivers.encoder import EncoderReading
-from drivers.heartbeat import Heartbeat
+from drivers.heartbeat import Heartbeat, NmtState
 from drivers.loadcell import LoadCellReading
-from drivers.plc import PlcCommand
+from drivers.plc import PlcCommand, PlcMode
 from drivers.valve import ValveStatus
-from gateway.inputs import HEARTBEAT_NODES, BusHealth, Slot, Snapshot
+from gateway.inputs import HEARTBEAT_NODES, BusHealth, PlcTraffic, Slot, Snapshot
 
 log = logging.getLogger(__name__)
 
-FrameListener = Callable[[can.Message, str, object], None]
-"""Called with every received frame, its device name and its reading or Invalid (e.g. the
+FrameListener = Callable[[can.Message, Device, object], None]
+"""Called with every received frame, its device and its reading or Invalid (e.g. the
 recorder's enqueue). It must not block."""
 
 
@@ -45,10 +47,18 @@ class Receiver:
         codecs: the configuration's codecs.
         now_s: the loop clock in s; every slot is stamped with it on receipt.
         listener: optional callback for every frame (must not block).
+        e2e_max_delta: the largest accepted alive-counter increment of the PLC command
+            (``safety.e2e_max_delta_counter``); a frame beyond it, or a repeated counter, is
+            an E2E error and its content is not used (its e-stop and STOP still count).
     """
 
     def __init__(
-        self, codecs: Codecs, now_s: Callable[[], float], listener: FrameListener | None = None
+        self,
+        codecs: Codecs,
+        now_s: Callable[[], float],
+        listener: FrameListener | None = None,
+        *,
+        e2e_max_delta: int = 2,
     ) -> None:
         self._codecs = codecs
         self._now_s = now_s
@@ -60,7 +70,11 @@ class Receiver:
         self._plc: Slot[PlcCommand] = Slot()
         self._heartbeats: dict[str, Slot[Heartbeat]] = {n: Slot() for n in HEARTBEAT_NODES}
         self._health = BusHealth()
-        self._hb_route = {f"heartbeat.{n}": n for n in HEARTBEAT_NODES}
+        self._hb_route = {Device(f"heartbeat.{n}"): n for n in HEARTBEAT_NODES}
+        self._plc_traffic = PlcTraffic()
+        self._plc_e2e = e2e.E2EState()
+        self._e2e_max_delta = e2e_max_delta
+        self._nmt_lost: dict[str, int] = {n: 0 for n in HEARTBEAT_NODES}
 
     def ingest(self, msg: can.Message) -> None:
         """Route one frame into its slot. Never raises on a frame's content."""
@@ -72,32 +86,65 @@ class Receiver:
                     frames=self._health.frames + 1,
                     error_frames=self._health.error_frames + 1,
                 )
-            self._notify(msg, "error", None)
+            self._notify(msg, Device.ERROR, None)
             return
         name, reading = self._codecs.decode(msg)
         with self._lock:
             h = self._health
             h = replace(h, frames=h.frames + 1)
-            if name == "unknown":
+            if name == Device.UNKNOWN:
                 h = replace(h, unknown=h.unknown + 1)
-            elif name == "valve_command":
+            elif name == Device.VALVE_COMMAND:
                 # Our own socket never receives our own frames: this is another master.
                 h = replace(h, foreign_commands=h.foreign_commands + 1)
-            elif name == "encoder":
+            elif name == Device.ENCODER:
                 self._encoder = _apply(self._encoder, reading, EncoderReading, now)
-            elif name == "loadcell":
+            elif name == Device.LOADCELL:
                 self._loadcell = _apply(self._loadcell, reading, LoadCellReading, now)
-            elif name == "valve":
+            elif name == Device.VALVE:
                 self._valve = _apply(self._valve, reading, ValveStatus, now)
-            elif name == "plc":
-                self._plc = _apply(self._plc, reading, PlcCommand, now)
+            elif name == Device.PLC:
+                self._ingest_plc(msg, reading, now)
             elif name in self._hb_route:
                 node = self._hb_route[name]
                 self._heartbeats[node] = _apply(self._heartbeats[node], reading, Heartbeat, now)
+                if isinstance(reading, Heartbeat) and reading.state in (
+                    NmtState.BOOTUP,
+                    NmtState.STOPPED,
+                ):
+                    self._nmt_lost[node] += 1
             self._health = h
         self._notify(msg, name, reading)
 
-    def _notify(self, msg: can.Message, name: str, reading: object) -> None:
+    def _ingest_plc(self, msg: can.Message, reading: object, now: float) -> None:
+        """One frame on the PLC command id (lock held): e-stop/STOP from every frame, the
+        E2E counter check, and the slot only from a frame that passes it."""
+        t = self._plc_traffic
+        estop_bit, _ = self._codecs.plc_command.raw_stop_bits(msg)
+        t = replace(
+            t,
+            frames=t.frames + 1,
+            estop_frames=t.estop_frames + int(estop_bit),
+            last_estop_rx_s=now if estop_bit else t.last_estop_rx_s,
+        )
+        if isinstance(reading, PlcCommand):
+            if reading.mode == PlcMode.STOP:
+                t = replace(t, stop_frames=t.stop_frames + 1)
+            self._plc_e2e, status = e2e.check(self._plc_e2e, reading.counter, self._e2e_max_delta)
+            if status.is_error:
+                t = replace(
+                    t,
+                    e2e_errors=t.e2e_errors + 1,
+                    last_e2e_error=f"PLC command counter {reading.counter}: {status.value}",
+                )
+            else:
+                self._plc = self._plc.updated(reading, now)
+        elif isinstance(reading, Invalid):
+            self._plc = self._plc.invalidated(reading)
+            t = replace(t, e2e_errors=t.e2e_errors + 1, last_e2e_error=reading.reason)
+        self._plc_traffic = t
+
+    def _notify(self, msg: can.Message, name: Device, reading: object) -> None:
         if self._listener is not None:
             try:
                 self._listener(msg, name, reading)
@@ -134,6 +181,8 @@ class Receiver:
                 plc=self._plc,
                 heartbeats=dict(self._heartbeats),
                 health=self._health,
+                plc_traffic=self._plc_traffic,
+                nmt_lost=dict(self._nmt_lost),
             )
 
     def drain(self, bus: can.BusABC, max_frames: int = 100_000) -> int:

@@ -20,12 +20,17 @@ moving the boom on its own.
 
 from __future__ import annotations
 
+import itertools
 import math
-from dataclasses import dataclass, replace
-from enum import Enum, IntEnum
+from dataclasses import dataclass, field, replace
+from enum import Enum, IntEnum, IntFlag
 from typing import TYPE_CHECKING
 
+from drivers.contracts import EventKind, Node
+from drivers.heartbeat import NmtState
 from drivers.plc import PlcMode
+from gateway.config import PlcLossAction
+from gateway.control.model import DiscreteBoomModel, NominalModel
 from gateway.inputs import HEARTBEAT_NODES
 
 if TYPE_CHECKING:
@@ -76,6 +81,34 @@ class TripCode(IntEnum):
     RECEIVE_FAILURE = 22
     SEND_FAILURE = 23
     RECORDING_FAILURE = 24
+    FOREIGN_PLC = 25
+    ENCODER_IMPLAUSIBLE = 26
+    MOTION_FOLLOWING = 27
+    VALVE_REBOOT = 28
+    CONTROL_PERFORMANCE = 29
+
+
+class Alarm(IntFlag):
+    """The alarm bits of GATEWAY_STATUS2.Alarms: conditions shown to the operator, not trips."""
+
+    RECORDING_DEGRADED = 1 << 0
+    RECORDER_OVERFLOW = 1 << 1
+    RX_OVERFLOW = 1 << 2
+    LOOP_OVERRUN = 1 << 3
+    SEND_FAILURE = 1 << 4
+    PLC_LOST = 1 << 5
+    """The PLC is lost and ``safety.plc_loss_action`` is ``continue``."""
+    SETPOINT_CLAMPED = 1 << 6
+    """The PLC's set-point is above ``safety.loadcell_max_t_h`` and is clamped to it."""
+    TRACKING_ERROR = 1 << 7
+    """Sustained tracking error (control-performance supervisor)."""
+    OSCILLATION = 1 << 8
+    """Sustained oscillation of the tracking error (control-performance supervisor)."""
+    ADAPTATION_PINNED = 1 << 9
+    """An adaptation estimate sits at its range limit (control-performance supervisor)."""
+
+
+NO_ALARM = Alarm(0)
 
 
 PLC_LOSS = frozenset({TripCode.PLC_STALE, TripCode.HEARTBEAT_PLC})
@@ -120,18 +153,20 @@ class SafetyEvent:
 
     Attributes:
         time_s: loop clock, in s.
-        kind: "trip", "reset", "reset_refused", "transition", "plc_lost" or "alarm".
-        code: the trip code concerned (NONE for plain transitions).
+        kind: what happened.
+        code: the trip code concerned (NONE for plain transitions and alarms).
         from_state, to_state: the state before and after.
         detail: the cause in words, with its values.
     """
 
     time_s: float
-    kind: str
+    kind: EventKind
     code: TripCode
     from_state: State
     to_state: State
     detail: str
+    alarm: Alarm = NO_ALARM
+    """The alarm bit raised or cleared (ALARM / ALARM_CLEARED events)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,6 +181,8 @@ class SafetyInputs:
         send_failure_streak: consecutive ticks whose command could not be sent.
         recording_failed: the recorder failed and ``on_write_error`` is ``trip``.
         reset_request: an explicit reset from outside the PLC (daemon API, tests).
+        control_alarms: alarm bits of the control-performance supervisor this tick.
+        control_trip: why control performance trips (supervisor configured to trip), or None.
     """
 
     snapshot: Snapshot
@@ -155,6 +192,8 @@ class SafetyInputs:
     send_failure_streak: int = 0
     recording_failed: bool = False
     reset_request: bool = False
+    control_alarms: Alarm = NO_ALARM
+    control_trip: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -173,6 +212,14 @@ class SafetyState:
         safe_ticks: ticks spent in a non-commanding state (zero current first, then disable).
         reset_until_s: a reset request stays pending until then (s) while its causes clear,
             e.g. while the valve amplifier resets its own fault; None when none is pending.
+        estop_seen / stop_seen / valve_nmt_seen / encoder_count_seen: PLC-traffic, NMT and
+            encoder-frame counters already accounted for.
+        plc_history: (time s, PLC frames, PLC E2E errors) per tick over the check windows.
+        encoder_prev_rx_s: receive time (s) of the encoder frame the previous tick saw.
+        encoder_history: (rx s, angle deg, speed deg/s) per new encoder frame over the window.
+        boom_x: state of the nominal boom model driven by the commanded current.
+        motion_since_s: since when the measured motion has not followed the model, or None.
+        alarms: the alarm bits raised by safety in the previous tick (for edge events).
     """
 
     state: State = State.INIT
@@ -187,6 +234,16 @@ class SafetyState:
     error_frames_seen: int = 0
     safe_ticks: int = 0
     reset_until_s: float | None = None
+    estop_seen: int = 0
+    stop_seen: int = 0
+    valve_nmt_seen: int = 0
+    encoder_count_seen: int = 0
+    plc_history: tuple[tuple[float, int, int], ...] = ()
+    encoder_prev_rx_s: float | None = None
+    encoder_history: tuple[tuple[float, float, float], ...] = ()
+    boom_x: tuple[float, ...] = ()
+    motion_since_s: float | None = None
+    alarms: Alarm = NO_ALARM
 
     @property
     def latched_codes(self) -> frozenset[TripCode]:
@@ -210,8 +267,10 @@ class SafetyOutput:
             safe tick sends zero current while still enabled, later ones disable it).
         trip_code: the active trip, NONE if none.
         events: what happened this tick.
-        alarms: non-tripping conditions to show (e.g. PLC lost with action 'continue').
-        setpoint_t_h: the PLC's rate set-point, if a valid PLC command is present.
+        alarms: alarm bits of non-tripping conditions (PLC lost with action 'continue', a
+            clamped set-point, the control supervisor's); their details are in ``events``.
+        setpoint_t_h: the PLC's rate set-point (clamped to ``safety.loadcell_max_t_h``), if a
+            valid PLC command is present, in t/h.
         manual_current_ma: the PLC's manual current, if present.
         reset_pending: a reset is pending: the valve amplifier may be told to reset its fault.
     """
@@ -221,7 +280,7 @@ class SafetyOutput:
     enable_valve: bool
     trip_code: TripCode
     events: tuple[SafetyEvent, ...] = ()
-    alarms: tuple[str, ...] = ()
+    alarms: Alarm = NO_ALARM
     setpoint_t_h: float | None = None
     manual_current_ma: float | None = None
     reset_pending: bool = False
@@ -241,6 +300,8 @@ class Limits:
     invalid_streak: int = 3
     send_failure_streak: int = 5
     heartbeat_nodes: tuple[str, ...] = HEARTBEAT_NODES
+    boom: DiscreteBoomModel | None = field(default=None, compare=False)
+    """The nominal boom model at the loop rate (motion-following check); None disables it."""
 
     @classmethod
     def from_config(cls, cfg: GatewayConfig) -> Limits:
@@ -251,6 +312,7 @@ class Limits:
             arc_max_deg=cfg.plant.arc_max_deg,
             invalid_streak=cfg.safety.invalid_frames_trip,
             send_failure_streak=cfg.safety.send_failure_streak_ticks,
+            boom=NominalModel.from_config(cfg).discretise(cfg.loop.rate_hz),
         )
 
 
@@ -336,19 +398,28 @@ def _causes(
             out[TripCode.OVERSPEED] = (
                 f"slew speed {omega:.3f} deg/s beyond {s.overspeed_deg_s:g} deg/s"
             )
-        if st.encoder_angle_deg is None or theta != st.encoder_angle_deg:
-            st = replace(st, encoder_angle_deg=theta, encoder_changed_s=now)
+        # Frozen: no motion beyond the dead band (a dithering +-1 count is no motion). The
+        # change is dated at the previous tick's frame, the last one known to carry the old
+        # value, so the trip never comes later than encoder_frozen_s + one tick after the
+        # encoder stopped (the tick that saw the change may have seen several frames).
+        ref = st.encoder_angle_deg
+        if ref is None or abs(theta - ref) > s.encoder_frozen_deadband_deg:
+            since = st.encoder_prev_rx_s if st.encoder_prev_rx_s is not None else now
+            st = replace(st, encoder_angle_deg=theta, encoder_changed_s=since)
         elif (
             st.state in COMMANDING
             and abs(cmd) > s.encoder_frozen_current_ma
-            and now - st.encoder_changed_s > s.encoder_frozen_s
+            and now - st.encoder_changed_s >= s.encoder_frozen_s
         ):
             out[TripCode.ENCODER_FROZEN] = (
-                f"encoder frozen at {theta:.4f} deg for {now - st.encoder_changed_s:.2f} s "
-                f"while {cmd:.3f} mA is commanded"
+                f"encoder within {s.encoder_frozen_deadband_deg:g} deg of {ref:.4f} deg for "
+                f"{now - st.encoder_changed_s:.3f} s while {cmd:.3f} mA is commanded"
             )
-        if abs(cmd) <= s.encoder_frozen_current_ma:
+        if abs(cmd) <= s.encoder_frozen_current_ma or st.state not in COMMANDING:
             st = replace(st, encoder_changed_s=now)
+        st = _encoder_plausibility(st, enc.count, enc.rx_s, theta, omega, now, s, out)
+    st = replace(st, encoder_prev_rx_s=enc.rx_s)
+    st = _motion_following(st, inp, lim, now, out)
 
     # Valve amplifier: its own fault, or not following the set-point while we command.
     valve = snap.valve.value
@@ -370,9 +441,32 @@ def _causes(
         else:
             st = replace(st, following_since_s=None)
 
+    # E-stop: the bit in ANY frame since the last tick, or seen within estop_release_s, or in
+    # the latest trusted frame. A later frame never hides it.
     plc = snap.plc.value
-    if plc is not None and plc.emergency_stop:
-        out[TripCode.EMERGENCY_STOP] = "emergency stop from the PLC"
+    traffic = snap.plc_traffic
+    recent = traffic.last_estop_rx_s is not None and now - traffic.last_estop_rx_s < (
+        s.estop_release_s
+    )
+    if traffic.estop_frames > st.estop_seen or recent or (plc is not None and plc.emergency_stop):
+        n = traffic.estop_frames - st.estop_seen
+        out[TripCode.EMERGENCY_STOP] = (
+            f"emergency stop from the PLC ({n} e-stop frame(s) since the last tick)"
+        )
+    st = replace(st, estop_seen=traffic.estop_frames)
+    st = _plc_link(st, snap, now, s, out)
+
+    # Valve amplifier lost its state (rebooted or stopped): re-enable only through a reset.
+    lost = snap.nmt_lost.get(Node.VALVE, 0)
+    hb = snap.heartbeats.get(Node.VALVE)
+    hb_state = hb.value.state if hb is not None and hb.value is not None else None
+    if lost > st.valve_nmt_seen or hb_state in (NmtState.BOOTUP, NmtState.STOPPED):
+        shown = hb_state.name if hb_state is not None else "BOOTUP"
+        out[TripCode.VALVE_REBOOT] = (
+            f"valve amplifier reported NMT {shown} ({lost - st.valve_nmt_seen} new): it lost its "
+            "state"
+        )
+    st = replace(st, valve_nmt_seen=lost)
 
     if inp.overrun_streak >= s.overrun_streak_ticks:
         out[TripCode.OVERRUN_STREAK] = (
@@ -397,7 +491,121 @@ def _causes(
         )
     if inp.recording_failed:
         out[TripCode.RECORDING_FAILURE] = "recording failed and on_write_error is 'trip'"
+    if inp.control_trip is not None:
+        out[TripCode.CONTROL_PERFORMANCE] = inp.control_trip
     return out, st
+
+
+def _since(
+    history: tuple[tuple[float, int, int], ...], now: float, window_s: float, idx: int
+) -> int:
+    """The count ``idx`` (1 frames, 2 E2E errors) at the start of the window ending ``now``:
+    the latest sample at least ``window_s`` old, else the first sample."""
+    ref: tuple[float, int, int] | None = None
+    for h in history:
+        if h[0] <= now - window_s + 1e-9:
+            ref = h
+        else:
+            break
+    if ref is None:
+        ref = history[0] if history else None
+    return int(ref[idx]) if ref is not None else 0
+
+
+def plc_link_errors(st: SafetyState, now: float, cfg: SafetyConfig) -> int:
+    """E2E errors on the PLC command within ``cfg.e2e_error_window_s`` up to ``now``, as of
+    the history recorded (the current tick included once :func:`_causes` has run)."""
+    if not st.plc_history:
+        return 0
+    return st.plc_history[-1][2] - _since(st.plc_history, now, cfg.e2e_error_window_s, 2)
+
+
+def _plc_link(
+    st: SafetyState, snap: Snapshot, now: float, s: SafetyConfig, out: dict[TripCode, str]
+) -> SafetyState:
+    """Two senders on the PLC id: a frame rate well above the configured one, or E2E errors
+    (CRC, repeated or skipped counter) past the tolerance within their window."""
+    t = snap.plc_traffic
+    history = (*st.plc_history, (now, t.frames, t.e2e_errors))
+    frames = t.frames - _since(history, now, s.plc_rate_window_s, 1)
+    if frames > s.plc_max_rate_hz * s.plc_rate_window_s:
+        out[TripCode.FOREIGN_PLC] = (
+            f"{frames} PLC command frames within {s.plc_rate_window_s:g} s (limit "
+            f"{s.plc_max_rate_hz:g} Hz): a second sender on the PLC id"
+        )
+    errors = t.e2e_errors - _since(history, now, s.e2e_error_window_s, 2)
+    if errors >= s.e2e_errors_trip:
+        out[TripCode.FOREIGN_PLC] = (
+            f"{errors} E2E error(s) on the PLC command within {s.e2e_error_window_s:g} s "
+            f"(limit {s.e2e_errors_trip}), last: {t.last_e2e_error}"
+        )
+    # Keep the window plus the one sample just older than it (the reference).
+    keep = max(s.e2e_error_window_s, s.plc_rate_window_s)
+    old = [i for i, h in enumerate(history) if h[0] <= now - keep + 1e-9]
+    if old:
+        history = history[old[-1] :]
+    return replace(st, plc_history=history)
+
+
+def _encoder_plausibility(
+    st: SafetyState,
+    count: int,
+    rx_s: float | None,
+    theta: float,
+    omega: float,
+    now: float,
+    s: SafetyConfig,
+    out: dict[TripCode, str],
+) -> SafetyState:
+    """The angle change over the window agrees with the integral of the reported speed
+    (replayed, looped or forged encoder frames do not)."""
+    if rx_s is None:
+        return st
+    history = st.encoder_history
+    if count != st.encoder_count_seen:
+        history = (*history, (rx_s, theta, omega))
+    history = tuple(h for h in history if h[0] >= now - s.encoder_plausibility_window_s - 1e-9)
+    st = replace(st, encoder_history=history, encoder_count_seen=count)
+    if len(history) < 2:
+        return st
+    integral = sum(0.5 * (a[2] + b[2]) * (b[0] - a[0]) for a, b in itertools.pairwise(history))
+    moved = history[-1][1] - history[0][1]
+    if abs(moved - integral) > s.encoder_plausibility_deg:
+        out[TripCode.ENCODER_IMPLAUSIBLE] = (
+            f"encoder moved {moved:+.4f} deg in {history[-1][0] - history[0][0]:.3f} s but its "
+            f"speed integrates to {integral:+.4f} deg (limit {s.encoder_plausibility_deg:g} deg)"
+        )
+    return st
+
+
+def _motion_following(
+    st: SafetyState, inp: SafetyInputs, lim: Limits, now: float, out: dict[TripCode, str]
+) -> SafetyState:
+    """The commanded current, through the nominal boom model, predicts a slew speed; a
+    sustained mismatch with the measured speed is a following error of valve plus boom."""
+    model = lim.boom
+    s = lim.cfg
+    enc = inp.snapshot.encoder.value
+    if model is None:
+        return st
+    x = st.boom_x if len(st.boom_x) == model.order else tuple(0.0 for _ in range(model.order))
+    u = inp.commanded_current_ma if inp.commanded_enable else 0.0
+    x = model.advance(x, u)
+    predicted = model.output(x)
+    st = replace(st, boom_x=x)
+    if enc is None or st.state not in COMMANDING or not inp.commanded_enable:
+        return replace(st, motion_since_s=None)
+    error = abs(enc.speed_deg_s - predicted)
+    tolerance = s.motion_following_deg_s + s.motion_following_rel * abs(predicted)
+    if error <= tolerance:
+        return replace(st, motion_since_s=None)
+    since = st.motion_since_s if st.motion_since_s is not None else now
+    if now - since >= s.motion_following_s:
+        out[TripCode.MOTION_FOLLOWING] = (
+            f"slew speed {enc.speed_deg_s:+.3f} deg/s against {predicted:+.3f} deg/s predicted "
+            f"from {u:.3f} mA for {now - since:.2f} s (tolerance {tolerance:.3f} deg/s)"
+        )
+    return replace(st, motion_since_s=since)
 
 
 # Causes that can only be judged once every device has been heard from.
@@ -411,6 +619,7 @@ _STARTUP_GRACE = frozenset(
         TripCode.HEARTBEAT_LOADCELL,
         TripCode.HEARTBEAT_VALVE,
         TripCode.HEARTBEAT_PLC,
+        TripCode.VALVE_REBOOT,  # a device booting while the gateway starts is normal
     }
 )
 
@@ -424,12 +633,14 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
         lim: thresholds from the config.
     """
     now = inp.snapshot.now_s
+    stop_seen = st.stop_seen
     causes, st = _causes(st, inp, lim)
     events: list[SafetyEvent] = []
-    alarms: list[str] = []
+    alarms = inp.control_alarms
+    alarm_details: dict[Alarm, str] = {}
     state = st.state
 
-    def fire(trigger: Trigger, kind: str, code: TripCode, detail: str) -> None:
+    def fire(trigger: Trigger, kind: EventKind, code: TripCode, detail: str) -> None:
         nonlocal state
         target = TRANSITIONS.get((state, trigger))
         if target is None:
@@ -438,49 +649,68 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
         state = target
 
     plc = inp.snapshot.plc.value
+    traffic = inp.snapshot.plc_traffic
     reset_bit = bool(plc.fault_reset) if plc is not None else False
     pressed = inp.reset_request or (reset_bit and not st.last_reset_bit)
     reset_until = now + RESET_WINDOW_S if pressed else st.reset_until_s
     if reset_until is not None and now > reset_until:
         reset_until = None
     reset = reset_until is not None
+    # Frames that failed their E2E check recently: the PLC link is not trusted for a reset
+    # or for entering AUTO / MANUAL.
+    link_errors = plc_link_errors(st, now, lim.cfg)
 
     # Latch new trips (PLC loss only when its action says trip).
-    plc_action = lim.cfg.plc_loss_action.value
+    plc_action = lim.cfg.plc_loss_action
     latched = dict(st.latched)
     new_trips: list[tuple[TripCode, str]] = []
     for code, detail in causes.items():
         if state == State.INIT and code in _STARTUP_GRACE:
             continue
-        if code in PLC_LOSS and plc_action != "trip":
+        if code in PLC_LOSS and plc_action != PlcLossAction.TRIP:
             continue
         if code not in latched:
             latched[code] = detail
             new_trips.append((code, detail))
 
-    if TripCode.EMERGENCY_STOP in causes:
-        fire(Trigger.ESTOP, "trip", TripCode.EMERGENCY_STOP, causes[TripCode.EMERGENCY_STOP])
+    # One trip is one event: the e-stop fires once, when it is first seen (or while latched
+    # the state is not yet ESTOP), never again every tick while it is held.
+    if TripCode.EMERGENCY_STOP in latched and state != State.ESTOP:
+        fire(
+            Trigger.ESTOP,
+            EventKind.TRIP,
+            TripCode.EMERGENCY_STOP,
+            latched[TripCode.EMERGENCY_STOP],
+        )
     for code, detail in new_trips:
         if code == TripCode.EMERGENCY_STOP:
             continue
         if (state, Trigger.TRIP) in TRANSITIONS:
-            fire(Trigger.TRIP, "trip", code, detail)
+            fire(Trigger.TRIP, EventKind.TRIP, code, detail)
         else:  # INIT or ESTOP: no transition, but still an event with its cause
-            events.append(SafetyEvent(now, "trip", code, state, state, detail))
+            events.append(SafetyEvent(now, EventKind.TRIP, code, state, state, detail))
 
     # PLC loss with a non-tripping action.
     plc_lost = [c for c in causes if c in PLC_LOSS]
-    if plc_lost and plc_action != "trip" and state != State.INIT:
+    if plc_lost and plc_action != PlcLossAction.TRIP and state != State.INIT:
         detail = "; ".join(causes[c] for c in plc_lost)
-        if plc_action == "standby":
-            fire(Trigger.PLC_LOST, "plc_lost", plc_lost[0], detail)
+        if plc_action == PlcLossAction.STANDBY:
+            fire(Trigger.PLC_LOST, EventKind.PLC_LOST, plc_lost[0], detail)
         else:
-            alarms.append(f"PLC lost, continuing: {detail}")
+            alarms |= Alarm.PLC_LOST
+            alarm_details[Alarm.PLC_LOST] = f"PLC lost, continuing: {detail}"
 
     if reset:
         remaining = {c: d for c, d in latched.items() if c in causes}
         cleared = [c for c in latched if c not in causes]
-        latched = remaining
+        if latched and link_errors > 0 and not remaining:
+            remaining = {
+                TripCode.FOREIGN_PLC: f"{link_errors} E2E error(s) on the PLC command within "
+                f"{lim.cfg.e2e_error_window_s:g} s: the PLC link is not trusted for a reset"
+            }
+            cleared = []
+        else:
+            latched = remaining
         if not remaining:
             reset_until = None
         if remaining:
@@ -488,7 +718,7 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
                 events.append(
                     SafetyEvent(
                         now,
-                        "reset_refused",
+                        EventKind.RESET_REFUSED,
                         next(iter(remaining)),
                         state,
                         state,
@@ -498,15 +728,18 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
                 )
         elif state in (State.TRIPPED, State.ESTOP):
             cleared_names = ", ".join(c.name for c in cleared) or "none"
-            fire(Trigger.RESET, "reset", TripCode.NONE, f"cleared {cleared_names}")
+            fire(Trigger.RESET, EventKind.RESET, TripCode.NONE, f"cleared {cleared_names}")
 
     # INIT ends once every device has been heard from and nothing is wrong.
-    blocking = [c for c in causes if not (c in PLC_LOSS and plc_action != "trip")]
+    blocking = [c for c in causes if not (c in PLC_LOSS and plc_action != PlcLossAction.TRIP)]
     if state == State.INIT and not latched and not blocking:
-        fire(Trigger.READY, "transition", TripCode.NONE, "all devices present and healthy")
+        fire(Trigger.READY, EventKind.TRANSITION, TripCode.NONE, "all devices present and healthy")
 
     # Mode requests, edge-triggered; AUTO/MANUAL need a STOP first after start-up or reset.
+    # A STOP in any frame since the last tick wins over a later frame's AUTO or MANUAL.
     mode = plc.mode if plc is not None else None
+    if traffic.stop_frames > stop_seen:
+        mode = PlcMode.STOP
     armed = st.armed and state not in (State.INIT, State.TRIPPED, State.ESTOP)
     entered_standby = state == State.STANDBY and st.state != State.STANDBY
     if entered_standby:
@@ -514,10 +747,53 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
     if mode is not None and state not in (State.INIT, State.TRIPPED, State.ESTOP):
         if mode == PlcMode.STOP:
             armed = True
-            fire(Trigger.REQ_STOP, "transition", TripCode.NONE, "PLC requests STOP")
-        elif (mode != st.last_mode or state == State.STANDBY) and armed and not latched:
+            fire(Trigger.REQ_STOP, EventKind.TRANSITION, TripCode.NONE, "PLC requests STOP")
+        elif (
+            (mode != st.last_mode or state == State.STANDBY)
+            and armed
+            and not latched
+            and link_errors == 0
+        ):
             trig = Trigger.REQ_AUTO if mode == PlcMode.AUTO else Trigger.REQ_MANUAL
-            fire(trig, "transition", TripCode.NONE, f"PLC requests {mode.name}")
+            fire(trig, EventKind.TRANSITION, TripCode.NONE, f"PLC requests {mode.name}")
+
+    # The set-point never exceeds what the load cell may measure.
+    setpoint = plc.setpoint_t_h if plc is not None else None
+    if setpoint is not None and setpoint > lim.cfg.loadcell_max_t_h:
+        alarms |= Alarm.SETPOINT_CLAMPED
+        alarm_details[Alarm.SETPOINT_CLAMPED] = (
+            f"PLC set-point {setpoint:.1f} t/h above safety.loadcell_max_t_h "
+            f"{lim.cfg.loadcell_max_t_h:g} t/h: clamped"
+        )
+        setpoint = lim.cfg.loadcell_max_t_h
+
+    # Alarm edges are events (raised with their detail, cleared once).
+    safety_alarms = alarms & ~inp.control_alarms
+    for bit in Alarm:
+        if bit & safety_alarms and not bit & st.alarms:
+            events.append(
+                SafetyEvent(
+                    now,
+                    EventKind.ALARM,
+                    TripCode.NONE,
+                    state,
+                    state,
+                    alarm_details.get(bit, bit.name or ""),
+                    bit,
+                )
+            )
+        elif bit & st.alarms and not bit & safety_alarms:
+            events.append(
+                SafetyEvent(
+                    now,
+                    EventKind.ALARM_CLEARED,
+                    TripCode.NONE,
+                    state,
+                    state,
+                    f"{bit.name} cleared",
+                    bit,
+                )
+            )
 
     commanding = state in COMMANDING and not latched
     safe_ticks = 0 if commanding else st.safe_ticks + 1
@@ -530,6 +806,8 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
         last_reset_bit=reset_bit,
         safe_ticks=safe_ticks,
         reset_until_s=reset_until,
+        stop_seen=traffic.stop_frames,
+        alarms=safety_alarms,
     )
     return new_state, SafetyOutput(
         state=state,
@@ -537,8 +815,8 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
         enable_valve=commanding or (safe_ticks <= 1 and inp.commanded_enable),
         trip_code=new_state.trip_code,
         events=tuple(events),
-        alarms=tuple(alarms),
-        setpoint_t_h=plc.setpoint_t_h if plc is not None else None,
+        alarms=alarms,
+        setpoint_t_h=setpoint,
         manual_current_ma=plc.manual_current_ma if plc is not None else None,
         reset_pending=reset_until is not None,
     )

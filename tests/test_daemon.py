@@ -51,7 +51,10 @@ def test_frames_on_the_bus_and_tracking() -> None:
     assert counts["gateway_status"] == pytest.approx(60 * 10, abs=2)
     assert counts["gateway_status2"] == counts["gateway_status"]
     assert counts["heartbeat.gateway"] == pytest.approx(60 * 5, abs=1)
-    assert statuses[-1].state == int(State.AUTO)
+    # Reclaiming until the end; the final status (sent by the safe stop, as on SIGTERM) says
+    # the state the gateway leaves in, never AUTO.
+    assert statuses[-2].state == int(State.AUTO)
+    assert statuses[-1].state == int(State.STANDBY)
     late = [r for r in reports if r.time_s > 45.0]
     mean = sum(r.measured_t_h for r in late) / len(late)
     assert mean == pytest.approx(2000.0, rel=0.03)

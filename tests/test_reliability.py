@@ -26,8 +26,10 @@ from typing import Any
 import can
 import pytest
 
+from drivers.encoder import EncoderReading
+from drivers.heartbeat import Heartbeat, NmtState
 from drivers.loadcell import LoadCellReading
-from drivers.plc import PlcMode
+from drivers.plc import PlcCommand, PlcMode
 from drivers.valve import ValveCommand
 from gateway.cli.main import main
 from gateway.config import GatewayConfig, load_config, parse_config
@@ -243,6 +245,106 @@ def _plc_commands_stop(cs: CoSim, injector: can.BusABC) -> None:
     stream.make = silent
 
 
+def _stream(cs: CoSim, name: str) -> Any:
+    (stream,) = [st for st in cs.devices._streams if st.name == name]
+    return stream
+
+
+def _forge_after_plc(
+    mode: PlcMode, *, same_counter: bool = False
+) -> Callable[[CoSim, can.BusABC], None]:
+    """From T_FAULT to T_CLEAR every real PLC frame is followed, in the same tick, by a forged
+    one with a valid CRC: ``mode``, no e-stop, and the counter the real PLC will use next (or
+    the same counter: a replay)."""
+
+    def setup(cs: CoSim, injector: can.BusABC) -> None:
+        stream = _stream(cs, "plc")
+        make = stream.make
+        codec = cs.gateway.codecs.plc_command
+
+        def with_forgery(t: float) -> list[can.Message]:
+            frames = make(t)
+            if not (T_FAULT <= t < T_CLEAR) or not frames:
+                return frames
+            real = codec.decode(frames[0])
+            assert isinstance(real, PlcCommand)
+            counter = real.counter if same_counter else (real.counter + 1) % 16
+            forged = PlcCommand(t + 0.001, mode, 2500.0, 0.0, False, False, counter)
+            return [*frames, codec.encode(forged)]
+
+        stream.make = with_forgery
+
+    return setup
+
+
+def _encoder_replaced(
+    replace_frame: Callable[[CoSim, float, list[EncoderReading]], EncoderReading],
+) -> Callable[[CoSim, can.BusABC], None]:
+    """From T_FAULT to T_CLEAR the encoder's frames are replaced by ``replace_frame(cs, t,
+    history)``, ``history`` being the real readings of the second before T_FAULT."""
+
+    def setup(cs: CoSim, injector: can.BusABC) -> None:
+        stream = _stream(cs, "encoder")
+        make = stream.make
+        codec = cs.gateway.codecs.encoder
+        history: list[EncoderReading] = []
+
+        def replaced(t: float) -> list[can.Message]:
+            frames = make(t)
+            if not (T_FAULT <= t < T_CLEAR):
+                if frames and T_FAULT - 1.0 <= t < T_FAULT:
+                    r = codec.decode(frames[0])
+                    assert isinstance(r, EncoderReading)
+                    history.append(r)
+                return frames
+            return [codec.encode(replace_frame(cs, t, history))]
+
+        stream.make = replaced
+
+    return setup
+
+
+def _replay(cs: CoSim, t: float, history: list[EncoderReading]) -> EncoderReading:
+    """Old frames played back in a loop, re-stamped."""
+    k = round((t - T_FAULT) * 100.0) % len(history)
+    old = history[k]
+    return EncoderReading(t, old.angle_deg, old.speed_deg_s)
+
+
+def _dither(cs: CoSim, t: float, history: list[EncoderReading]) -> EncoderReading:
+    """Frozen at the last angle, dithering +-1 count, reporting no speed."""
+    count = 360.0 / cs.gateway.codecs.encoder.counts_per_turn
+    k = round((t - T_FAULT) * 100.0)
+    return EncoderReading(t, history[-1].angle_deg + (count if k % 2 else 0.0), 0.0)
+
+
+def _creep(cs: CoSim, t: float, history: list[EncoderReading]) -> EncoderReading:
+    """A consistent, plausible but far too slow motion (0.05 deg/s) whatever is commanded."""
+    last = history[-1]
+    speed = 0.05 if last.speed_deg_s >= 0 else -0.05
+    return EncoderReading(t, last.angle_deg + speed * (t - T_FAULT), speed)
+
+
+def _plc_rate_doubled(cs: CoSim, injector: can.BusABC) -> None:
+    """A second sender copies every PLC frame (same counter, valid CRC) from T_FAULT."""
+    stream = _stream(cs, "plc")
+    make = stream.make
+
+    def doubled(t: float) -> list[can.Message]:
+        frames = make(t)
+        if T_FAULT <= t < T_CLEAR and frames:
+            copy_ = can.Message(
+                timestamp=t + 0.002,
+                arbitration_id=frames[0].arbitration_id,
+                is_extended_id=False,
+                data=bytes(frames[0].data),
+            )
+            return [*frames, copy_]
+        return frames
+
+    stream.make = doubled
+
+
 class FailingRecorder:
     """A recorder whose disk fills up at T_FAULT."""
 
@@ -340,10 +442,60 @@ CASES: dict[str, Case] = {
         LC,
         faults=(OutOfRange("loadcell", 25000.0, T_FAULT, T_CLEAR),),
     ),
-    "encoder_frozen": Case(
+    "encoder_frozen": Case(  # angle and speed stuck: the speed check alone is switched off
         TripCode.ENCODER_FROZEN,
         s.encoder_frozen_s + ENC,
         faults=(StuckValue("encoder", T_FAULT, T_CLEAR),),
+        changes={"safety.encoder_plausibility_deg": 10.0},
+    ),
+    "encoder_stuck_with_speed": Case(  # the same fault: the speed it still reports betrays it
+        TripCode.ENCODER_IMPLAUSIBLE,
+        s.encoder_plausibility_window_s,
+        faults=(StuckValue("encoder", T_FAULT, T_CLEAR),),
+    ),
+    "encoder_replayed": Case(
+        TripCode.ENCODER_IMPLAUSIBLE,
+        ENC,
+        setup=_encoder_replaced(_replay),
+    ),
+    "encoder_frozen_dither": Case(
+        TripCode.ENCODER_FROZEN,
+        s.encoder_frozen_s + ENC,
+        setup=_encoder_replaced(_dither),
+    ),
+    "motion_following": Case(
+        TripCode.MOTION_FOLLOWING,
+        s.motion_following_s + ENC,
+        setup=_encoder_replaced(_creep),
+    ),
+    "plc_second_sender": Case(  # forged AUTO frames with a valid CRC after every real one
+        TripCode.FOREIGN_PLC,
+        0.35,
+        setup=_forge_after_plc(PlcMode.AUTO),
+    ),
+    "plc_rate": Case(  # a second sender at the PLC's rate; the counter check switched off
+        TripCode.FOREIGN_PLC,
+        1.0,
+        changes={"safety.e2e_errors_trip": 1000},
+        setup=_plc_rate_doubled,
+    ),
+    "valve_reboot": Case(
+        TripCode.VALVE_REBOOT,
+        PERIOD,
+        actions=(
+            (
+                T_FAULT,
+                _send_at(
+                    lambda cs: cs.gateway.codecs.heartbeat["valve"].encode(
+                        Heartbeat(
+                            cs.clock.now_ns() * 1e-9,
+                            cs.gateway.codecs.heartbeat["valve"].node_id,
+                            NmtState.BOOTUP,
+                        )
+                    )
+                ),
+            ),
+        ),
     ),
     "overspeed": Case(
         TripCode.OVERSPEED,
@@ -397,6 +549,16 @@ CASES: dict[str, Case] = {
             (T_FAULT, lambda cs, b: cs.panel.set_emergency_stop(True)),
             (T_CLEAR, lambda cs, b: cs.panel.set_emergency_stop(False)),
         ),
+    ),
+    "emergency_stop_hidden": Case(  # a forged frame after every real one says AUTO, no e-stop
+        TripCode.EMERGENCY_STOP,
+        0.1,
+        state=State.ESTOP,
+        actions=(
+            (T_FAULT, lambda cs, b: cs.panel.set_emergency_stop(True)),
+            (T_CLEAR, lambda cs, b: cs.panel.set_emergency_stop(False)),
+        ),
+        setup=_forge_after_plc(PlcMode.AUTO),
     ),
     "overrun_streak": Case(
         TripCode.OVERRUN_STREAK,

@@ -21,11 +21,11 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Callable
-from enum import IntEnum
 from typing import Final
 
 import can
 
+from drivers.contracts import Direction
 from gateway.errors import RecordingError
 
 __all__ = [
@@ -73,13 +73,6 @@ _NS: Final = 1_000_000_000
 _MSG_OPCODE: Final = 0x05
 #: MCAP Message record body before the payload: channel_id u16, sequence u32, log/publish u64.
 _MSG_HEADER_LEN: Final = 2 + 4 + 8 + 8
-
-
-class Direction(IntEnum):
-    """Which way a frame went, seen from the gateway."""
-
-    RX = 0
-    TX = 1
 
 
 def split_timestamp(timestamp_s: float) -> tuple[int, int, int]:

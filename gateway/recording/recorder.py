@@ -45,7 +45,6 @@ import sys
 import threading
 import time
 import weakref
-from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,11 +67,9 @@ if TYPE_CHECKING:
 __all__ = ["Recorder", "RecorderEvent", "RecorderStats", "open_recorder", "settings_from_config"]
 
 _F_SETPIPE_SZ: Final = 1031
-_TX: Final = frozenset({Direction.TX, 1, "tx", "TX"})
 _NS: Final = 1_000_000_000
 _EPOCH_MIN_S: Final = 1e9  # 2001-09-09: earlier "UNIX" times are monotonic clock readings
 _EPOCH_MIN_NS: Final = 10**18
-_REFRESH_NS: Final = 20_000_000
 _pack_frame = wire.FRAME_STRUCT.pack
 _pack_message = wire.MESSAGE_STRUCT.pack
 _mono = time.monotonic_ns
@@ -276,12 +273,10 @@ class Recorder:
         self._writer_dead = False
         self._alarm = False
         self._write_failed = False
-        self._events: deque[RecorderEvent] = deque(maxlen=1000)
         self.recovered: list[RecoveryReport] = []
         self.last_reject = ""
         self._mono_offset_ns = time.time_ns() - time.monotonic_ns()
         self._mono_offset_s = self._mono_offset_ns / 1e9
-        self._next_refresh = 0
 
     # ------------------------------------------------------------------ topics
     def register(self, topic: str, schema: MessageSchema) -> None:
@@ -472,12 +467,13 @@ class Recorder:
     def record_frame(
         self,
         msg: can.Message,
-        direction: Direction | int | str = Direction.RX,
+        direction: Direction = Direction.RX,
         channel: str | None = None,
     ) -> None:
         """Enqueue one CAN frame (a drop is counted). Never blocks, never raises.
 
-        ``direction``: Direction.RX/TX (or 0/1, "rx"/"tx"); ``channel`` defaults to
+        ``direction``: a :class:`Direction` member and nothing else (a string or a plain int
+        is rejected and counted, never guessed at); ``channel`` defaults to
         ``msg.channel``. A zero ``msg.timestamp`` (a locally built tx message) is stamped now.
         """
         try:
@@ -490,6 +486,10 @@ class Recorder:
         buf = lane.buf
         if lane.broken or len(buf) >= lane.limit:
             lane.drop()
+            return
+        if type(direction) is not Direction:
+            lane.rejected += 1
+            self.last_reject = f"direction {direction!r} is not a Direction"
             return
         ch = msg.channel if channel is None else channel
         ci = lane.chan.get(ch)
@@ -512,7 +512,7 @@ class Recorder:
         try:
             buf += _pack_frame(
                 wire.FRAME, ci, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame,
-                msg.is_fd, msg.bitrate_switch, msg.error_state_indicator, direction in _TX,
+                msg.is_fd, msg.bitrate_switch, msg.error_state_indicator, direction is Direction.TX,
                 msg.dlc, len(data), ts, msg.arbitration_id,
             )  # fmt: skip
         except (struct.error, TypeError, ValueError, OverflowError) as e:
@@ -687,30 +687,16 @@ class Recorder:
                 events.append(RecorderEvent("writer_died", f"recorder writer died: {why}", 1, now))
                 self._alarm = True
                 self._write_failed = True
-        self._events.extend(events)
         return events
-
-    def take_events(self) -> list[RecorderEvent]:
-        """Events found by :meth:`poll` (also via :attr:`failed`) since the last call (the
-        last 1000 at most)."""
-        events = list(self._events)
-        self._events.clear()
-        return events
-
-    def _refresh(self) -> None:
-        now = _mono()
-        if now >= self._next_refresh:
-            self._next_refresh = now + _REFRESH_NS
-            self.poll()
 
     @property
     def failed(self) -> bool:
-        """Recording has failed (write error, writer died); refreshes at most every 20 ms.
+        """Recording has failed (write error, writer died), as of the last :meth:`poll`.
 
-        The daemon's ``FrameSink.failed``: with ``on_write_error: trip`` it trips on it.
+        Reading it changes nothing: the events come from :meth:`poll` alone, which the daemon
+        calls once per tick before it reads this (``FrameSink.failed``: with
+        ``on_write_error: trip`` it trips on it).
         """
-        if self._started:
-            self._refresh()
         return self._write_failed
 
     @property

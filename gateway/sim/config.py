@@ -283,6 +283,23 @@ class ValveAmpConfig(_Section):
         description="a watchdog expiry latches a fault (needs FaultReset) instead of "
         "merely disabling",
     )
+    e2e_max_delta_counter: int = Field(
+        2,
+        ge=1,
+        le=7,
+        description="largest accepted alive-counter increment of the valve command (1 = no "
+        "lost frame allowed); a repeat or a larger jump is an E2E error",
+    )
+    e2e_errors_fault: int = Field(
+        3,
+        ge=1,
+        le=1000,
+        description="E2E errors on the valve command (CRC, repeated or skipped counter) within "
+        "e2e_error_window_s that latch an amplifier fault (null current until FaultReset)",
+    )
+    e2e_error_window_s: float = Field(
+        1.0, gt=0.0, le=60.0, description="window over which E2E errors are counted, in s"
+    )
 
 
 class DeviceRatesConfig(_Section):

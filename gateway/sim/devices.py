@@ -24,6 +24,7 @@ import can
 
 from drivers.codecs import Codecs
 from drivers.common import Invalid
+from drivers.e2e import E2EState, check, next_counter
 from drivers.encoder import EncoderReading
 from drivers.heartbeat import Heartbeat, NmtState
 from drivers.loadcell import LoadCellReading
@@ -53,6 +54,8 @@ class SimPanel:
         self.setpoint_t_h = cfg.setpoint_t_h
         self.manual_current_ma = cfg.manual_current_ma
         self.emergency_stop = False
+        self.counter = 0
+        """E2E alive counter of the next command frame (0..15)."""
         self._fault_reset_pending = False
         self._schedule = list(cfg.setpoint_schedule)
 
@@ -77,10 +80,12 @@ class SimPanel:
         self._fault_reset_pending = True
 
     def command(self, t_s: float) -> PlcCommand:
-        """The command frame content at simulated time ``t_s`` (s); consumes a pending reset."""
+        """The command frame content at simulated time ``t_s`` (s); consumes a pending reset
+        and advances the E2E alive counter (one call per frame sent)."""
         while self._schedule and self._schedule[0][0] <= t_s:
             self.setpoint_t_h = self._schedule.pop(0)[1]
         reset, self._fault_reset_pending = self._fault_reset_pending, False
+        counter, self.counter = self.counter, next_counter(self.counter)
         return PlcCommand(
             timestamp_s=t_s,
             mode=self.mode,
@@ -88,6 +93,7 @@ class SimPanel:
             manual_current_ma=self.manual_current_ma,
             fault_reset=reset,
             emergency_stop=self.emergency_stop,
+            counter=counter,
         )
 
 
@@ -118,7 +124,9 @@ class DeviceCounters:
     Attributes:
         sent: frames sent per stream name.
         commands: valve command frames received and applied.
-        invalid: received frames on the command id that did not decode.
+        invalid: received frames on the command id that did not decode (wrong CRC included).
+        e2e_errors: command frames failing the amplifier's E2E check (CRC or counter).
+        e2e_faults: amplifier faults latched because of E2E errors.
         ignored: received frames on other ids.
         injected: injected command frames applied locally.
         encode_errors: frames not sent because a (faulted) value could not be encoded.
@@ -128,6 +136,8 @@ class DeviceCounters:
     sent: dict[str, int] = field(default_factory=dict)
     commands: int = 0
     invalid: int = 0
+    e2e_errors: int = 0
+    e2e_faults: int = 0
     ignored: int = 0
     injected: int = 0
     encode_errors: int = 0
@@ -190,6 +200,8 @@ class SimDevices:
         self._fault_streams: dict[int, _Stream] = {}
         self._faults_version = -1
         self._command_id = codecs.valve_command.frame_id
+        self._e2e = E2EState()
+        self._e2e_error_times: list[float] = []
 
     # -- public -------------------------------------------------------------------------------
 
@@ -407,9 +419,30 @@ class SimDevices:
         return make
 
     def _apply_command(self, msg: can.Message) -> None:
+        """The amplifier's CAN interface: the E2E check (CRC in the codec, alive counter
+        here), then the command. A frame failing the check is not applied; past the
+        tolerance the amplifier latches a fault (null current until FaultReset)."""
+        cfg = self.plant.cfg.valve_amp
         cmd = self.codecs.valve_command.decode(msg)
         if isinstance(cmd, Invalid):
             self.counters.invalid += 1
+            self._e2e_error(f"invalid command frame: {cmd.reason}")
+            return
+        self._e2e, status = check(self._e2e, cmd.counter, cfg.e2e_max_delta_counter)
+        if status.is_error:
+            self._e2e_error(f"command counter {cmd.counter}: {status.value}")
             return
         self.counters.commands += 1
         self.plant.command_valve(cmd.enable, cmd.fault_reset, cmd.current_ma)
+
+    def _e2e_error(self, why: str) -> None:
+        cfg = self.plant.cfg.valve_amp
+        now = self.plant.t_s
+        self.counters.e2e_errors += 1
+        times = [t for t in self._e2e_error_times if t > now - cfg.e2e_error_window_s]
+        times.append(now)
+        self._e2e_error_times = times
+        if len(times) >= cfg.e2e_errors_fault:
+            self.counters.e2e_faults += 1
+            self.plant.amp.inject_fault(f"E2E: {why}")
+            self._e2e_error_times = []

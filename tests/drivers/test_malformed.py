@@ -9,8 +9,10 @@ from hypothesis import strategies as st
 
 from drivers.codecs import Codecs, build_codecs_from_db
 from drivers.common import Invalid, load_dbc
+from drivers.e2e import crc8h2f, frame_crc
 from drivers.encoder import EncoderReading
 from drivers.loadcell import LoadCellReading
+from drivers.plc import PlcCommand, PlcMode
 from drivers.valve import ValveCommand
 from gateway.errors import DriverError
 from tests.drivers.conftest import DBC, NODES
@@ -62,11 +64,47 @@ def test_out_of_range_is_invalid_not_clamped(codecs: Codecs) -> None:
 
 
 def test_mode_out_of_range(codecs: Codecs) -> None:
-    msg = can.Message(
-        arbitration_id=codecs.plc_command.frame_id, data=bytes([7]) + bytes(7), is_extended_id=False
-    )
+    fid = codecs.plc_command.frame_id
+    data = bytearray([7]) + bytearray(7)
+    data[7] = frame_crc(fid, bytes(data), 7)  # a correct CRC: the range check must catch it
+    msg = can.Message(arbitration_id=fid, data=bytes(data), is_extended_id=False)
     r = codecs.plc_command.decode(msg)
     assert isinstance(r, Invalid) and "ModeRequest" in r.reason
+
+
+def test_e2e_crc_protects_the_command_frames(codecs: Codecs) -> None:
+    """Any single-bit change of a protected frame fails its CRC; so does the same data on
+    another id (the COB-ID is the data id)."""
+    plc = codecs.plc_command.encode(PlcCommand(1.0, PlcMode.AUTO, 2000.0, counter=5))
+    valve = codecs.valve_command.encode(ValveCommand(1.0, True, False, 2.5, counter=9))
+    for codec, good in ((codecs.plc_command, plc), (codecs.valve_command, valve)):
+        assert not isinstance(codec.decode(good), Invalid)
+        for bit in range(8 * len(good.data)):
+            data = bytearray(good.data)
+            data[bit // 8] ^= 1 << (bit % 8)
+            bad = can.Message(arbitration_id=good.arbitration_id, data=data, is_extended_id=False)
+            r = codec.decode(bad)
+            assert isinstance(r, Invalid) and "CRC" in r.reason, bit
+    moved = can.Message(arbitration_id=0x1C1, data=plc.data, is_extended_id=False)
+    other = build_codecs_from_db(load_dbc(str(DBC)), dict(NODES, plc=0x41), 4096)
+    r = other.plc_command.decode(moved)
+    assert isinstance(r, Invalid) and "CRC" in r.reason
+    decoded = codecs.valve_command.decode(valve)
+    assert isinstance(decoded, ValveCommand) and decoded.counter == 9
+    assert crc8h2f(b"123456789") == 0xDF  # the AUTOSAR CRC-8H2F check value
+
+
+def test_can_fd_frame_is_invalid(codecs: Codecs) -> None:
+    good = codecs.encoder.encode(EncoderReading(1.0, 10.0, 0.1))
+    fd = can.Message(
+        arbitration_id=good.arbitration_id, data=good.data, is_extended_id=False, is_fd=True
+    )
+    r = codecs.encoder.decode(fd)
+    assert isinstance(r, Invalid) and "CAN FD" in r.reason
+    long = can.Message(
+        arbitration_id=good.arbitration_id, data=bytes(12), is_extended_id=False, is_fd=True
+    )
+    assert isinstance(codecs.encoder.decode(long), Invalid)
 
 
 def test_unknown_nmt_state(codecs: Codecs) -> None:

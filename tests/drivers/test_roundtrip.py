@@ -62,7 +62,7 @@ def test_loadcell(codecs: Codecs, flow: float, load: float, bits: tuple[bool, bo
 @given(current=_in_range(-32.0, 32.0), enable=st.booleans(), reset=st.booleans())
 def test_valve_command(codecs: Codecs, current: float, enable: bool, reset: bool) -> None:
     msg = codecs.valve_command.encode(ValveCommand(2.0, enable, reset, current))
-    assert msg.arbitration_id == 0x230 and msg.dlc == 4
+    assert msg.arbitration_id == 0x230 and msg.dlc == 5  # with the E2E counter and CRC
     r = codecs.valve_command.decode(msg)
     assert isinstance(r, ValveCommand)
     assert (r.enable, r.fault_reset) == (enable, reset)

@@ -206,7 +206,7 @@ def test_rejected_records_are_counted_and_surfaced(tmp_path: Path) -> None:
     rec.start()
     rec.record("/not/registered", {"x": 1})
     rec.record(CONTROL_TOPIC, {"tick": 1})  # missing fields
-    rec.record_frame(can.Message(data=b"x" * 8, dlc=300, check=False), "rx", "c")
+    rec.record_frame(can.Message(data=b"x" * 8, dlc=300, check=False), Direction.RX, "c")
     events = rec.poll()
     assert [e.kind for e in events] == ["rejected"] and events[0].count == 3
     assert rec.stats().rejected == 3 and rec.alarm
@@ -241,7 +241,7 @@ def test_lanes_of_exited_threads_are_reused(tmp_path: Path) -> None:
     results: list[int] = []
 
     def once(i: int) -> None:
-        rec.record_frame(can.Message(arbitration_id=i, timestamp=T0_S + i), "rx")
+        rec.record_frame(can.Message(arbitration_id=i, timestamp=T0_S + i), Direction.RX)
         results.append(rec.stats().frames)
         rec.flush()
 
