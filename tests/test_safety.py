@@ -340,3 +340,50 @@ def test_trip_code_reported_is_first() -> None:
     r.tick()
     assert r.state.trip_code == TripCode.VALVE_FAULT
     assert r.state.latched_codes == {TripCode.VALVE_FAULT, TripCode.LOADCELL_OVERLOAD}
+
+
+class EncoderWorld(World):
+    """World whose encoder sends at 100 Hz (phase ``frame_phase_s``), each frame stamped with
+    its own receive time, moving at ``speed`` until ``freeze_s`` and frozen after it."""
+
+    def __init__(self, freeze_s: float, frame_phase_s: float, dither: bool = False) -> None:
+        super().__init__()
+        self.freeze_s = freeze_s
+        self.frame_phase_s = frame_phase_s
+        self.dither = dither
+        self.speed = 0.22
+
+    def snapshot(self) -> Snapshot:
+        snap = super().snapshot()
+        k = int((self.now - self.frame_phase_s) / 0.01 + 1e-9)
+        t_frame = self.frame_phase_s + k * 0.01
+        frozen = t_frame >= self.freeze_s
+        angle = self.speed * min(t_frame, self.freeze_s)
+        if frozen and self.dither and (k // 2) % 2:  # seen alternating by the 50 Hz tick
+            angle += 360.0 / CFG.plant.encoder_counts_per_turn
+        speed = 0.0 if frozen else self.speed
+        enc = Slot(EncoderReading(t_frame, angle, speed), rx_s=t_frame, count=k + 1)
+        return replace(snap, encoder=enc)
+
+
+@pytest.mark.parametrize("dither", [False, True])
+def test_frozen_encoder_bound_holds_at_every_phase(dither: bool) -> None:
+    """Over 40 phases of freeze onset and encoder frames against the 50 Hz tick, the trip comes
+    within encoder_frozen_s + one frame period (the detection time) + one tick of the onset,
+    also for a frozen encoder dithering +-1 count. Before the fix, the change was dated at the
+    tick that saw it, and up to one frame period was lost."""
+    s = CFG.safety
+    late: list[float] = []
+    for i in range(40):
+        onset = 3.0 + i * 0.00049
+        r = Runner()
+        r.world = EncoderWorld(onset, frame_phase_s=(i * 0.0037) % 0.01, dither=dither)
+        r.cmd = 1.5
+        r.to_auto()
+        while r.tick().state == State.AUTO:
+            assert r.world.now < onset + 3.0
+        assert TripCode.ENCODER_FROZEN in r.state.latched_codes
+        late.append(r.world.now - onset - (s.encoder_frozen_s + 0.01 + 0.02))
+    assert max(late) <= 1e-9, f"{sum(x > 1e-9 for x in late)} of 40 late by up to {max(late):.4f} s"
+    # Early by at most the time the boom needs to cross the dead band, plus a frame and a tick.
+    assert min(late) > -(s.encoder_frozen_deadband_deg / 0.22 + 0.01 + 0.02 + 0.03)
