@@ -454,8 +454,8 @@ class Gateway:
     def _recorder_alarm(self, kind: str, message: str) -> None:
         """A recorder problem: logged, counted, recorded as an alarm event (never silent)."""
         self.counters.recorder_alarms += 1
-        log.warning("recorder %s: %s", kind, message)
         state = self.safety.state
+        bit = Alarm.RECORDER_OVERFLOW if kind == "queue_overflow" else Alarm.RECORDING_DEGRADED
         self._handle_event(
             SafetyEvent(
                 self.snapshot.now_s,
@@ -464,6 +464,7 @@ class Gateway:
                 state,
                 state,
                 f"recorder {kind}: {message}",
+                bit,
             )
         )
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import random
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -26,6 +27,7 @@ from typing import Any
 import can
 import pytest
 
+from drivers.contracts import EventKind
 from drivers.encoder import EncoderReading
 from drivers.heartbeat import Heartbeat, NmtState
 from drivers.loadcell import LoadCellReading
@@ -36,7 +38,7 @@ from gateway.config import GatewayConfig, load_config, parse_config
 from gateway.cosim import CoSim, cosim
 from gateway.daemon import Gateway, TickReport
 from gateway.loop import TickCallbacks
-from gateway.safety import SafetyEvent, State, TripCode
+from gateway.safety import Alarm, SafetyEvent, State, TripCode
 from gateway.sim.faults import Bias as BiasFault
 from gateway.sim.faults import (
     CommandInjection,
@@ -756,3 +758,146 @@ def test_missing_bus_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> Non
 def test_every_trip_code_has_a_reliability_case() -> None:
     covered = {case.code for case in CASES.values()} | {TripCode.SOFT_LIMIT}
     assert covered == set(TripCode) - {TripCode.NONE}
+
+
+def test_estop_held_under_forged_frames_is_one_event() -> None:
+    """The panel holds e-stop while a forged frame after every real one says AUTO, no e-stop:
+    ESTOP within 0.1 s + a tick, every command safe, and one e-stop event for the whole hold."""
+    case = CASES["emergency_stop_hidden"]
+    run = scenario(make_cfg(), list(case.faults), list(case.actions), setup=case.setup)
+    held = [r for r in run.reports if T_FAULT + 0.1 + PERIOD <= r.time_s < T_RESET]
+    assert held and all(r.state == State.ESTOP for r in held)
+    assert all(
+        c.current_ma == 0.0 for _, c in run.commands_between(T_FAULT + 0.1 + PERIOD, T_RESET)
+    )
+    estops = [
+        e for e in run.events if e.kind == EventKind.TRIP and e.code == TripCode.EMERGENCY_STOP
+    ]
+    assert len(estops) == 1
+    trips = [e for e in run.events if e.kind == EventKind.TRIP]
+    assert len(trips) == len({e.code for e in trips})  # one event per trip, not per tick
+
+
+def test_forged_auto_never_overrides_a_stop() -> None:
+    """The panel requests STOP; forged AUTO frames (valid CRC, the next counter) follow each
+    real frame: the gateway leaves AUTO within one PLC period and never commands again."""
+    actions: list[tuple[float, Action]] = [
+        (T_STOP, lambda c, b: c.panel.set_mode(PlcMode.STOP)),
+        (T_AUTO, lambda c, b: c.panel.set_mode(PlcMode.AUTO)),
+        (T_FAULT, lambda c, b: c.panel.set_mode(PlcMode.STOP)),
+    ]
+    run = scenario(
+        make_cfg(), actions=actions, standard=False, setup=_forge_after_plc(PlcMode.AUTO)
+    )
+    after = [r for r in run.reports if r.time_s >= T_FAULT + 0.1 + PERIOD]
+    assert after and all(r.state not in (State.AUTO, State.MANUAL) for r in after)
+    assert all(c.current_ma == 0.0 for _, c in run.commands_between(T_FAULT + 0.1 + PERIOD, 1e9))
+    assert any(e.code == TripCode.FOREIGN_PLC for e in run.events if e.kind == EventKind.TRIP)
+
+
+def test_setpoint_above_loadcell_max_is_clamped_with_alarm() -> None:
+    cfg = make_cfg()
+    limit = cfg.safety.loadcell_max_t_h
+    actions: list[tuple[float, Action]] = [
+        (T_STOP, lambda c, b: c.panel.set_mode(PlcMode.STOP)),
+        (T_AUTO, lambda c, b: c.panel.set_mode(PlcMode.AUTO)),
+        (10.0, lambda c, b: c.panel.set_setpoint(12000.0)),
+    ]
+    run = scenario(cfg, actions=actions, standard=False, end_s=16.0)
+    late = [r for r in run.reports if r.time_s > 10.2]
+    assert all(r.setpoint_t_h <= limit for r in run.reports)
+    assert all(r.alarms & Alarm.SETPOINT_CLAMPED for r in late)
+    alarms = [e for e in run.events if e.kind == EventKind.ALARM]
+    assert [e.alarm for e in alarms] == [Alarm.SETPOINT_CLAMPED]
+    assert "12000" in alarms[0].detail
+
+
+def test_plc_loss_with_continue_raises_event_log_and_alarm(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    cfg = make_cfg({"safety.plc_loss_action": "continue"})
+    with caplog.at_level("WARNING", logger="gateway.daemon"):
+        run = scenario(
+            cfg,
+            setup=_plc_commands_stop,
+            end_s=T_CLEAR + 2.0,
+            standard=False,
+            actions=[
+                (T_STOP, lambda c, b: c.panel.set_mode(PlcMode.STOP)),
+                (T_AUTO, lambda c, b: c.panel.set_mode(PlcMode.AUTO)),
+            ],
+        )
+    lost = [r for r in run.reports if T_FAULT + cfg.safety.plc_stale_s + 0.1 < r.time_s < T_CLEAR]
+    assert lost and all(r.state == State.AUTO for r in lost)  # it continues, as configured
+    assert all(r.alarms & Alarm.PLC_LOST for r in lost)
+    raised = [e for e in run.events if e.kind == EventKind.ALARM and e.alarm == Alarm.PLC_LOST]
+    assert len(raised) == 1
+    assert any(e.kind == EventKind.ALARM_CLEARED for e in run.events)
+    assert any("ALARM PLC_LOST" in rec.getMessage() for rec in caplog.records)
+
+
+def test_real_recorder_failure_reaches_events_log_and_alarm_bits(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The real Recorder inside the daemon, its disk full after 20 kB: the write error is one
+    /gateway/events alarm, a log line and the RECORDING_DEGRADED bit (Recorder.failed reads
+    state, it never consumes the events of poll())."""
+    from drivers.valve import ValveStatus
+    from gateway.recording import Recorder, RecordingSettings
+    from gateway.recording.schemas import register_standard_topics
+    from tests.recording.test_failures import Opener
+
+    settings = RecordingSettings(
+        directory=tmp_path,
+        fsync=False,
+        writer="thread",
+        chunk_size_bytes=4096,
+        recover_on_start=False,
+    )
+    rec = Recorder(settings, opener=Opener([20_000]))
+    register_standard_topics(
+        rec,
+        {
+            "encoder": EncoderReading,
+            "loadcell": LoadCellReading,
+            "valve": ValveStatus,
+            "plc": PlcCommand,
+            "heartbeat": Heartbeat,
+        },
+    )
+    events: list[SafetyEvent] = []
+    reports: list[TickReport] = []
+    cfg = make_cfg()
+    with (
+        caplog.at_level("WARNING", logger="gateway.daemon"),
+        cosim(cfg, recorder=rec, on_event=events.append, on_tick=reports.append) as cs,
+    ):
+        rec.start()
+        try:
+            for _ in range(40):  # let the writer thread reach the full disk (wall time)
+                cs.run_for(cs.clock.now_ns() * 1e-9 + 0.5)
+                if any(e.kind == EventKind.ALARM for e in events):
+                    break
+                time.sleep(0.05)
+        finally:
+            rec.stop()
+    alarms = [e for e in events if e.kind == EventKind.ALARM and "write_error" in e.detail]
+    assert alarms, [e.detail for e in events]
+    assert any("recorder write_error" in r.getMessage() for r in caplog.records)
+    assert reports[-1].alarms & Alarm.RECORDING_DEGRADED
+
+
+def test_valve_amplifier_checks_the_command_counter() -> None:
+    """A replayed gateway frame (duplicate counter) and a foreign master are E2E errors at
+    the simulated amplifier, which latches a fault past its tolerance."""
+    seen: dict[str, CoSim] = {}
+    run = scenario(
+        make_cfg(),
+        faults=[CommandInjection(T_FAULT, T_CLEAR, kind="duplicate")],
+        setup=lambda cs, b: seen.setdefault("cs", cs),
+    )
+    counters = seen["cs"].devices.counters
+    assert counters.e2e_errors >= 3 and counters.e2e_faults >= 1
+    assert any(e.code == TripCode.VALVE_FAULT for e in run.events if e.kind == EventKind.TRIP)
+    # before the injection, every gateway frame passed the check
+    assert run.state_at(T_FAULT - 0.5) == State.AUTO
