@@ -470,6 +470,48 @@ class SafetyConfig(_Section):
         return self
 
 
+class SupervisorConfig(_Section):
+    """Control-performance supervisor (gateway.supervisor): alarms, or trips if ``trip``."""
+
+    tracking_error_t_h: float = Field(
+        400.0,
+        gt=0.0,
+        le=20_000.0,
+        description="|ramped set-point - measured rate| above this counts as tracking error, t/h",
+    )
+    tracking_error_s: float = Field(
+        60.0, gt=0.0, le=3600.0, description="tracking error this long raises TRACKING_ERROR, s"
+    )
+    oscillation_amplitude_t_h: float = Field(
+        250.0,
+        gt=0.0,
+        le=20_000.0,
+        description="a half-cycle of the tracking error counts when its peak exceeds this, t/h",
+    )
+    oscillation_half_cycles: int = Field(
+        6, ge=2, le=1000, description="half-cycles within the window that raise OSCILLATION"
+    )
+    oscillation_window_s: float = Field(
+        150.0, gt=0.0, le=3600.0, description="window of the half-cycle count, s"
+    )
+    pinned_s: float = Field(
+        30.0,
+        gt=0.0,
+        le=3600.0,
+        description="an adaptation estimate at its range limit this long raises "
+        "ADAPTATION_PINNED, s",
+    )
+    pinned_fraction: float = Field(
+        0.02,
+        ge=0.0,
+        le=0.5,
+        description="within this part of its range from a limit counts as at the limit",
+    )
+    trip: bool = Field(
+        False, description="true: any supervisor alarm trips CONTROL_PERFORMANCE (else alarm only)"
+    )
+
+
 class WriteErrorAction(StrEnum):
     """What the gateway does when the recording cannot be written."""
 
@@ -520,6 +562,9 @@ class GatewayConfig(_Section):
         default_factory=ControllerConfig, description="Smith predictor and PID primary"
     )
     safety: SafetyConfig = Field(default_factory=SafetyConfig, description="interlocks")
+    supervisor: SupervisorConfig = Field(
+        default_factory=SupervisorConfig, description="control-performance supervisor"
+    )
     recording: RecordingConfig = Field(default_factory=RecordingConfig, description="MCAP recorder")
     sim: SimConfig = Field(default_factory=SimConfig, description="simulated reclaimer")
 

@@ -42,6 +42,7 @@ from gateway.control.reclaim import (
     ReclaimOutputs,
     ReclaimParams,
 )
+from gateway.control.smith import GAIN_ADAPT_LIMITS
 from gateway.errors import GatewayError, SafetyError
 from gateway.inputs import HEARTBEAT_NODES, Snapshot
 from gateway.loop import Clock, Loop, MonotonicClock, Tick, TickCallbacks, TickStats
@@ -58,6 +59,8 @@ from gateway.safety import (
     TripCode,
 )
 from gateway.safety import step as safety_step
+from gateway.supervisor import SupervisorInputs, SupervisorState
+from gateway.supervisor import step as supervisor_step
 
 log = logging.getLogger(__name__)
 
@@ -221,6 +224,7 @@ class Gateway:
         )
         self.limits = Limits.from_config(cfg)
         self.safety = SafetyState()
+        self.supervisor = SupervisorState()
         self.controller = ReclaimController(ReclaimParams.from_config(cfg))
         self.control_state = self.controller.initial_state()
         self.counters = GatewayCounters()
@@ -277,6 +281,7 @@ class Gateway:
             and rec.failed
             and self.cfg.recording.on_write_error == WriteErrorAction.TRIP
         )
+        control_alarms, control_trip = self._supervise()
         last = self.loop.last
         self.safety, out = safety_step(
             self.safety,
@@ -287,6 +292,8 @@ class Gateway:
                 overrun_streak=0 if last is None else last.overrun_streak,
                 send_failure_streak=self.send_failure_streak,
                 recording_failed=recording_failed,
+                control_alarms=control_alarms,
+                control_trip=control_trip,
             ),
             self.limits,
         )
@@ -331,6 +338,42 @@ class Gateway:
             fault_reset=bool(fault_reset),
             current_ma=current,
         )
+
+    def _supervise(self) -> tuple[Alarm, str | None]:
+        """The control-performance supervisor on the previous tick's control outputs."""
+        c = self.control_out
+        if c is None:
+            return Alarm(0), None
+        p = self.controller.params.smith
+        nominal = p.delay.delay_s
+        span = p.delay_adaptation_range_s
+        sm = self.control_state.smith
+        self.supervisor, bits, changes = supervisor_step(
+            self.supervisor,
+            SupervisorInputs(
+                time_s=self.snapshot.now_s,
+                auto=self.safety.state == State.AUTO,
+                setpoint_t_h=c.smith.pid.setpoint_ramped_t_h,
+                measured_t_h=self._measured(),
+                delay_estimate_s=sm.delay_estimate_s if span > 0.0 else None,
+                delay_range_s=(max(nominal - span, 0.0), nominal + span),
+                gain_estimate=sm.gain_estimate,
+                gain_range=GAIN_ADAPT_LIMITS if p.adaptation_rate > 0.0 else None,
+            ),
+            self.cfg.supervisor,
+        )
+        state = self.safety.state
+        for ch in changes:
+            kind = EventKind.ALARM if ch.raised else EventKind.ALARM_CLEARED
+            self._handle_event(
+                SafetyEvent(
+                    self.snapshot.now_s, kind, TripCode.NONE, state, state, ch.detail, ch.alarm
+                )
+            )
+        trip = None
+        if bits and self.cfg.supervisor.trip:
+            trip = "control performance: " + ", ".join(b.name or "" for b in Alarm if b & bits)
+        return bits, trip
 
     def write(self, tick: Tick) -> None:
         """Send the valve command (every tick), status (10 Hz) and heartbeat (5 Hz)."""

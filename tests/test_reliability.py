@@ -552,6 +552,15 @@ CASES: dict[str, Case] = {
             (T_CLEAR, lambda cs, b: cs.panel.set_emergency_stop(False)),
         ),
     ),
+    "control_performance": Case(  # supervisor configured to trip; a set-point step it lags
+        TripCode.CONTROL_PERFORMANCE,
+        400.0 / 200.0 + 2.0 + 0.1,  # error beyond 400 t/h after 2 s of the 200 t/h/s ramp
+        changes={"supervisor.trip": True, "supervisor.tracking_error_s": 2.0},
+        actions=(
+            (T_FAULT, lambda cs, b: cs.panel.set_setpoint(3500.0)),
+            (T_CLEAR, lambda cs, b: cs.panel.set_setpoint(2000.0)),
+        ),
+    ),
     "emergency_stop_hidden": Case(  # a forged frame after every real one says AUTO, no e-stop
         TripCode.EMERGENCY_STOP,
         0.1,
@@ -901,3 +910,29 @@ def test_valve_amplifier_checks_the_command_counter() -> None:
     assert any(e.code == TripCode.VALVE_FAULT for e in run.events if e.kind == EventKind.TRIP)
     # before the injection, every gateway frame passed the check
     assert run.state_at(T_FAULT - 0.5) == State.AUTO
+
+
+def test_supervisor_alarms_when_the_belt_delay_leaves_the_adaptation_range() -> None:
+    """Belt delay 14 s against 7.8 s nominal (the issue's worst case): no trip, but named alarm
+    bits and events tell the operator that control is poor."""
+    cfg = make_cfg(
+        {
+            "sim.belt.delay_s": 14.0,
+            "sim.belt.max_delay_s": 20.0,
+            "sim.geometry.initial_angle_deg": 30.0,
+        }
+    )
+    run = scenario(
+        cfg,
+        end_s=100.0,
+        standard=False,
+        actions=[
+            (T_STOP, lambda c, b: c.panel.set_mode(PlcMode.STOP)),
+            (T_AUTO, lambda c, b: c.panel.set_mode(PlcMode.AUTO)),
+        ],
+    )
+    raised = [e for e in run.events if e.kind == EventKind.ALARM]
+    assert Alarm.ADAPTATION_PINNED in {e.alarm for e in raised}
+    assert "delay estimate" in raised[0].detail
+    assert not [e for e in run.events if e.kind == EventKind.TRIP]
+    assert run.reports[-1].state == State.AUTO and run.reports[-1].alarms & Alarm.ADAPTATION_PINNED

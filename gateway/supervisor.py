@@ -1,0 +1,169 @@
+"""Control-performance supervisor: tells the operator that control is poor, before the plant does.
+
+Three conditions, each a named alarm bit (:class:`~gateway.safety.Alarm`) and an event when
+raised and when cleared, judged in AUTO only:
+
+- ``TRACKING_ERROR``: |ramped set-point - measured rate| above ``tracking_error_t_h`` for
+  ``tracking_error_s`` without a break;
+- ``OSCILLATION``: the tracking error changed sign ``oscillation_half_cycles`` times within
+  ``oscillation_window_s``, each half-cycle peaking above ``oscillation_amplitude_t_h`` (a
+  sustained limit cycle, e.g. a belt delay far from the model's);
+- ``ADAPTATION_PINNED``: the Smith predictor's delay or gain estimate has sat at its range
+  limit for ``pinned_s`` (the plant is outside what the adaptation can follow).
+
+Alarms, not trips, unless ``supervisor.trip`` is set: then any of them trips
+``CONTROL_PERFORMANCE``. :func:`step` is pure.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
+
+from gateway.safety import NO_ALARM, Alarm
+
+if TYPE_CHECKING:
+    from gateway.config import SupervisorConfig
+
+
+@dataclass(frozen=True, slots=True)
+class SupervisorInputs:
+    """One tick.
+
+    Attributes:
+        time_s: loop clock, s.
+        auto: the gateway is in AUTO (nothing is judged otherwise, and the timers restart).
+        setpoint_t_h: the ramped set-point the controller tracks, t/h.
+        measured_t_h: the measured (delayed) rate, t/h.
+        delay_estimate_s: the predictor's delay estimate, s (None: not adapting).
+        delay_range_s: (low, high) limits of that estimate, s.
+        gain_estimate: the predictor's model-gain estimate (dimensionless).
+        gain_range: (low, high) limits of that estimate (None: not adapting).
+    """
+
+    time_s: float
+    auto: bool
+    setpoint_t_h: float
+    measured_t_h: float
+    delay_estimate_s: float | None = None
+    delay_range_s: tuple[float, float] = (0.0, 0.0)
+    gain_estimate: float = 1.0
+    gain_range: tuple[float, float] | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class SupervisorState:
+    """What the supervisor remembers.
+
+    Attributes:
+        error_since_s: since when the tracking error has been too large, or None.
+        sign: sign of the tracking error in the current half-cycle (0 before the first).
+        peak_t_h: largest |error| of the current half-cycle, t/h.
+        crossings: times (s) of sign changes that ended a half-cycle above the amplitude.
+        pinned_since_s: since when an estimate has sat at its limit, or None.
+        alarms: the alarm bits raised.
+    """
+
+    error_since_s: float | None = None
+    sign: int = 0
+    peak_t_h: float = 0.0
+    crossings: tuple[float, ...] = ()
+    pinned_since_s: float | None = None
+    alarms: Alarm = NO_ALARM
+
+
+@dataclass(frozen=True, slots=True)
+class SupervisorChange:
+    """An alarm raised (``raised``) or cleared, with its cause in words."""
+
+    alarm: Alarm
+    raised: bool
+    detail: str
+
+
+def _at_limit(value: float, lo: float, hi: float, fraction: float) -> bool:
+    span = max(hi - lo, 1e-12)
+    return value <= lo + fraction * span or value >= hi - fraction * span
+
+
+def step(
+    st: SupervisorState, inp: SupervisorInputs, cfg: SupervisorConfig
+) -> tuple[SupervisorState, Alarm, tuple[SupervisorChange, ...]]:
+    """Advance one tick: ``(state, alarm bits, changes)``."""
+    now = inp.time_s
+    if not inp.auto:
+        st = SupervisorState(alarms=st.alarms)
+        active = NO_ALARM
+        details: dict[Alarm, str] = {}
+    else:
+        active = NO_ALARM
+        details = {}
+        error = inp.setpoint_t_h - inp.measured_t_h
+        # Sustained tracking error.
+        since = st.error_since_s
+        if abs(error) > cfg.tracking_error_t_h:
+            since = now if since is None else since
+            if now - since >= cfg.tracking_error_s:
+                active |= Alarm.TRACKING_ERROR
+                details[Alarm.TRACKING_ERROR] = (
+                    f"tracking error {error:+.0f} t/h beyond {cfg.tracking_error_t_h:g} t/h for "
+                    f"{now - since:.0f} s"
+                )
+        else:
+            since = None
+        # Oscillation: half-cycles of the error, each peaking above the amplitude.
+        sign = 1 if error > 0.0 else (-1 if error < 0.0 else st.sign)
+        peak, crossings = st.peak_t_h, st.crossings
+        if st.sign != 0 and sign != st.sign:
+            if peak > cfg.oscillation_amplitude_t_h:
+                crossings = (*crossings, now)
+            peak = 0.0
+        peak = max(peak, abs(error))
+        crossings = tuple(t for t in crossings if t >= now - cfg.oscillation_window_s)
+        if len(crossings) >= cfg.oscillation_half_cycles:
+            active |= Alarm.OSCILLATION
+            details[Alarm.OSCILLATION] = (
+                f"{len(crossings)} half-cycles above {cfg.oscillation_amplitude_t_h:g} t/h "
+                f"within {cfg.oscillation_window_s:g} s (peak {peak:.0f} t/h)"
+            )
+        # An adaptation estimate pinned at its limit.
+        pinned = []
+        if inp.delay_estimate_s is not None and _at_limit(
+            inp.delay_estimate_s, *inp.delay_range_s, cfg.pinned_fraction
+        ):
+            pinned.append(
+                f"delay estimate {inp.delay_estimate_s:.2f} s at its range "
+                f"[{inp.delay_range_s[0]:g}, {inp.delay_range_s[1]:g}] s"
+            )
+        if inp.gain_range is not None and _at_limit(
+            inp.gain_estimate, *inp.gain_range, cfg.pinned_fraction
+        ):
+            pinned.append(
+                f"gain estimate {inp.gain_estimate:.3f} at its range "
+                f"[{inp.gain_range[0]:g}, {inp.gain_range[1]:g}]"
+            )
+        pinned_since = st.pinned_since_s
+        if pinned:
+            pinned_since = now if pinned_since is None else pinned_since
+            if now - pinned_since >= cfg.pinned_s:
+                active |= Alarm.ADAPTATION_PINNED
+                details[Alarm.ADAPTATION_PINNED] = (
+                    "; ".join(pinned) + f" for {now - pinned_since:.0f} s"
+                )
+        else:
+            pinned_since = None
+        st = replace(
+            st,
+            error_since_s=since,
+            sign=sign,
+            peak_t_h=peak,
+            crossings=crossings,
+            pinned_since_s=pinned_since,
+        )
+    changes: list[SupervisorChange] = []
+    for bit in (Alarm.TRACKING_ERROR, Alarm.OSCILLATION, Alarm.ADAPTATION_PINNED):
+        if bit & active and not bit & st.alarms:
+            changes.append(SupervisorChange(bit, True, details[bit]))
+        elif bit & st.alarms and not bit & active:
+            changes.append(SupervisorChange(bit, False, f"{bit.name} cleared"))
+    return replace(st, alarms=active), active, tuple(changes)
