@@ -79,7 +79,7 @@ _DEVICE_TOPICS: dict[Device, str] = {
     Device.LOADCELL: "/devices/loadcell",
     Device.VALVE: "/devices/valve",
     Device.PLC: "/devices/plc",
-    **{Device(f"heartbeat.{n}"): "/devices/heartbeat" for n in HEARTBEAT_NODES},
+    **{Device.heartbeat(n): "/devices/heartbeat" for n in HEARTBEAT_NODES},
 }
 
 

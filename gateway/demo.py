@@ -17,6 +17,7 @@ from typing import Any, TextIO
 
 import can
 
+from drivers.contracts import EventKind
 from drivers.plc import PlcMode
 from gateway.config import GatewayConfig, parse_config
 from gateway.daemon import FrameSink, Gateway, TickReport
@@ -303,7 +304,7 @@ def summary_rows(result: DemoResult) -> list[tuple[str, str]]:
     ]
     rows += t.all.rows("in AUTO")
     rows += t.steady.rows("between reversals")
-    trips = [e for e in result.events if e.kind == "trip"]
+    trips = [e for e in result.events if e.kind == EventKind.TRIP]
     rows += [
         (
             "trips",

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Generic, TypeVar
 
 from drivers.common import Invalid
+from drivers.contracts import Node
 from drivers.encoder import EncoderReading
 from drivers.heartbeat import Heartbeat
 from drivers.loadcell import LoadCellReading
@@ -52,7 +53,7 @@ class Slot(Generic[R]):
         return Slot(self.value, self.rx_s, invalid, self.invalid_streak + 1, self.count)
 
 
-HEARTBEAT_NODES = ("encoder", "loadcell", "valve", "plc")
+HEARTBEAT_NODES: tuple[Node, ...] = (Node.ENCODER, Node.LOADCELL, Node.VALVE, Node.PLC)
 """Nodes whose heartbeat the gateway supervises."""
 
 

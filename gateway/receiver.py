@@ -70,7 +70,7 @@ class Receiver:
         self._plc: Slot[PlcCommand] = Slot()
         self._heartbeats: dict[str, Slot[Heartbeat]] = {n: Slot() for n in HEARTBEAT_NODES}
         self._health = BusHealth()
-        self._hb_route = {Device(f"heartbeat.{n}"): n for n in HEARTBEAT_NODES}
+        self._hb_route = {Device.heartbeat(n): n for n in HEARTBEAT_NODES}
         self._plc_traffic = PlcTraffic()
         self._plc_e2e = e2e.E2EState()
         self._e2e_max_delta = e2e_max_delta

@@ -299,7 +299,7 @@ class Limits:
     arc_max_deg: float
     invalid_streak: int = 3
     send_failure_streak: int = 5
-    heartbeat_nodes: tuple[str, ...] = HEARTBEAT_NODES
+    heartbeat_nodes: tuple[Node, ...] = HEARTBEAT_NODES
     boom: DiscreteBoomModel | None = field(default=None, compare=False)
     """The nominal boom model at the loop rate (motion-following check); None disables it."""
 
@@ -316,11 +316,11 @@ class Limits:
         )
 
 
-_HEARTBEAT_CODE = {
-    "encoder": TripCode.HEARTBEAT_ENCODER,
-    "loadcell": TripCode.HEARTBEAT_LOADCELL,
-    "valve": TripCode.HEARTBEAT_VALVE,
-    "plc": TripCode.HEARTBEAT_PLC,
+_HEARTBEAT_CODE: dict[Node, TripCode] = {
+    Node.ENCODER: TripCode.HEARTBEAT_ENCODER,
+    Node.LOADCELL: TripCode.HEARTBEAT_LOADCELL,
+    Node.VALVE: TripCode.HEARTBEAT_VALVE,
+    Node.PLC: TripCode.HEARTBEAT_PLC,
 }
 
 

@@ -552,14 +552,15 @@ CASES: dict[str, Case] = {
             (T_CLEAR, lambda cs, b: cs.panel.set_emergency_stop(False)),
         ),
     ),
-    "control_performance": Case(  # supervisor configured to trip; a set-point step it lags
+    "control_performance": Case(  # supervisor configured to trip; the load cell reads ~0
         TripCode.CONTROL_PERFORMANCE,
-        400.0 / 200.0 + 2.0 + 0.1,  # error beyond 400 t/h after 2 s of the 200 t/h/s ramp
-        changes={"supervisor.trip": True, "supervisor.tracking_error_s": 2.0},
-        actions=(
-            (T_FAULT, lambda cs, b: cs.panel.set_setpoint(3500.0)),
-            (T_CLEAR, lambda cs, b: cs.panel.set_setpoint(2000.0)),
-        ),
+        2.0 + LC,  # tracking_error_s below, from the first biased load-cell frame
+        changes={
+            "supervisor.trip": True,
+            "supervisor.tracking_error_s": 2.0,
+            "supervisor.tracking_error_t_h": 1800.0,  # above the start-up ramp's lag
+        },
+        faults=(BiasFault("loadcell", -2050.0, T_FAULT, T_CLEAR),),
     ),
     "emergency_stop_hidden": Case(  # a forged frame after every real one says AUTO, no e-stop
         TripCode.EMERGENCY_STOP,

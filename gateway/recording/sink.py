@@ -124,6 +124,10 @@ def flatten_config(config: Mapping[str, Any], prefix: str = "") -> dict[str, str
     return out
 
 
+#: Length of the MCAP magic; a shorter file cannot be an MCAP at all.
+_MCAP_MAGIC_LEN = 8
+
+
 @dataclass
 class SinkStats:
     """Counters of the writer side (cumulative over the recorder's run)."""
@@ -305,6 +309,7 @@ class RecordingSink:
 
     def _close_stream(self) -> None:
         stream = self._stream
+        path = self._path
         self._w = None
         self._stream = None
         self._path = None
@@ -312,6 +317,14 @@ class RecordingSink:
         if stream is not None:
             with contextlib.suppress(OSError):
                 stream.close()
+        # A file the full disk left without even the MCAP magic holds nothing to recover:
+        # remove it, so that retries never leave 0-byte .mcap files behind.
+        if path is not None:
+            with contextlib.suppress(OSError):
+                if path.stat().st_size < _MCAP_MAGIC_LEN:
+                    path.unlink()
+                    if str(path) in self.stats.files:
+                        self.stats.files.remove(str(path))
 
     def _sync(self, stream: BinaryIO) -> None:
         """Flush to the OS and, if configured, fsync (streams without a descriptor: flush)."""

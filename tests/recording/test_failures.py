@@ -282,3 +282,25 @@ def test_status_lines_stay_whole_when_the_reader_falls_behind() -> None:
         os.close(r)
     got = [json.loads(line)["i"] for line in bytes(buf).split(b"\n") if line]
     assert got[-1] == -1 and got[:-1] == sorted(got[:-1])  # every line parses, in order
+
+
+def test_disk_full_retries_leave_no_empty_files(
+    settings: RecordingSettings, clocks: tuple[FakeClock, FakeClock]
+) -> None:
+    """A disk with no room at all: every retry fails at the MCAP magic. No 0-byte .mcap file
+    is left behind (``log info`` and ``log recover`` reject them); once there is room, the
+    recording resumes in a good file."""
+    opener = Opener([0, 0, 0])
+    sink = new_sink(settings, clocks, {"x": 1}, opener=opener)
+    assert not sink.open()
+    for _ in range(3):
+        clocks[0].advance_s(settings.retry_interval_s)
+        sink.poll()
+    assert len(opener.opened) == 4 and sink.stats.write_errors == 3
+    lane = LaneEncoder()
+    sink.feed(0, lane.frames(make_frames(50, seed=4)))
+    sink.close()
+    files = sorted(settings.directory.glob("*.mcap"))
+    assert [f for f in files if f.stat().st_size == 0] == []
+    assert files == [opener.opened[-1]]
+    assert sum(1 for _ in RecordingReader(files[0]).frames()) == 50
