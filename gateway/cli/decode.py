@@ -9,6 +9,7 @@ import time
 from enum import Enum
 from typing import TYPE_CHECKING, TextIO
 
+from drivers.contracts import Device
 from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
 
 if TYPE_CHECKING:
@@ -87,7 +88,7 @@ def view(
                 break
             continue
         name, reading = codecs.decode(msg)
-        if name == "unknown" and not show_unknown:
+        if name == Device.UNKNOWN and not show_unknown:
             continue
         line = format_frame(msg, name, reading)
         shown += 1
