@@ -22,13 +22,15 @@ import math
 import threading
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import can
 
 from drivers.codecs import Codecs, build_codecs
 from drivers.common import Invalid
+from drivers.contracts import Device, Direction, EventKind
+from drivers.e2e import next_counter
 from drivers.heartbeat import Heartbeat, NmtState
 from drivers.plc import GatewayStatus, GatewayStatus2
 from drivers.valve import ValveCommand, safe_command
@@ -40,11 +42,14 @@ from gateway.control.reclaim import (
     ReclaimOutputs,
     ReclaimParams,
 )
+from gateway.control.smith import GAIN_ADAPT_LIMITS
 from gateway.errors import GatewayError, SafetyError
 from gateway.inputs import HEARTBEAT_NODES, Snapshot
 from gateway.loop import Clock, Loop, MonotonicClock, Tick, TickCallbacks, TickStats
 from gateway.receiver import Receiver, ReceiveThread
 from gateway.safety import (
+    COMMANDING,
+    Alarm,
     Limits,
     SafetyEvent,
     SafetyInputs,
@@ -54,25 +59,27 @@ from gateway.safety import (
     TripCode,
 )
 from gateway.safety import step as safety_step
+from gateway.supervisor import SupervisorInputs, SupervisorState
+from gateway.supervisor import step as supervisor_step
 
 log = logging.getLogger(__name__)
 
 STATUS_RATE_HZ = 10.0
 HEARTBEAT_RATE_HZ = 5.0
 
-ALARM_RECORDING_DEGRADED = 1 << 0
-ALARM_RECORDER_OVERFLOW = 1 << 1
-ALARM_RX_OVERFLOW = 1 << 2
-ALARM_LOOP_OVERRUN = 1 << 3
-ALARM_SEND_FAILURE = 1 << 4
+ALARM_RECORDING_DEGRADED = Alarm.RECORDING_DEGRADED
+ALARM_RECORDER_OVERFLOW = Alarm.RECORDER_OVERFLOW
+ALARM_RX_OVERFLOW = Alarm.RX_OVERFLOW
+ALARM_LOOP_OVERRUN = Alarm.LOOP_OVERRUN
+ALARM_SEND_FAILURE = Alarm.SEND_FAILURE
 
-# Receive-path device names -> the recorder's /devices topics.
-_DEVICE_TOPICS = {
-    "encoder": "/devices/encoder",
-    "loadcell": "/devices/loadcell",
-    "valve": "/devices/valve",
-    "plc": "/devices/plc",
-    **{f"heartbeat.{n}": "/devices/heartbeat" for n in HEARTBEAT_NODES},
+# Receive-path devices -> the recorder's /devices topics.
+_DEVICE_TOPICS: dict[Device, str] = {
+    Device.ENCODER: "/devices/encoder",
+    Device.LOADCELL: "/devices/loadcell",
+    Device.VALVE: "/devices/valve",
+    Device.PLC: "/devices/plc",
+    **{Device.heartbeat(n): "/devices/heartbeat" for n in HEARTBEAT_NODES},
 }
 
 
@@ -90,8 +97,8 @@ class FrameSink(Protocol):
     """Where frames, readings, ticks and events go (the MCAP recorder, see
     :class:`gateway.recording.recorder.Recorder`). No method may block."""
 
-    def record_frame(self, msg: can.Message, direction: str, channel: str) -> None:
-        """One CAN frame, ``direction`` 'rx' or 'tx'."""
+    def record_frame(self, msg: can.Message, direction: Direction, channel: str) -> None:
+        """One CAN frame, as received (Direction.RX) or sent (Direction.TX)."""
 
     def record(self, topic: str, value: Any, log_time_ns: int | None = None) -> None:
         """One message on ``topic`` (e.g. /gateway/control) at ``log_time_ns`` (ns)."""
@@ -104,7 +111,8 @@ class FrameSink(Protocol):
 
     @property
     def failed(self) -> bool:
-        """Writing has failed (disk full, I/O error)."""
+        """Writing has failed (disk full, I/O error), as of the last poll(); reading it
+        changes nothing."""
 
     @property
     def dropped(self) -> int:
@@ -209,10 +217,14 @@ class Gateway:
         self.threaded_rx = threaded_rx
         self.channel = str(cfg.bus.channel)
         self.receiver = Receiver(
-            self.codecs, self._now_s, self._record_rx if recorder is not None else None
+            self.codecs,
+            self._now_s,
+            self._record_rx if recorder is not None else None,
+            e2e_max_delta=cfg.safety.e2e_max_delta_counter,
         )
         self.limits = Limits.from_config(cfg)
         self.safety = SafetyState()
+        self.supervisor = SupervisorState()
         self.controller = ReclaimController(ReclaimParams.from_config(cfg))
         self.control_state = self.controller.initial_state()
         self.counters = GatewayCounters()
@@ -227,6 +239,8 @@ class Gateway:
         self.command: ValveCommand = safe_command()
         self.last_sent: ValveCommand = safe_command()
         self.send_failure_streak = 0
+        self.valve_counter = 0
+        """E2E alive counter of the next valve command frame (0..15)."""
         self.last_report: TickReport | None = None
         self._safe_stopped = False
         self.loop = Loop(
@@ -258,11 +272,16 @@ class Gateway:
         """Safety decides the state; the controller computes the command if allowed."""
         snap = self.snapshot
         rec = self.recorder
+        if rec is not None:
+            # The one poll() per tick: every recorder event is logged, recorded and alarmed.
+            for rec_event in rec.poll():
+                self._recorder_alarm(rec_event.kind, rec_event.message)
         recording_failed = (
             rec is not None
             and rec.failed
             and self.cfg.recording.on_write_error == WriteErrorAction.TRIP
         )
+        control_alarms, control_trip = self._supervise()
         last = self.loop.last
         self.safety, out = safety_step(
             self.safety,
@@ -273,6 +292,8 @@ class Gateway:
                 overrun_streak=0 if last is None else last.overrun_streak,
                 send_failure_streak=self.send_failure_streak,
                 recording_failed=recording_failed,
+                control_alarms=control_alarms,
+                control_trip=control_trip,
             ),
             self.limits,
         )
@@ -318,10 +339,45 @@ class Gateway:
             current_ma=current,
         )
 
+    def _supervise(self) -> tuple[Alarm, str | None]:
+        """The control-performance supervisor on the previous tick's control outputs."""
+        c = self.control_out
+        if c is None:
+            return Alarm(0), None
+        p = self.controller.params.smith
+        nominal = p.delay.delay_s
+        span = p.delay_adaptation_range_s
+        sm = self.control_state.smith
+        self.supervisor, bits, changes = supervisor_step(
+            self.supervisor,
+            SupervisorInputs(
+                time_s=self.snapshot.now_s,
+                auto=self.safety.state == State.AUTO,
+                setpoint_t_h=c.smith.pid.setpoint_ramped_t_h,
+                measured_t_h=self._measured(),
+                delay_estimate_s=sm.delay_estimate_s if span > 0.0 else None,
+                delay_range_s=(max(nominal - span, 0.0), nominal + span),
+                gain_estimate=sm.gain_estimate,
+                gain_range=GAIN_ADAPT_LIMITS if p.adaptation_rate > 0.0 else None,
+            ),
+            self.cfg.supervisor,
+        )
+        state = self.safety.state
+        for ch in changes:
+            kind = EventKind.ALARM if ch.raised else EventKind.ALARM_CLEARED
+            self._handle_event(
+                SafetyEvent(
+                    self.snapshot.now_s, kind, TripCode.NONE, state, state, ch.detail, ch.alarm
+                )
+            )
+        trip = None
+        if bits and self.cfg.supervisor.trip:
+            trip = "control performance: " + ", ".join(b.name or "" for b in Alarm if b & bits)
+        return bits, trip
+
     def write(self, tick: Tick) -> None:
         """Send the valve command (every tick), status (10 Hz) and heartbeat (5 Hz)."""
-        if self._send(self.codecs.valve_command.encode(self.command)):
-            self.last_sent = self.command
+        if self._send_valve(self.command):
             self.send_failure_streak = 0
         else:
             self.send_failure_streak += 1
@@ -343,6 +399,15 @@ class Gateway:
             return NmtState.PRE_OPERATIONAL
         return NmtState.STOPPED if self.safety.state == State.ESTOP else NmtState.PRE_OPERATIONAL
 
+    def _send_valve(self, command: ValveCommand) -> bool:
+        """Send one valve command with the next E2E alive counter; True if it went out."""
+        cmd = replace(command, counter=self.valve_counter)
+        if not self._send(self.codecs.valve_command.encode(cmd)):
+            return False
+        self.valve_counter = next_counter(self.valve_counter)
+        self.last_sent = cmd
+        return True
+
     def _send(self, msg: can.Message) -> bool:
         try:
             self.bus.send(msg, timeout=0.0)
@@ -357,20 +422,20 @@ class Gateway:
         self.counters.sent += 1
         if self.recorder is not None:
             msg.timestamp = self._now_s()
-            self.recorder.record_frame(msg, "tx", self.channel)
+            self.recorder.record_frame(msg, Direction.TX, self.channel)
         return True
 
-    def _record_rx(self, msg: can.Message, name: str, reading: object) -> None:
+    def _record_rx(self, msg: can.Message, device: Device, reading: object) -> None:
         rec = self.recorder
         assert rec is not None
-        rec.record_frame(msg, "rx", self.channel)
-        topic = _DEVICE_TOPICS.get(name)
+        rec.record_frame(msg, Direction.RX, self.channel)
+        topic = _DEVICE_TOPICS.get(device)
         if topic is not None and not isinstance(reading, Invalid) and reading is not None:
             rec.record(topic, reading, round(float(msg.timestamp) * 1e9))
 
     def alarms(self) -> int:
-        """The alarm bit field of the status frame."""
-        bits = 0
+        """The alarm bit field of the status frame (:class:`~gateway.safety.Alarm`)."""
+        bits = Alarm(self.safety_out.alarms)
         rec = self.recorder
         if rec is not None and rec.failed:
             bits |= ALARM_RECORDING_DEGRADED
@@ -382,7 +447,7 @@ class Gateway:
             bits |= ALARM_LOOP_OVERRUN
         if self.send_failure_streak > 0:
             bits |= ALARM_SEND_FAILURE
-        return bits
+        return int(bits)
 
     def _predicted(self) -> tuple[float, float]:
         c = self.control_out
@@ -432,27 +497,30 @@ class Gateway:
     def _recorder_alarm(self, kind: str, message: str) -> None:
         """A recorder problem: logged, counted, recorded as an alarm event (never silent)."""
         self.counters.recorder_alarms += 1
-        log.warning("recorder %s: %s", kind, message)
         state = self.safety.state
+        bit = Alarm.RECORDER_OVERFLOW if kind == "queue_overflow" else Alarm.RECORDING_DEGRADED
         self._handle_event(
             SafetyEvent(
                 self.snapshot.now_s,
-                "alarm",
+                EventKind.ALARM,
                 TripCode.NONE,
                 state,
                 state,
                 f"recorder {kind}: {message}",
+                bit,
             )
         )
 
     def _handle_event(self, event: SafetyEvent) -> None:
         self.counters.events.append(event)
-        if event.kind == "trip":
+        if event.kind == EventKind.TRIP:
             self.counters.trips += 1
             log.warning("TRIP %s: %s", event.code.name, event.detail)
-        elif event.kind == "reset":
+        elif event.kind == EventKind.RESET:
             self.counters.resets += 1
             log.info("reset: %s", event.detail)
+        elif event.kind == EventKind.ALARM:
+            log.warning("ALARM %s: %s", event.alarm.name, event.detail)
         else:
             log.info(
                 "%s %s -> %s: %s",
@@ -491,8 +559,6 @@ class Gateway:
         self.last_report = report
         if self.recorder is not None:
             self.recorder.record("/gateway/control", report.as_record(), stats.wake_ns)
-            for event in self.recorder.poll():
-                self._recorder_alarm(event.kind, event.message)
         if self.on_tick is not None:
             self.on_tick(report)
 
@@ -506,11 +572,22 @@ class Gateway:
         """
         cmd = safe_command(self._now_s())
         self.command = cmd
-        sent = self._send(self.codecs.valve_command.encode(cmd))
-        if sent:
-            self.last_sent = cmd
-        else:
+        if not self._send_valve(cmd):
             log.error("could not send the safe valve command at %s", reason)
+        # The final status says the state the gateway leaves in: never AUTO or MANUAL.
+        leaving = self.safety.state
+        if leaving in COMMANDING:
+            self.safety = replace(self.safety, state=State.STANDBY)
+            self._handle_event(
+                SafetyEvent(
+                    self._now_s(),
+                    EventKind.TRANSITION,
+                    TripCode.NONE,
+                    leaving,
+                    State.STANDBY,
+                    f"gateway stopping ({reason}): valve in its safe state",
+                )
+            )
         try:
             self._send_status()
         except GatewayError as e:
@@ -561,7 +638,7 @@ def event_record(event: SafetyEvent) -> dict[str, Any]:
     """A safety event as the recorder's /gateway/events message (time in s)."""
     return {
         "time_s": event.time_s,
-        "kind": event.kind,
+        "kind": str(event.kind),
         "code": event.code.name,
         "code_value": int(event.code),
         "from_state": event.from_state.name,

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import random
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -26,14 +27,17 @@ from typing import Any
 import can
 import pytest
 
+from drivers.contracts import EventKind
+from drivers.encoder import EncoderReading
+from drivers.heartbeat import Heartbeat, NmtState
 from drivers.loadcell import LoadCellReading
-from drivers.plc import PlcMode
+from drivers.plc import PlcCommand, PlcMode
 from drivers.valve import ValveCommand
 from gateway.cli.main import main
 from gateway.cosim import CoSim, cosim
 from gateway.daemon import Gateway, TickReport
 from gateway.loop import TickCallbacks
-from gateway.safety import SafetyEvent, State, TripCode
+from gateway.safety import Alarm, SafetyEvent, State, TripCode
 from gateway.sim.composed import SimGatewayConfig, load_sim_config, parse_sim_config
 from gateway.sim.faults import Bias as BiasFault
 from gateway.sim.faults import (
@@ -243,6 +247,106 @@ def _plc_commands_stop(cs: CoSim, injector: can.BusABC) -> None:
     stream.make = silent
 
 
+def _stream(cs: CoSim, name: str) -> Any:
+    (stream,) = [st for st in cs.devices._streams if st.name == name]
+    return stream
+
+
+def _forge_after_plc(
+    mode: PlcMode, *, same_counter: bool = False
+) -> Callable[[CoSim, can.BusABC], None]:
+    """From T_FAULT to T_CLEAR every real PLC frame is followed, in the same tick, by a forged
+    one with a valid CRC: ``mode``, no e-stop, and the counter the real PLC will use next (or
+    the same counter: a replay)."""
+
+    def setup(cs: CoSim, injector: can.BusABC) -> None:
+        stream = _stream(cs, "plc")
+        make = stream.make
+        codec = cs.gateway.codecs.plc_command
+
+        def with_forgery(t: float) -> list[can.Message]:
+            frames = make(t)
+            if not (T_FAULT <= t < T_CLEAR) or not frames:
+                return frames
+            real = codec.decode(frames[0])
+            assert isinstance(real, PlcCommand)
+            counter = real.counter if same_counter else (real.counter + 1) % 16
+            forged = PlcCommand(t + 0.001, mode, 2500.0, 0.0, False, False, counter)
+            return [*frames, codec.encode(forged)]
+
+        stream.make = with_forgery
+
+    return setup
+
+
+def _encoder_replaced(
+    replace_frame: Callable[[CoSim, float, list[EncoderReading]], EncoderReading],
+) -> Callable[[CoSim, can.BusABC], None]:
+    """From T_FAULT to T_CLEAR the encoder's frames are replaced by ``replace_frame(cs, t,
+    history)``, ``history`` being the real readings of the second before T_FAULT."""
+
+    def setup(cs: CoSim, injector: can.BusABC) -> None:
+        stream = _stream(cs, "encoder")
+        make = stream.make
+        codec = cs.gateway.codecs.encoder
+        history: list[EncoderReading] = []
+
+        def replaced(t: float) -> list[can.Message]:
+            frames = make(t)
+            if not (T_FAULT <= t < T_CLEAR):
+                if frames and T_FAULT - 1.0 <= t < T_FAULT:
+                    r = codec.decode(frames[0])
+                    assert isinstance(r, EncoderReading)
+                    history.append(r)
+                return frames
+            return [codec.encode(replace_frame(cs, t, history))]
+
+        stream.make = replaced
+
+    return setup
+
+
+def _replay(cs: CoSim, t: float, history: list[EncoderReading]) -> EncoderReading:
+    """Old frames played back in a loop, re-stamped."""
+    k = round((t - T_FAULT) * 100.0) % len(history)
+    old = history[k]
+    return EncoderReading(t, old.angle_deg, old.speed_deg_s)
+
+
+def _dither(cs: CoSim, t: float, history: list[EncoderReading]) -> EncoderReading:
+    """Frozen at the last angle, dithering +-1 count, reporting no speed."""
+    count = 360.0 / cs.gateway.codecs.encoder.counts_per_turn
+    k = round((t - T_FAULT) * 100.0)
+    return EncoderReading(t, history[-1].angle_deg + (count if k % 2 else 0.0), 0.0)
+
+
+def _creep(cs: CoSim, t: float, history: list[EncoderReading]) -> EncoderReading:
+    """A consistent, plausible but far too slow motion (0.05 deg/s) whatever is commanded."""
+    last = history[-1]
+    speed = 0.05 if last.speed_deg_s >= 0 else -0.05
+    return EncoderReading(t, last.angle_deg + speed * (t - T_FAULT), speed)
+
+
+def _plc_rate_doubled(cs: CoSim, injector: can.BusABC) -> None:
+    """A second sender copies every PLC frame (same counter, valid CRC) from T_FAULT."""
+    stream = _stream(cs, "plc")
+    make = stream.make
+
+    def doubled(t: float) -> list[can.Message]:
+        frames = make(t)
+        if T_FAULT <= t < T_CLEAR and frames:
+            copy_ = can.Message(
+                timestamp=t + 0.002,
+                arbitration_id=frames[0].arbitration_id,
+                is_extended_id=False,
+                data=bytes(frames[0].data),
+            )
+            return [*frames, copy_]
+        return frames
+
+    stream.make = doubled
+
+
 class FailingRecorder:
     """A recorder whose disk fills up at T_FAULT."""
 
@@ -340,10 +444,60 @@ CASES: dict[str, Case] = {
         LC,
         faults=(OutOfRange("loadcell", 25000.0, T_FAULT, T_CLEAR),),
     ),
-    "encoder_frozen": Case(
+    "encoder_frozen": Case(  # angle and speed stuck: the speed check alone is switched off
         TripCode.ENCODER_FROZEN,
         s.encoder_frozen_s + ENC,
         faults=(StuckValue("encoder", T_FAULT, T_CLEAR),),
+        changes={"safety.encoder_plausibility_deg": 10.0},
+    ),
+    "encoder_stuck_with_speed": Case(  # the same fault: the speed it still reports betrays it
+        TripCode.ENCODER_IMPLAUSIBLE,
+        s.encoder_plausibility_window_s,
+        faults=(StuckValue("encoder", T_FAULT, T_CLEAR),),
+    ),
+    "encoder_replayed": Case(
+        TripCode.ENCODER_IMPLAUSIBLE,
+        ENC,
+        setup=_encoder_replaced(_replay),
+    ),
+    "encoder_frozen_dither": Case(
+        TripCode.ENCODER_FROZEN,
+        s.encoder_frozen_s + ENC,
+        setup=_encoder_replaced(_dither),
+    ),
+    "motion_following": Case(
+        TripCode.MOTION_FOLLOWING,
+        s.motion_following_s + ENC,
+        setup=_encoder_replaced(_creep),
+    ),
+    "plc_second_sender": Case(  # forged AUTO frames with a valid CRC after every real one
+        TripCode.FOREIGN_PLC,
+        0.35,
+        setup=_forge_after_plc(PlcMode.AUTO),
+    ),
+    "plc_rate": Case(  # a second sender at the PLC's rate; the counter check switched off
+        TripCode.FOREIGN_PLC,
+        1.0,
+        changes={"safety.e2e_errors_trip": 1000},
+        setup=_plc_rate_doubled,
+    ),
+    "valve_reboot": Case(
+        TripCode.VALVE_REBOOT,
+        PERIOD,
+        actions=(
+            (
+                T_FAULT,
+                _send_at(
+                    lambda cs: cs.gateway.codecs.heartbeat["valve"].encode(
+                        Heartbeat(
+                            cs.clock.now_ns() * 1e-9,
+                            cs.gateway.codecs.heartbeat["valve"].node_id,
+                            NmtState.BOOTUP,
+                        )
+                    )
+                ),
+            ),
+        ),
     ),
     "overspeed": Case(
         TripCode.OVERSPEED,
@@ -397,6 +551,26 @@ CASES: dict[str, Case] = {
             (T_FAULT, lambda cs, b: cs.panel.set_emergency_stop(True)),
             (T_CLEAR, lambda cs, b: cs.panel.set_emergency_stop(False)),
         ),
+    ),
+    "control_performance": Case(  # supervisor configured to trip; the load cell reads ~0
+        TripCode.CONTROL_PERFORMANCE,
+        2.0 + LC,  # tracking_error_s below, from the first biased load-cell frame
+        changes={
+            "supervisor.trip": True,
+            "supervisor.tracking_error_s": 2.0,
+            "supervisor.tracking_error_t_h": 1800.0,  # above the start-up ramp's lag
+        },
+        faults=(BiasFault("loadcell", -2050.0, T_FAULT, T_CLEAR),),
+    ),
+    "emergency_stop_hidden": Case(  # a forged frame after every real one says AUTO, no e-stop
+        TripCode.EMERGENCY_STOP,
+        0.1,
+        state=State.ESTOP,
+        actions=(
+            (T_FAULT, lambda cs, b: cs.panel.set_emergency_stop(True)),
+            (T_CLEAR, lambda cs, b: cs.panel.set_emergency_stop(False)),
+        ),
+        setup=_forge_after_plc(PlcMode.AUTO),
     ),
     "overrun_streak": Case(
         TripCode.OVERRUN_STREAK,
@@ -594,3 +768,172 @@ def test_missing_bus_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> Non
 def test_every_trip_code_has_a_reliability_case() -> None:
     covered = {case.code for case in CASES.values()} | {TripCode.SOFT_LIMIT}
     assert covered == set(TripCode) - {TripCode.NONE}
+
+
+def test_estop_held_under_forged_frames_is_one_event() -> None:
+    """The panel holds e-stop while a forged frame after every real one says AUTO, no e-stop:
+    ESTOP within 0.1 s + a tick, every command safe, and one e-stop event for the whole hold."""
+    case = CASES["emergency_stop_hidden"]
+    run = scenario(make_cfg(), list(case.faults), list(case.actions), setup=case.setup)
+    held = [r for r in run.reports if T_FAULT + 0.1 + PERIOD <= r.time_s < T_RESET]
+    assert held and all(r.state == State.ESTOP for r in held)
+    assert all(
+        c.current_ma == 0.0 for _, c in run.commands_between(T_FAULT + 0.1 + PERIOD, T_RESET)
+    )
+    estops = [
+        e for e in run.events if e.kind == EventKind.TRIP and e.code == TripCode.EMERGENCY_STOP
+    ]
+    assert len(estops) == 1
+    trips = [e for e in run.events if e.kind == EventKind.TRIP]
+    assert len(trips) == len({e.code for e in trips})  # one event per trip, not per tick
+
+
+def test_forged_auto_never_overrides_a_stop() -> None:
+    """The panel requests STOP; forged AUTO frames (valid CRC, the next counter) follow each
+    real frame: the gateway leaves AUTO within one PLC period and never commands again."""
+    actions: list[tuple[float, Action]] = [
+        (T_STOP, lambda c, b: c.panel.set_mode(PlcMode.STOP)),
+        (T_AUTO, lambda c, b: c.panel.set_mode(PlcMode.AUTO)),
+        (T_FAULT, lambda c, b: c.panel.set_mode(PlcMode.STOP)),
+    ]
+    run = scenario(
+        make_cfg(), actions=actions, standard=False, setup=_forge_after_plc(PlcMode.AUTO)
+    )
+    after = [r for r in run.reports if r.time_s >= T_FAULT + 0.1 + PERIOD]
+    assert after and all(r.state not in (State.AUTO, State.MANUAL) for r in after)
+    assert all(c.current_ma == 0.0 for _, c in run.commands_between(T_FAULT + 0.1 + PERIOD, 1e9))
+    assert any(e.code == TripCode.FOREIGN_PLC for e in run.events if e.kind == EventKind.TRIP)
+
+
+def test_setpoint_above_loadcell_max_is_clamped_with_alarm() -> None:
+    cfg = make_cfg()
+    limit = cfg.safety.loadcell_max_t_h
+    actions: list[tuple[float, Action]] = [
+        (T_STOP, lambda c, b: c.panel.set_mode(PlcMode.STOP)),
+        (T_AUTO, lambda c, b: c.panel.set_mode(PlcMode.AUTO)),
+        (10.0, lambda c, b: c.panel.set_setpoint(12000.0)),
+    ]
+    run = scenario(cfg, actions=actions, standard=False, end_s=16.0)
+    late = [r for r in run.reports if r.time_s > 10.2]
+    assert all(r.setpoint_t_h <= limit for r in run.reports)
+    assert all(r.alarms & Alarm.SETPOINT_CLAMPED for r in late)
+    alarms = [e for e in run.events if e.kind == EventKind.ALARM]
+    assert [e.alarm for e in alarms] == [Alarm.SETPOINT_CLAMPED]
+    assert "12000" in alarms[0].detail
+
+
+def test_plc_loss_with_continue_raises_event_log_and_alarm(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    cfg = make_cfg({"safety.plc_loss_action": "continue"})
+    with caplog.at_level("WARNING", logger="gateway.daemon"):
+        run = scenario(
+            cfg,
+            setup=_plc_commands_stop,
+            end_s=T_CLEAR + 2.0,
+            standard=False,
+            actions=[
+                (T_STOP, lambda c, b: c.panel.set_mode(PlcMode.STOP)),
+                (T_AUTO, lambda c, b: c.panel.set_mode(PlcMode.AUTO)),
+            ],
+        )
+    lost = [r for r in run.reports if T_FAULT + cfg.safety.plc_stale_s + 0.1 < r.time_s < T_CLEAR]
+    assert lost and all(r.state == State.AUTO for r in lost)  # it continues, as configured
+    assert all(r.alarms & Alarm.PLC_LOST for r in lost)
+    raised = [e for e in run.events if e.kind == EventKind.ALARM and e.alarm == Alarm.PLC_LOST]
+    assert len(raised) == 1
+    assert any(e.kind == EventKind.ALARM_CLEARED for e in run.events)
+    assert any("ALARM PLC_LOST" in rec.getMessage() for rec in caplog.records)
+
+
+def test_real_recorder_failure_reaches_events_log_and_alarm_bits(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The real Recorder inside the daemon, its disk full after 20 kB: the write error is one
+    /gateway/events alarm, a log line and the RECORDING_DEGRADED bit (Recorder.failed reads
+    state, it never consumes the events of poll())."""
+    from drivers.valve import ValveStatus
+    from gateway.recording import Recorder, RecordingSettings
+    from gateway.recording.schemas import register_standard_topics
+    from tests.recording.test_failures import Opener
+
+    settings = RecordingSettings(
+        directory=tmp_path,
+        fsync=False,
+        writer="thread",
+        chunk_size_bytes=4096,
+        recover_on_start=False,
+    )
+    rec = Recorder(settings, opener=Opener([20_000]))
+    register_standard_topics(
+        rec,
+        {
+            "encoder": EncoderReading,
+            "loadcell": LoadCellReading,
+            "valve": ValveStatus,
+            "plc": PlcCommand,
+            "heartbeat": Heartbeat,
+        },
+    )
+    events: list[SafetyEvent] = []
+    reports: list[TickReport] = []
+    cfg = make_cfg()
+    with (
+        caplog.at_level("WARNING", logger="gateway.daemon"),
+        cosim(cfg, recorder=rec, on_event=events.append, on_tick=reports.append) as cs,
+    ):
+        rec.start()
+        try:
+            for _ in range(40):  # let the writer thread reach the full disk (wall time)
+                cs.run_for(cs.clock.now_ns() * 1e-9 + 0.5)
+                if any(e.kind == EventKind.ALARM for e in events):
+                    break
+                time.sleep(0.05)
+        finally:
+            rec.stop()
+    alarms = [e for e in events if e.kind == EventKind.ALARM and "write_error" in e.detail]
+    assert alarms, [e.detail for e in events]
+    assert any("recorder write_error" in r.getMessage() for r in caplog.records)
+    assert reports[-1].alarms & Alarm.RECORDING_DEGRADED
+
+
+def test_valve_amplifier_checks_the_command_counter() -> None:
+    """A replayed gateway frame (duplicate counter) and a foreign master are E2E errors at
+    the simulated amplifier, which latches a fault past its tolerance."""
+    seen: dict[str, CoSim] = {}
+    run = scenario(
+        make_cfg(),
+        faults=[CommandInjection(T_FAULT, T_CLEAR, kind="duplicate")],
+        setup=lambda cs, b: seen.setdefault("cs", cs),
+    )
+    counters = seen["cs"].devices.counters
+    assert counters.e2e_errors >= 3 and counters.e2e_faults >= 1
+    assert any(e.code == TripCode.VALVE_FAULT for e in run.events if e.kind == EventKind.TRIP)
+    # before the injection, every gateway frame passed the check
+    assert run.state_at(T_FAULT - 0.5) == State.AUTO
+
+
+def test_supervisor_alarms_when_the_belt_delay_leaves_the_adaptation_range() -> None:
+    """Belt delay 14 s against 7.8 s nominal (the issue's worst case): no trip, but named alarm
+    bits and events tell the operator that control is poor."""
+    cfg = make_cfg(
+        {
+            "sim.belt.delay_s": 14.0,
+            "sim.belt.max_delay_s": 20.0,
+            "sim.geometry.initial_angle_deg": 30.0,
+        }
+    )
+    run = scenario(
+        cfg,
+        end_s=100.0,
+        standard=False,
+        actions=[
+            (T_STOP, lambda c, b: c.panel.set_mode(PlcMode.STOP)),
+            (T_AUTO, lambda c, b: c.panel.set_mode(PlcMode.AUTO)),
+        ],
+    )
+    raised = [e for e in run.events if e.kind == EventKind.ALARM]
+    assert Alarm.ADAPTATION_PINNED in {e.alarm for e in raised}
+    assert "delay estimate" in raised[0].detail
+    assert not [e for e in run.events if e.kind == EventKind.TRIP]
+    assert run.reports[-1].state == State.AUTO and run.reports[-1].alarms & Alarm.ADAPTATION_PINNED

@@ -206,7 +206,7 @@ def test_rejected_records_are_counted_and_surfaced(tmp_path: Path) -> None:
     rec.start()
     rec.record("/not/registered", {"x": 1})
     rec.record(CONTROL_TOPIC, {"tick": 1})  # missing fields
-    rec.record_frame(can.Message(data=b"x" * 8, dlc=300, check=False), "rx", "c")
+    rec.record_frame(can.Message(data=b"x" * 8, dlc=300, check=False), Direction.RX, "c")
     events = rec.poll()
     assert [e.kind for e in events] == ["rejected"] and events[0].count == 3
     assert rec.stats().rejected == 3 and rec.alarm
@@ -241,7 +241,7 @@ def test_lanes_of_exited_threads_are_reused(tmp_path: Path) -> None:
     results: list[int] = []
 
     def once(i: int) -> None:
-        rec.record_frame(can.Message(arbitration_id=i, timestamp=T0_S + i), "rx")
+        rec.record_frame(can.Message(arbitration_id=i, timestamp=T0_S + i), Direction.RX)
         results.append(rec.stats().frames)
         rec.flush()
 
@@ -282,3 +282,25 @@ def test_status_lines_stay_whole_when_the_reader_falls_behind() -> None:
         os.close(r)
     got = [json.loads(line)["i"] for line in bytes(buf).split(b"\n") if line]
     assert got[-1] == -1 and got[:-1] == sorted(got[:-1])  # every line parses, in order
+
+
+def test_disk_full_retries_leave_no_empty_files(
+    settings: RecordingSettings, clocks: tuple[FakeClock, FakeClock]
+) -> None:
+    """A disk with no room at all: every retry fails at the MCAP magic. No 0-byte .mcap file
+    is left behind (``log info`` and ``log recover`` reject them); once there is room, the
+    recording resumes in a good file."""
+    opener = Opener([0, 0, 0])
+    sink = new_sink(settings, clocks, {"x": 1}, opener=opener)
+    assert not sink.open()
+    for _ in range(3):
+        clocks[0].advance_s(settings.retry_interval_s)
+        sink.poll()
+    assert len(opener.opened) == 4 and sink.stats.write_errors == 3
+    lane = LaneEncoder()
+    sink.feed(0, lane.frames(make_frames(50, seed=4)))
+    sink.close()
+    files = sorted(settings.directory.glob("*.mcap"))
+    assert [f for f in files if f.stat().st_size == 0] == []
+    assert files == [opener.opened[-1]]
+    assert sum(1 for _ in RecordingReader(files[0]).frames()) == 50
