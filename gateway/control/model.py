@@ -10,7 +10,8 @@ Boom dynamics G_o
     ``h = 1/sample_rate_hz``, ``expm([[A, B], [0, 0]] h) = [[A_d, B_d], [0, I]]``, so
     ``[[A, B], [0, 0]] = logm([[A_d, B_d], [0, I]]) / h`` (python-control 0.10.2 has no d2c).
     For the shipped model this gives ``(2.274 s + 75.41)/(s^2 + 22.95 s + 505.2)``. The
-    continuous model is then re-discretised with ``control.c2d(..., "zoh")`` for any loop rate.
+    continuous model is then re-discretised with ZOH (as ``control.c2d(..., "zoh")``)
+    for any loop rate.
 
 Output gain k(theta)
     Eq 10 corrected with the boom length L the paper drops:
@@ -293,18 +294,26 @@ class NominalModel:
         num, den = self.arx_polynomials()
         return control.ss(control.tf(num, den, self.identification_period_s))
 
-    def continuous(self) -> control.StateSpace:
-        """Exact ZOH continuous equivalent G_o(s) (deg/s per mA), via logm.
+    def _arx_matrices(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """The ARX model's discrete ``(A, B, C, D)`` in controller canonical form (the
+        realisation ``control.ss(control.tf(...))`` gives without slycot)."""
+        return (
+            np.array([[-self.a1, -self.a0], [1.0, 0.0]]),
+            np.array([[1.0], [0.0]]),
+            np.array([[self.b0, 0.0]]),
+            np.zeros((1, 1)),
+        )
 
-        Raises:
-            ControlError: the ARX model has a pole on the negative real axis (no real
-                continuous ZOH equivalent) or logm fails.
+    def _continuous_matrices(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``(A, B, C, D)`` of the exact ZOH continuous equivalent G_o(s), via logm.
+
+        Only numpy and scipy.linalg: the ``run`` path discretises with this and must not import
+        python-control (which pulls in matplotlib and scipy.signal, ~1 s here, ~80 s in a slow
+        guest).
         """
-        import control
         import scipy.linalg
 
-        sd = self.arx_discrete()
-        ad, bd = np.asarray(sd.A, dtype=float), np.asarray(sd.B, dtype=float)
+        ad, bd, cd, dd = self._arx_matrices()
         poles = np.linalg.eigvals(ad)
         if any(abs(p.imag) < 1e-12 and p.real <= 0.0 for p in poles):
             raise ControlError(
@@ -323,7 +332,18 @@ class NominalModel:
         if np.max(np.abs(np.imag(log))) > 1e-8 * max(1.0, float(np.max(np.abs(log)))):
             raise ControlError("logm of the ZOH augmented matrix is not real")
         log = np.real(log)
-        return control.ss(log[:n, :n], log[:n, n:], np.asarray(sd.C), np.asarray(sd.D))
+        return log[:n, :n], log[:n, n:], cd, dd
+
+    def continuous(self) -> control.StateSpace:
+        """Exact ZOH continuous equivalent G_o(s) (deg/s per mA), via logm.
+
+        Raises:
+            ControlError: the ARX model has a pole on the negative real axis (no real
+                continuous ZOH equivalent) or logm fails.
+        """
+        import control
+
+        return control.ss(*self._continuous_matrices())
 
     def continuous_tf(self) -> control.TransferFunction:
         """G_o(s) as a transfer function (deg/s per mA)."""
@@ -332,21 +352,26 @@ class NominalModel:
         return control.tf(self.continuous())
 
     def discretise(self, rate_hz: float) -> DiscreteBoomModel:
-        """G_o re-discretised with ZOH (``control.c2d``) at ``rate_hz`` (Hz)."""
-        import control
+        """G_o re-discretised with ZOH at ``rate_hz`` (Hz): ``expm([[A, B], [0, 0]] h)``, as
+        ``control.c2d(..., "zoh")`` does, without importing python-control (the ``run`` path)."""
+        import scipy.linalg
 
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ControlError(f"rate must be > 0 Hz (got {rate_hz!r})")
-        sd = control.c2d(self.continuous(), 1.0 / rate_hz, "zoh")
-        a = np.asarray(sd.A, dtype=float)
-        b = np.asarray(sd.B, dtype=float).reshape(-1)
-        c = np.asarray(sd.C, dtype=float).reshape(-1)
-        d = float(np.asarray(sd.D, dtype=float).reshape(-1)[0])
+        ac, bc, c, dm = self._continuous_matrices()
+        n, m = ac.shape[0], bc.shape[1]
+        aug = np.zeros((n + m, n + m))
+        aug[:n, :n] = ac
+        aug[:n, n:] = bc
+        phi = scipy.linalg.expm(aug / rate_hz)
+        a = phi[:n, :n]
+        b = phi[:n, n:].reshape(-1)
+        d = float(dm.reshape(-1)[0])
         return DiscreteBoomModel(
             period_s=1.0 / rate_hz,
             A=tuple(tuple(float(v) for v in row) for row in a),
             B=tuple(float(v) for v in b),
-            C=tuple(float(v) for v in c),
+            C=tuple(float(v) for v in c.reshape(-1)),
             D=d,
         )
 

@@ -190,3 +190,14 @@ def test_invalid_models_are_rejected() -> None:
         NominalModel(a1=-2.5, a0=0.9)
     with pytest.raises(ControlError):
         NominalModel(a1=0.5, a0=0.0).continuous()  # pole at z = -0.5: no real ZOH equivalent
+
+
+@pytest.mark.parametrize("rate_hz", [10.0, 50.0, 200.0])
+def test_discretise_matches_python_control_c2d(model: NominalModel, rate_hz: float) -> None:
+    # discretise() avoids importing python-control (the run path); it must agree with c2d.
+    sd = control.c2d(model.continuous(), 1.0 / rate_hz, "zoh")
+    boom = model.discretise(rate_hz)
+    np.testing.assert_allclose(np.array(boom.A), np.asarray(sd.A), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.array(boom.B), np.asarray(sd.B).reshape(-1), atol=1e-12)
+    np.testing.assert_allclose(np.array(boom.C), np.asarray(sd.C).reshape(-1), atol=1e-12)
+    assert abs(boom.D - float(np.asarray(sd.D).reshape(-1)[0])) <= 1e-12
