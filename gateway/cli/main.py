@@ -15,6 +15,7 @@ SUBCOMMANDS: dict[str, str] = {
     "run": "gateway.cli.run",
     "demo": "gateway.cli.demo",
     "sim": "gateway.cli.sim",
+    "panel": "gateway.cli.panel",
     "tune": "gateway.cli.tune",
     "log": "gateway.cli.log",
     "replay": "gateway.cli.replay",

@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
+from types import FrameType
 
 from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
 
 HELP = "run the simulated reclaimer (encoder, load cell, valve amplifier, PLC panel) on a bus"
+
+#: Exit code after SIGTERM/SIGINT: a requested stop is a clean stop.
+EXIT_STOPPED = 0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run until the duration elapses or Ctrl-C; 0 on success, 2 bad input, 1 bus failure."""
+    """Run until the duration elapses or SIGTERM/SIGINT (a clean stop with the summary, exit
+    0); 2 bad input, 1 bus failure."""
     cfg = load_or_report(args.config)
     if cfg is None:
         return EXIT_BAD_INPUT
@@ -58,16 +65,22 @@ def run(args: argparse.Namespace) -> int:
     except BusError as e:
         print(str(e), file=sys.stderr)
         return 1
+    stop = threading.Event()
+    stopped_by: list[str] = []
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stopped_by.append(signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
     try:
         plant = SimulatedReclaimer(sim_cfg)
         devices = SimDevices(plant, codecs, panel=panel)
-        try:
-            summary = run_realtime(
-                devices, bus, tick_s=sim_cfg.realtime_tick_s, duration_s=args.duration_s
-            )
-        except KeyboardInterrupt:
-            print("interrupted", file=sys.stderr)
-            return 130
+        print(f"sim: running on {bus.channel_info}", flush=True)
+        summary = run_realtime(
+            devices, bus, tick_s=sim_cfg.realtime_tick_s, duration_s=args.duration_s, stop=stop
+        )
     finally:
         bus.shutdown()
     print(
@@ -75,5 +88,7 @@ def run(args: argparse.Namespace) -> int:
         f"{summary.ticks} ticks, {summary.overruns} overruns, "
         f"max lateness {summary.max_lateness_s * 1e3:.2f} ms, "
         f"{devices.counters.commands} valve commands received"
+        + (f", stopped by {stopped_by[0]}" if stopped_by else ""),
+        flush=True,
     )
-    return 0
+    return EXIT_STOPPED
