@@ -57,8 +57,75 @@ def open_bus(
         raise BusError(f"cannot open CAN bus interface={iface!r} channel={chan!r}: {e}") from e
     sock = getattr(bus, "socket", None)
     if isinstance(sock, socket.socket):
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, cfg.receive_buffer_bytes)
-        except OSError as e:
-            log.warning("could not set SO_RCVBUF=%d on %s: %s", cfg.receive_buffer_bytes, chan, e)
+        set_receive_buffer(sock, cfg.receive_buffer_bytes, label=str(chan))
     return bus
+
+
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+RMEM_MAX_PATH = "/proc/sys/net/core/rmem_max"
+
+
+def _rmem_max() -> int | None:
+    try:
+        with open(RMEM_MAX_PATH, encoding="ascii") as f:
+            return int(f.read().strip())
+    except (OSError, ValueError):
+        return None
+
+
+def set_receive_buffer(
+    sock: socket.socket, requested_bytes: int, *, force: bool = True, label: str = ""
+) -> int:
+    """Ask for a receive buffer of ``requested_bytes`` and return what the kernel granted (B).
+
+    With ``force`` SO_RCVBUFFORCE is tried first: it passes ``net.core.rmem_max`` but needs
+    CAP_NET_ADMIN (EPERM otherwise, then plain SO_RCVBUF, which the kernel silently caps at
+    ``rmem_max``). The size is read back (Linux reports twice the usable request, its
+    bookkeeping overhead included) and a warning names the shortfall and the fix when the
+    granted size is smaller than requested.
+    """
+    forced = False
+    if force:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, requested_bytes)
+            forced = True
+        except OSError:
+            forced = False  # no CAP_NET_ADMIN: fall back to the capped request
+    if not forced:
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, requested_bytes)
+        except OSError as e:
+            log.warning("could not set SO_RCVBUF=%d on %s: %s", requested_bytes, label, e)
+    granted = int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    if granted < requested_bytes:
+        rmem = _rmem_max()
+        log.warning(
+            "CAN receive buffer on %s: %d B requested, %d B granted (net.core.rmem_max=%s, "
+            "no CAP_NET_ADMIN for SO_RCVBUFFORCE): a burst can overflow it. Raise the limit "
+            "with `sysctl -w net.core.rmem_max=%d` or run with CAP_NET_ADMIN",
+            label or "socket",
+            requested_bytes,
+            granted,
+            "?" if rmem is None else rmem,
+            requested_bytes,
+        )
+    else:
+        log.info(
+            "CAN receive buffer on %s: %d B granted for %d B requested%s",
+            label or "socket",
+            granted,
+            requested_bytes,
+            " (SO_RCVBUFFORCE)" if forced else "",
+        )
+    return granted
+
+
+def receive_buffer_size(bus: can.BusABC) -> int | None:
+    """The receive buffer the kernel holds for ``bus``'s socket (B), None without a socket."""
+    sock = getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return None
+    try:
+        return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    except OSError:
+        return None

@@ -44,6 +44,7 @@ from gateway.errors import GatewayError, SafetyError
 from gateway.inputs import HEARTBEAT_NODES, Snapshot
 from gateway.loop import Clock, Loop, MonotonicClock, Tick, TickCallbacks, TickStats
 from gateway.receiver import Receiver, ReceiveThread
+from gateway.recording.schemas import RECEIVE_TOPIC
 from gateway.safety import (
     Limits,
     SafetyEvent,
@@ -134,6 +135,9 @@ class TickReport:
     compute_ns: int
     alarms: int
     phase: str = ""
+    rx_overflows: int = 0
+    rx_backlog: int = 0
+    rx_late: int = 0
 
     def as_record(self) -> dict[str, Any]:
         """A plain dict for the recorder."""
@@ -208,9 +212,24 @@ class Gateway:
         self.on_event = on_event
         self.threaded_rx = threaded_rx
         self.channel = str(cfg.bus.channel)
+        sc = cfg.safety
+        late_after = {
+            "encoder": sc.encoder_stale_s,
+            "loadcell": sc.loadcell_stale_s,
+            "valve": sc.valve_stale_s,
+            "plc": sc.plc_stale_s,
+            **{f"heartbeat.{n}": sc.heartbeat_timeout_s for n in HEARTBEAT_NODES},
+        }
         self.receiver = Receiver(
-            self.codecs, self._now_s, self._record_rx if recorder is not None else None
+            self.codecs,
+            self._now_s,
+            self._record_rx if recorder is not None else None,
+            late_after_s=late_after,
         )
+        self._rx_overflows_reported = 0
+        self._rx_overflow_next_s = -math.inf
+        self._receive_key: tuple[object, ...] = ()
+        self._receive_next_s = -math.inf
         self.limits = Limits.from_config(cfg)
         self.safety = SafetyState()
         self.controller = ReclaimController(ReclaimParams.from_config(cfg))
@@ -445,6 +464,58 @@ class Gateway:
             )
         )
 
+    def _record_receive_health(self, force: bool = False) -> None:
+        """/gateway/receive: the receive counters when one changed (at most 1 Hz), or now."""
+        rec = self.recorder
+        if rec is None:
+            return
+        h = self.snapshot.health
+        key: tuple[object, ...] = (h.frames > 0, h.rx_overflows, h.backlog, h.late)
+        key += (h.unknown, h.foreign_commands, h.error_frames)
+        now = self.snapshot.now_s
+        if not force and (key == self._receive_key or now < self._receive_next_s):
+            return
+        self._receive_key = key
+        self._receive_next_s = now + 1.0
+        from drivers.bus import receive_buffer_size
+
+        size = receive_buffer_size(self.bus)
+        rec.record(
+            RECEIVE_TOPIC,
+            {
+                "time_s": now,
+                "frames": h.frames,
+                "rx_overflows": h.rx_overflows,
+                "backlog": h.backlog,
+                "late": h.late,
+                "unknown": h.unknown,
+                "foreign_commands": h.foreign_commands,
+                "error_frames": h.error_frames,
+                "receive_buffer_bytes": -1 if size is None else size,
+            },
+            self.clock.now_ns(),
+        )
+
+    def _report_rx_overflows(self) -> None:
+        """Kernel drops (SO_RXQ_OVFL): logged and recorded as an alarm event, at most once a
+        second with the count since the last report (the total is in every tick record)."""
+        total = self.snapshot.health.rx_overflows
+        now = self.snapshot.now_s
+        if total <= self._rx_overflows_reported or now < self._rx_overflow_next_s:
+            return
+        new = total - self._rx_overflows_reported
+        self._rx_overflows_reported = total
+        self._rx_overflow_next_s = now + 1.0
+        message = (
+            f"the kernel dropped {new} received frame(s) ({total} in all, SO_RXQ_OVFL): the "
+            "socket's receive buffer was full (see bus.receive_buffer_bytes, net.core.rmem_max)"
+        )
+        log.warning("CAN receive: %s", message)
+        state = self.safety.state
+        self._handle_event(
+            SafetyEvent(now, "alarm", TripCode.NONE, state, state, f"rx overflow: {message}")
+        )
+
     def _handle_event(self, event: SafetyEvent) -> None:
         self.counters.events.append(event)
         if event.kind == "trip":
@@ -487,8 +558,13 @@ class Gateway:
             compute_ns=stats.compute_ns,
             alarms=self.alarms(),
             phase=self.control_out.phase.name if self.control_out is not None else "",
+            rx_overflows=self.snapshot.health.rx_overflows,
+            rx_backlog=self.snapshot.health.backlog,
+            rx_late=self.snapshot.health.late,
         )
         self.last_report = report
+        self._report_rx_overflows()
+        self._record_receive_health()
         if self.recorder is not None:
             self.recorder.record("/gateway/control", report.as_record(), stats.wake_ns)
             for event in self.recorder.poll():
@@ -516,6 +592,8 @@ class Gateway:
         except GatewayError as e:
             log.error("could not send the final status: %s", e)
         self._safe_stopped = True
+        self.snapshot = self.receiver.snapshot()
+        self._record_receive_health(force=True)
 
     def _on_exit(self, error: BaseException | None) -> None:
         if error is not None and not isinstance(error, KeyboardInterrupt):

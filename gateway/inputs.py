@@ -1,14 +1,15 @@
 """Latest-value slots and the per-tick snapshot the loop reads.
 
 The receive path (:mod:`gateway.receiver`) fills one :class:`Slot` per device, stamped with
-its receive time on the loop's clock. Once per tick the loop takes one consistent
+its receive time on the loop's clock (by its kernel receive timestamp where there is one).
+Once per tick the loop takes one consistent
 :class:`Snapshot`; inside the loop, errors are values here (a stale slot, an invalid frame),
 never exceptions.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Generic, TypeVar
 
 from drivers.common import Invalid
@@ -31,6 +32,9 @@ class Slot(Generic[R]):
         invalid: the latest invalid frame, if it came after ``value``.
         invalid_streak: invalid frames received since the last valid one.
         count: valid frames received in all.
+        max_gap_s: the longest interval between consecutive valid frames since the previous
+            snapshot, in s: a gap on the wire stays visible even when the receive path read
+            the frames on both sides of it within one tick (a backlog).
     """
 
     value: R | None = None
@@ -38,18 +42,26 @@ class Slot(Generic[R]):
     invalid: Invalid | None = None
     invalid_streak: int = 0
     count: int = 0
+    max_gap_s: float = 0.0
 
     def age_s(self, now_s: float) -> float:
         """Seconds since the latest valid frame (infinite if none)."""
         return float("inf") if self.rx_s is None else now_s - self.rx_s
 
     def updated(self, value: R, rx_s: float) -> Slot[R]:
-        """This slot after a valid frame."""
-        return Slot(value, rx_s, None, 0, self.count + 1)
+        """This slot after a valid frame received at ``rx_s`` (s, loop clock)."""
+        gap = 0.0 if self.rx_s is None else rx_s - self.rx_s
+        return Slot(value, rx_s, None, 0, self.count + 1, max(self.max_gap_s, gap))
 
     def invalidated(self, invalid: Invalid) -> Slot[R]:
         """This slot after an invalid frame."""
-        return Slot(self.value, self.rx_s, invalid, self.invalid_streak + 1, self.count)
+        return Slot(
+            self.value, self.rx_s, invalid, self.invalid_streak + 1, self.count, self.max_gap_s
+        )
+
+    def gap_reset(self) -> Slot[R]:
+        """This slot with its gap window restarted (after a snapshot took it)."""
+        return self if self.max_gap_s == 0.0 else replace(self, max_gap_s=0.0)
 
 
 HEARTBEAT_NODES = ("encoder", "loadcell", "valve", "plc")
@@ -66,6 +78,10 @@ class BusHealth:
         foreign_commands: frames on the gateway's own valve-command COB-ID (another master).
         error_frames: CAN error frames.
         rx_overflows: frames the kernel dropped (SO_RXQ_OVFL), where the interface reports it.
+        backlog: frames already queued when the receive path started (kernel-stamped before
+            it): drained and counted, recorded, never applied to a slot.
+        late: frames older than their device's staleness limit when read (applied with their
+            true, old stamp, so they never count as presence).
         bus_off: the controller reports bus-off / the bus is unusable.
         receiver_failure: why the receive path died, or None while it runs.
     """
@@ -75,6 +91,8 @@ class BusHealth:
     foreign_commands: int = 0
     error_frames: int = 0
     rx_overflows: int = 0
+    backlog: int = 0
+    late: int = 0
     bus_off: bool = False
     receiver_failure: str | None = None
 

@@ -1,5 +1,15 @@
 """The one receive path: frames in, latest-value slots out, stamped with their receive time.
 
+Every reading is timed by its kernel receive timestamp where one exists (socketcan:
+SO_TIMESTAMPNS, python-can's ``msg.timestamp``), by the receive clock only where none does
+(python-can's ``virtual`` bus, simulated time). The kernel stamp is wall-clock
+(CLOCK_REALTIME) while the loop runs on a monotonic clock: at receipt the frame's age on the
+wall clock (``wall_s() - msg.timestamp``) is subtracted from the loop clock, so a frame that
+waited in the socket's queue (a stalled receive thread, a start-up backlog) keeps its true
+age. Frames stamped before the receive path started are the start-up backlog: drained,
+counted and recorded, never applied. A gap between two frames of one device stays visible
+(:attr:`gateway.inputs.Slot.max_gap_s`) even when both were read within one tick.
+
 :class:`Receiver` routes each frame through the codecs into its device's :class:`Slot` under a
 lock; the loop takes one consistent :class:`Snapshot` per tick. It runs two ways:
 
@@ -15,8 +25,10 @@ with each frame (:mod:`gateway.socketcan_rx`); python-can's own receive path can
 from __future__ import annotations
 
 import logging
+import math
 import threading
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Mapping
 from dataclasses import replace
 from typing import Any
 
@@ -43,15 +55,30 @@ class Receiver:
 
     Args:
         codecs: the configuration's codecs.
-        now_s: the loop clock in s; every slot is stamped with it on receipt.
+        now_s: the loop clock in s; every slot is stamped with it on receipt (minus the
+            frame's age by its kernel stamp, where it has one).
         listener: optional callback for every frame (must not block).
+        wall_s: the wall clock in s (CLOCK_REALTIME, what kernel stamps are on); injected in
+            tests with the loop clock.
+        late_after_s: staleness limit per device name (``encoder``, ``heartbeat.plc``...), in s:
+            a frame older than its limit when read is counted in ``BusHealth.late``.
     """
 
     def __init__(
-        self, codecs: Codecs, now_s: Callable[[], float], listener: FrameListener | None = None
+        self,
+        codecs: Codecs,
+        now_s: Callable[[], float],
+        listener: FrameListener | None = None,
+        *,
+        wall_s: Callable[[], float] = time.time,
+        late_after_s: Mapping[str, float] | None = None,
     ) -> None:
         self._codecs = codecs
         self._now_s = now_s
+        self._wall_s = wall_s
+        self._late_after = dict(late_after_s or {})
+        self._start_wall_s: float | None = None
+        self._backlog_open = False
         self._listener = listener
         self._lock = threading.Lock()
         self._encoder: Slot[EncoderReading] = Slot()
@@ -62,9 +89,38 @@ class Receiver:
         self._health = BusHealth()
         self._hb_route = {f"heartbeat.{n}": n for n in HEARTBEAT_NODES}
 
-    def ingest(self, msg: can.Message) -> None:
-        """Route one frame into its slot. Never raises on a frame's content."""
+    def mark_start(self) -> None:
+        """The receive path starts now: kernel-stamped frames from before are the start-up
+        backlog (drained and counted, not acted on)."""
+        self._start_wall_s = self._wall_s()
+        self._backlog_open = True
+
+    def ingest(self, msg: can.Message, *, kernel_stamped: bool = False) -> None:
+        """Route one frame into its slot. Never raises on a frame's content.
+
+        Args:
+            msg: the frame.
+            kernel_stamped: ``msg.timestamp`` is the kernel's receive stamp (wall clock, s);
+                the reading is then timed by it, else by the receive clock.
+        """
         now = self._now_s()
+        age = 0.0
+        stamp = float(msg.timestamp)
+        if kernel_stamped and stamp > 0.0 and math.isfinite(stamp):
+            age = max(0.0, self._wall_s() - stamp)
+            start = self._start_wall_s
+            if start is not None and stamp < start:
+                self._drain_backlog(msg)
+                return
+        if self._backlog_open:
+            self._backlog_open = False
+            if self._health.backlog:
+                log.warning(
+                    "start-up backlog: %d frame(s) queued before the receive path started were "
+                    "drained and counted, not acted on",
+                    self._health.backlog,
+                )
+        rx = now - age
         if msg.is_error_frame:
             with self._lock:
                 self._health = replace(
@@ -75,9 +131,13 @@ class Receiver:
             self._notify(msg, "error", None)
             return
         name, reading = self._codecs.decode(msg)
+        limit = self._late_after.get(name)
+        now = rx
         with self._lock:
             h = self._health
             h = replace(h, frames=h.frames + 1)
+            if limit is not None and age > limit:
+                h = replace(h, late=h.late + 1)
             if name == "unknown":
                 h = replace(h, unknown=h.unknown + 1)
             elif name == "valve_command":
@@ -95,6 +155,13 @@ class Receiver:
                 node = self._hb_route[name]
                 self._heartbeats[node] = _apply(self._heartbeats[node], reading, Heartbeat, now)
             self._health = h
+        self._notify(msg, name, reading)
+
+    def _drain_backlog(self, msg: can.Message) -> None:
+        name, reading = self._codecs.decode(msg) if not msg.is_error_frame else ("error", None)
+        with self._lock:
+            h = self._health
+            self._health = replace(h, frames=h.frames + 1, backlog=h.backlog + 1)
         self._notify(msg, name, reading)
 
     def _notify(self, msg: can.Message, name: str, reading: object) -> None:
@@ -123,10 +190,13 @@ class Receiver:
             self._health = replace(self._health, receiver_failure=reason)
 
     def snapshot(self) -> Snapshot:
-        """One consistent view of every slot, stamped with the loop clock."""
+        """One consistent view of every slot, stamped with the loop clock.
+
+        Each slot's gap window (``max_gap_s``) restarts: the loop takes one snapshot a tick.
+        """
         now = self._now_s()
         with self._lock:
-            return Snapshot(
+            snap = Snapshot(
                 now_s=now,
                 encoder=self._encoder,
                 loadcell=self._loadcell,
@@ -135,6 +205,12 @@ class Receiver:
                 heartbeats=dict(self._heartbeats),
                 health=self._health,
             )
+            self._encoder = self._encoder.gap_reset()
+            self._loadcell = self._loadcell.gap_reset()
+            self._valve = self._valve.gap_reset()
+            self._plc = self._plc.gap_reset()
+            self._heartbeats = {n: s.gap_reset() for n, s in self._heartbeats.items()}
+            return snap
 
     def drain(self, bus: can.BusABC, max_frames: int = 100_000) -> int:
         """Read every frame waiting on ``bus`` without blocking (simulated-time mode).
@@ -192,6 +268,8 @@ class ReceiveThread(threading.Thread):
 
         sock = socketcan_rx.raw_socket_of(self._bus)
         overflow = sock is not None and socketcan_rx.enable_overflow_counter(sock)
+        kernel_stamped = sock is not None  # socketcan: msg.timestamp is SO_TIMESTAMPNS
+        self._receiver.mark_start()
         last_drops = 0
         try:
             while not self._stop_event.is_set():
@@ -203,7 +281,7 @@ class ReceiveThread(threading.Thread):
                 else:
                     msg = self._bus.recv(timeout=self._poll_s)
                 if msg is not None:
-                    self._receiver.ingest(msg)
+                    self._receiver.ingest(msg, kernel_stamped=kernel_stamped)
                 elif self._on_idle is not None:
                     self._on_idle()  # e.g. hand the recorder's batch over while the bus is quiet
                 state = getattr(self._bus, "state", None)

@@ -23,14 +23,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from enum import Enum, IntEnum
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from drivers.plc import PlcMode
 from gateway.inputs import HEARTBEAT_NODES
 
 if TYPE_CHECKING:
     from gateway.config import GatewayConfig, SafetyConfig
-    from gateway.inputs import Snapshot
+    from gateway.inputs import Slot, Snapshot
 
 
 class State(IntEnum):
@@ -271,19 +271,27 @@ def _causes(
     now = snap.now_s
     out: dict[TripCode, str] = {}
 
-    def stale(code: TripCode, name: str, age: float, limit: float) -> None:
+    def stale(code: TripCode, name: str, slot: Slot[Any] | None, limit: float) -> None:
+        # Ages are on kernel receive stamps; a gap between two frames read in one tick counts.
+        age = float("inf") if slot is None else slot.age_s(now)
+        gap = 0.0 if slot is None else slot.max_gap_s
         if age > limit:
             shown = "never received" if math.isinf(age) else f"{age:.3f} s old"
             out[code] = f"{name} {shown} (limit {limit:g} s)"
+        elif gap > limit:
+            out[code] = f"{name}: {gap:.3f} s gap between frames (limit {limit:g} s)"
 
-    stale(TripCode.ENCODER_STALE, "encoder", snap.encoder.age_s(now), s.encoder_stale_s)
-    stale(TripCode.LOADCELL_STALE, "load cell", snap.loadcell.age_s(now), s.loadcell_stale_s)
-    stale(TripCode.VALVE_STALE, "valve status", snap.valve.age_s(now), s.valve_stale_s)
-    stale(TripCode.PLC_STALE, "PLC command", snap.plc.age_s(now), s.plc_stale_s)
+    stale(TripCode.ENCODER_STALE, "encoder", snap.encoder, s.encoder_stale_s)
+    stale(TripCode.LOADCELL_STALE, "load cell", snap.loadcell, s.loadcell_stale_s)
+    stale(TripCode.VALVE_STALE, "valve status", snap.valve, s.valve_stale_s)
+    stale(TripCode.PLC_STALE, "PLC command", snap.plc, s.plc_stale_s)
     for node in lim.heartbeat_nodes:
-        slot = snap.heartbeats.get(node)
-        age = float("inf") if slot is None else slot.age_s(now)
-        stale(_HEARTBEAT_CODE[node], f"{node} heartbeat", age, s.heartbeat_timeout_s)
+        stale(
+            _HEARTBEAT_CODE[node],
+            f"{node} heartbeat",
+            snap.heartbeats.get(node),
+            s.heartbeat_timeout_s,
+        )
 
     # Invalid frames: a streak of them, or a valid value that cannot be physical.
     enc, lc = snap.encoder, snap.loadcell

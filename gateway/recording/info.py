@@ -18,6 +18,7 @@ import numpy as np
 
 from gateway.recording.canframe import FRAMES_TOPIC
 from gateway.recording.reader import RecordingReader
+from gateway.recording.schemas import RECEIVE_HEALTH_SCHEMA, RECEIVE_TOPIC
 from gateway.recording.sink import RECORDER_STATUS_SCHEMA, STATUS_TOPIC
 
 __all__ = ["RecordingInfo", "TopicInfo", "format_info", "inspect_recording"]
@@ -67,6 +68,9 @@ class RecordingInfo:
     drop_events: int
     gap_s: float
     extra: dict[str, Any] = field(default_factory=dict)
+    receive: dict[str, Any] | None = None
+    """The last /gateway/receive message: the gateway's kernel drop (SO_RXQ_OVFL), start-up
+    backlog and late-frame counters, and its granted receive buffer."""
 
 
 def inspect_recording(path: Path, gap_s: float = 1.0) -> RecordingInfo:
@@ -76,6 +80,7 @@ def inspect_recording(path: Path, gap_s: float = 1.0) -> RecordingInfo:
     seqs: dict[int, list[int]] = {}
     status: dict[str, Any] | None = None
     drop_events = 0
+    receive: bytes | None = None
     frames_cid: int | None = None
     for ch, m in reader.messages():
         t = times.get(ch.id)
@@ -87,6 +92,8 @@ def inspect_recording(path: Path, gap_s: float = 1.0) -> RecordingInfo:
         t.append(m.log_time)
         if ch.id == frames_cid:
             seqs[ch.id].append(m.sequence)
+        if ch.topic == RECEIVE_TOPIC:
+            receive = m.data
         if ch.topic == STATUS_TOPIC:
             st = RECORDER_STATUS_SCHEMA.decode(m.data)
             if st["reason"] == "drops":
@@ -145,6 +152,7 @@ def inspect_recording(path: Path, gap_s: float = 1.0) -> RecordingInfo:
         recorder_status=status,
         drop_events=drop_events,
         gap_s=gap_s,
+        receive=None if receive is None else RECEIVE_HEALTH_SCHEMA.decode(receive),
     )
 
 
@@ -193,6 +201,15 @@ def format_info(info: RecordingInfo) -> str:
             f"{st['lost_write_error']} write_errors={st['write_errors']} "
             f"drop_events={info.drop_events}"
             + (f" last_error={st['last_error']!r}" if st["last_error"] else "")
+        )
+    if info.receive is not None:
+        r = info.receive
+        size = r["receive_buffer_bytes"]
+        lines.append(
+            f"receive:   kernel_dropped={r['rx_overflows']} (SO_RXQ_OVFL) "
+            f"startup_backlog={r['backlog']} late={r['late']} frames={r['frames']} "
+            f"unknown={r['unknown']} foreign_commands={r['foreign_commands']} "
+            f"error_frames={r['error_frames']} rcvbuf={'?' if size < 0 else size} B"
         )
     rec = info.metadata.get("reclaimer_gateway.recovery")
     if rec:

@@ -26,6 +26,8 @@ __all__ = [
     "CONTROL_TICK_SCHEMA",
     "CONTROL_TOPIC",
     "EVENTS_TOPIC",
+    "RECEIVE_HEALTH_SCHEMA",
+    "RECEIVE_TOPIC",
     "SAFETY_EVENT_SCHEMA",
     "device_topic",
     "register_standard_topics",
@@ -72,6 +74,25 @@ SAFETY_EVENT_SCHEMA: Final = MessageSchema(
 )
 
 
+RECEIVE_TOPIC: Final = "/gateway/receive"
+
+RECEIVE_HEALTH_SCHEMA: Final = MessageSchema(
+    "reclaimer_msgs/msg/ReceiveHealth",
+    [
+        Field("time_s", "float64", "gateway clock [s]"),
+        Field("frames", "uint64", "frames received, total"),
+        Field("rx_overflows", "uint64", "frames the kernel dropped (SO_RXQ_OVFL), total"),
+        Field("backlog", "uint64", "start-up backlog frames drained, not acted on, total"),
+        Field("late", "uint64", "frames older than their staleness limit when read, total"),
+        Field("unknown", "uint64", "frames with unknown ids, total"),
+        Field("foreign_commands", "uint64", "frames on the gateway's own command id, total"),
+        Field("error_frames", "uint64", "CAN error frames, total"),
+        Field("receive_buffer_bytes", "int64", "SO_RCVBUF granted by the kernel, -1 unknown [B]"),
+    ],
+    doc="The receive path's counters, recorded when one changes (at most 1 Hz) and at stop.",
+)
+
+
 def device_topic(name: str) -> str:
     """``/devices/<name>`` for a device name such as ``encoder``."""
     return f"/devices/{name}"
@@ -87,5 +108,6 @@ def register_standard_topics(
     """
     recorder.register(CONTROL_TOPIC, CONTROL_TICK_SCHEMA)
     recorder.register(EVENTS_TOPIC, SAFETY_EVENT_SCHEMA)
+    recorder.register(RECEIVE_TOPIC, RECEIVE_HEALTH_SCHEMA)
     for name, cls in (device_readings or {}).items():
         recorder.register_dataclass(device_topic(name), cls)
