@@ -6,7 +6,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint bench venv clean
+.PHONY: demo test test-quick test-hil lint bench venv clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,8 +19,18 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m gateway demo $(DEMO_ARGS)
 
+# Everything: the unit/integration suite, then the hil suite on a real kernel vcan bus
+# (natively, or in a QEMU guest, or skipped; the last line says which and why).
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not hil" $(PYTEST_ARGS)
+	PY=$(PY) tests/hil/run-hil
+
+# Everything but hil (for development).
+test-quick: $(STAMP)
+	$(PY) -m pytest -q -m "not hil" $(PYTEST_ARGS)
+
+test-hil: $(STAMP)
+	PY=$(PY) tests/hil/run-hil
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check gateway drivers tests bench
