@@ -44,7 +44,6 @@ from gateway.errors import GatewayError, SafetyError
 from gateway.inputs import HEARTBEAT_NODES, Snapshot
 from gateway.loop import Clock, Loop, MonotonicClock, Tick, TickCallbacks, TickStats
 from gateway.receiver import Receiver, ReceiveThread
-from gateway.recording.schemas import RECEIVE_TOPIC
 from gateway.safety import (
     Limits,
     SafetyEvent,
@@ -478,6 +477,7 @@ class Gateway:
         self._receive_key = key
         self._receive_next_s = now + 1.0
         from drivers.bus import receive_buffer_size
+        from gateway.recording.schemas import RECEIVE_TOPIC
 
         size = receive_buffer_size(self.bus)
         rec.record(

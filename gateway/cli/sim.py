@@ -31,6 +31,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--no-panel", action="store_true", help="do not simulate the PLC / operator panel"
     )
+    parser.add_argument(
+        "--density-step",
+        action="append",
+        default=[],
+        metavar="AT_S:FACTOR",
+        help="multiply the material density by FACTOR at AT_S s of simulated time (repeatable)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,6 +57,16 @@ def run(args: argparse.Namespace) -> int:
     from drivers.codecs import build_codecs
     from gateway.errors import BusError, DriverError
     from gateway.sim.devices import SimDevices
+    from gateway.sim.faults import DensityStep, FaultSchedule
+
+    faults = FaultSchedule()
+    for spec in args.density_step:
+        try:
+            at_s, factor = (float(v) for v in spec.split(":"))
+            faults.add(DensityStep(at_s=at_s, factor=factor))
+        except ValueError as e:
+            print(f"--density-step {spec!r}: {e} (expected AT_S:FACTOR)", file=sys.stderr)
+            return EXIT_BAD_INPUT
     from gateway.sim.plant import SimulatedReclaimer
     from gateway.sim.realtime import run_realtime
 
@@ -75,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     try:
-        plant = SimulatedReclaimer(sim_cfg)
+        plant = SimulatedReclaimer(sim_cfg, faults)
         devices = SimDevices(plant, codecs, panel=panel)
         print(f"sim: running on {bus.channel_info}", flush=True)
         summary = run_realtime(

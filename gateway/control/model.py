@@ -304,16 +304,19 @@ class NominalModel:
             np.zeros((1, 1)),
         )
 
-    def _continuous_matrices(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """``(A, B, C, D)`` of the exact ZOH continuous equivalent G_o(s), via logm.
+    def _zoh_log(self) -> tuple[FloatArray, int]:
+        """``logm([[A_d, B_d], [0, I]]) / h`` (the continuous ``[[A, B], [0, 0]]``) and ``n``.
 
-        Only numpy and scipy.linalg: the ``run`` path discretises with this and must not import
-        python-control (which pulls in matplotlib and scipy.signal, ~1 s here, ~80 s in a slow
-        guest).
+        By eigendecomposition in numpy when the augmented matrix is diagonalisable and well
+        conditioned (the ARX model's distinct poles and 1): the ``run`` path discretises with
+        this and must not import python-control (matplotlib, scipy.signal) or scipy.linalg
+        (~1 s here together, ~80 s in a slow guest). Otherwise scipy.linalg.logm.
+
+        Raises:
+            ControlError: a pole on the non-positive real axis (no real continuous ZOH
+                equivalent), or logm fails.
         """
-        import scipy.linalg
-
-        ad, bd, cd, dd = self._arx_matrices()
+        ad, bd, _, _ = self._arx_matrices()
         poles = np.linalg.eigvals(ad)
         if any(abs(p.imag) < 1e-12 and p.real <= 0.0 for p in poles):
             raise ControlError(
@@ -325,13 +328,27 @@ class NominalModel:
         aug[:n, :n] = ad
         aug[:n, n:] = bd
         aug[n:, n:] = np.eye(m)
-        try:
-            log = scipy.linalg.logm(aug) / self.identification_period_s
-        except (ValueError, np.linalg.LinAlgError) as e:
-            raise ControlError(f"logm of the ZOH augmented matrix failed: {e}") from e
+        h = self.identification_period_s
+        lam, vec = np.linalg.eig(aug)
+        gaps = np.abs(lam[:, None] - lam[None, :]) + np.eye(len(lam))
+        log: npt.NDArray[Any]
+        if np.min(gaps) > 1e-6 and np.linalg.cond(vec) < 1e6:
+            log = vec @ np.diag(np.log(lam.astype(complex))) @ np.linalg.inv(vec) / h
+        else:  # repeated or nearly repeated eigenvalues: the general algorithm
+            import scipy.linalg
+
+            try:
+                log = scipy.linalg.logm(aug) / h
+            except (ValueError, np.linalg.LinAlgError) as e:
+                raise ControlError(f"logm of the ZOH augmented matrix failed: {e}") from e
         if np.max(np.abs(np.imag(log))) > 1e-8 * max(1.0, float(np.max(np.abs(log)))):
             raise ControlError("logm of the ZOH augmented matrix is not real")
-        log = np.real(log)
+        return np.real(log), n
+
+    def _continuous_matrices(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """``(A, B, C, D)`` of the exact ZOH continuous equivalent G_o(s), via logm."""
+        log, n = self._zoh_log()
+        _, _, cd, dd = self._arx_matrices()
         return log[:n, :n], log[:n, n:], cd, dd
 
     def continuous(self) -> control.StateSpace:
@@ -353,17 +370,22 @@ class NominalModel:
 
     def discretise(self, rate_hz: float) -> DiscreteBoomModel:
         """G_o re-discretised with ZOH at ``rate_hz`` (Hz): ``expm([[A, B], [0, 0]] h)``, as
-        ``control.c2d(..., "zoh")`` does, without importing python-control (the ``run`` path)."""
-        import scipy.linalg
-
+        ``control.c2d(..., "zoh")`` does, without python-control or scipy (the ``run`` path):
+        numpy's eigendecomposition, or scipy.linalg.expm for a defective matrix."""
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ControlError(f"rate must be > 0 Hz (got {rate_hz!r})")
-        ac, bc, c, dm = self._continuous_matrices()
-        n, m = ac.shape[0], bc.shape[1]
-        aug = np.zeros((n + m, n + m))
-        aug[:n, :n] = ac
-        aug[:n, n:] = bc
-        phi = scipy.linalg.expm(aug / rate_hz)
+        log, n = self._zoh_log()
+        _, _, c, dm = self._arx_matrices()
+        aug = np.zeros_like(log)
+        aug[:n, :] = log[:n, :]
+        lam, vec = np.linalg.eig(aug / rate_hz)
+        gaps = np.abs(lam[:, None] - lam[None, :]) + np.eye(len(lam))
+        if np.min(gaps) > 1e-9 and np.linalg.cond(vec) < 1e6:
+            phi = np.real(vec @ np.diag(np.exp(lam)) @ np.linalg.inv(vec))
+        else:
+            import scipy.linalg
+
+            phi = scipy.linalg.expm(aug / rate_hz)
         a = phi[:n, :n]
         b = phi[:n, n:].reshape(-1)
         d = float(dm.reshape(-1)[0])

@@ -9,9 +9,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 
-#: Top-level packages and submodules the daemon must never load: they cost ~1 s on this host
-#: and 70-90 s in a slow guest before the first status frame.
-FORBIDDEN = ("control", "matplotlib", "scipy.signal", "scipy.optimize", "slycot")
+#: Packages the daemon must never load: python-control (with matplotlib and scipy.signal)
+#: costs ~1 s on this host and 70-90 s in a slow guest before the first status frame, and
+#: scipy.linalg alone ~1 s here (the ZOH discretisation uses numpy instead).
+FORBIDDEN = ("control", "matplotlib", "scipy", "slycot")
 
 _PROBE = """
 import json, sys, threading
