@@ -97,6 +97,7 @@ recording:                    # MCAP flight recorder
   flush_interval_s: 1.0       # close a chunk at least this often, s (the most a crash loses)
   queue_depth: 65536          # bounded queue loop -> writer, records (overflow is counted, alarmed)
   on_write_error: keep_controlling  # on disk full / write error: keep_controlling | trip
+  writer_start_timeout_s: 30.0              # how long start-up waits for the writer process to open its file, s
 
 sim:                          # the simulated reclaimer (the TRUE plant; may differ from plant:)
   seed: 1                       # seed of every random draw (pile, noise)

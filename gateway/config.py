@@ -436,6 +436,12 @@ class RecordingConfig(_Section):
         WriteErrorAction.KEEP_CONTROLLING,
         description="on disk-full or write error: 'keep_controlling' or 'trip'",
     )
+    writer_start_timeout_s: float = Field(
+        30.0,
+        gt=0.0,
+        le=600.0,
+        description="how long start-up waits for the writer process to open its file, in s",
+    )
 
 
 class GatewayConfig(_Section):

@@ -831,7 +831,7 @@ def open_recorder(cfg: GatewayConfig, *, start: bool = True, **overrides: Any) -
         },
     )
     if start:
-        rec.start()
+        rec.start(timeout_s=cfg.recording.writer_start_timeout_s)
     return rec
 
 

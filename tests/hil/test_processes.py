@@ -40,9 +40,13 @@ from tests.hil.conftest import (
     wait_until,
 )
 
+#: Each scenario waits on real processes in real time; in a TCG guest a process start alone
+#: takes minutes (the suite-wide 300 s would cut the first test short).
+pytestmark = pytest.mark.timeout(900)
+
 RECORDINGS = ROOT / "logs" / "hil" / "recordings"
 #: Density step of the simulated material (sim time s, factor): a disturbance to reject.
-DENSITY_STEP = (150.0, 1.15)
+DENSITY_STEP = (360.0, 1.15)
 SETTLE_TOL = 0.06  # |mean rate - set-point| / set-point over the settle window
 SETTLE_WINDOW_S = 10.0
 
