@@ -27,7 +27,7 @@ dbc:                          # frame layouts
 
 loop:                         # the deterministic control loop
   rate_hz: 10.0               # hil: 10 Hz; at 50 Hz the guest overruns (p99 ~100 ms compute)
-  switch_interval_s: 0.0005   # GIL switch interval during the loop, s (CPython's 0.005 costs ~30x p99 lateness)
+  switch_interval_s: null     # hil: CPython's default; a 0.5 ms GIL switch thrashes a slow guest's CPUs
   realtime:                   # each option off by default
     sched_fifo_priority: null # SCHED_FIFO priority 1..99 (needs CAP_SYS_NICE); null = off
     cpu_affinity: null        # list of CPUs to pin to, e.g. [1]; null = off
@@ -77,16 +77,16 @@ safety:                       # interlocks; every trip latches until a reset onc
   soft_limit_min_deg: -55.0   # slew soft limit, low side, deg (inside plant.arc_min_deg)
   soft_limit_max_deg: 55.0    # slew soft limit, high side, deg (inside plant.arc_max_deg)
   overspeed_deg_s: 1.5        # |omega| that trips, deg/s
-  encoder_stale_s: 5.0        # hil: the guest sim sends in bursts ~2 s apart; 5 s is > 2 bursts
-  loadcell_stale_s: 5.0       # hil: as encoder_stale_s
-  valve_stale_s: 5.0          # hil: as encoder_stale_s
-  plc_stale_s: 5.0            # hil: as encoder_stale_s (the panel is a Python process too)
-  heartbeat_timeout_s: 5.0    # hil: as encoder_stale_s
+  encoder_stale_s: 10.0       # hil: a loaded TCG guest runs the sim in bursts seconds apart (measured: 2-5 s)
+  loadcell_stale_s: 10.0      # hil: as encoder_stale_s
+  valve_stale_s: 10.0         # hil: as encoder_stale_s
+  plc_stale_s: 10.0           # hil: as encoder_stale_s (the panel is a Python process too)
+  heartbeat_timeout_s: 10.0   # hil: as encoder_stale_s
   plc_loss_action: trip       # on PLC heartbeat loss: trip | standby | continue
-  encoder_frozen_s: 8.0       # hil: a burst-paced encoder looks frozen between bursts
+  encoder_frozen_s: 15.0      # hil: a burst-paced encoder looks frozen between bursts
   encoder_frozen_current_ma: 1.0  # |command| above which the boom must move, mA
   valve_following_error_ma: 1.0   # |set-point - actual| counted as a following error, mA
-  valve_following_s: 5.0      # hil: the valve status lags by up to one burst
+  valve_following_s: 10.0     # hil: the valve status lags by up to one burst
   loadcell_max_t_h: 8000.0    # measured rate above this is out of range, t/h
   loadcell_min_t_h: -200.0    # measured rate below this is out of range, t/h
   overrun_streak_ticks: 100   # hil: a TCG guest stalls whole processes for seconds; timing is benchmarked, not tested here
@@ -157,7 +157,7 @@ sim:                          # the simulated reclaimer (the TRUE plant; may dif
   valve_amp:                    # servo-valve amplifier
     current_limit_ma: 10.0      # magnitude limit of the coil current, in mA
     current_loop_time_constant_s: 0.002  # first-order lag of the current loop, in s
-    watchdog_timeout_s: 5.0     # hil: the gateway's commands arrive in bursts in the guest
+    watchdog_timeout_s: 10.0    # hil: the gateway's commands arrive in bursts in the guest
     watchdog_latches_fault: false  # a watchdog expiry latches a fault (needs FaultReset) instead of merely disabling
   devices:                      # CAN transmit rates
     encoder_rate_hz: 20.0       # hil: fewer frames for a slow guest; still 2x the loop

@@ -10,8 +10,8 @@ and exact frame matches; latencies are printed, with loose bounds only.
 
 from __future__ import annotations
 
+import shutil
 import signal
-import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -20,7 +20,6 @@ from pathlib import Path
 import can
 import pytest
 
-from drivers.bus import set_receive_buffer
 from drivers.codecs import Codecs, build_codecs
 from drivers.plc import GatewayStatus, GatewayStatus2
 from drivers.valve import ValveCommand
@@ -49,6 +48,8 @@ RECORDINGS = ROOT / "logs" / "hil" / "recordings"
 DENSITY_STEP = (360.0, 1.15)
 SETTLE_TOL = 0.06  # |mean rate - set-point| / set-point over the settle window
 SETTLE_WINDOW_S = 10.0
+#: candump writes its log through stdio: line-buffer it so the tests see frames promptly.
+_LINEBUF = ["stdbuf", "-oL"] if shutil.which("stdbuf") else []
 
 
 @dataclass(frozen=True)
@@ -62,35 +63,32 @@ class Frame:
 
 @dataclass
 class Monitor:
-    """Every frame on the bus, with its kernel stamp, read by a thread of this process."""
+    """Every frame on the bus with its kernel stamp, read from the candump witness's log
+    (no Python receive loop competing for a slow guest's CPUs)."""
 
     channel: str
     codecs: Codecs
+    log: Path
     frames: list[Frame] = field(default_factory=list)
-    lock: threading.Lock = field(default_factory=threading.Lock)
-
-    def __post_init__(self) -> None:
-        self.bus = can.Bus(interface="socketcan", channel=self.channel, ignore_config=True)
-        set_receive_buffer(self.bus.socket, 8 << 20)  # type: ignore[attr-defined]
-        self._stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, name="monitor", daemon=True)
-        self.thread.start()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            m = self.bus.recv(timeout=0.2)
-            if m is not None:
-                with self.lock:
-                    self.frames.append(Frame(m.timestamp, m.arbitration_id, bytes(m.data)))
-
-    def close(self) -> None:
-        self._stop.set()
-        self.thread.join(5.0)
-        self.bus.shutdown()
+    _offset: int = 0
+    _partial: bytes = b""
 
     def snapshot(self, since: float = 0.0) -> list[Frame]:
-        with self.lock:
-            return [f for f in self.frames if f.t >= since]
+        try:
+            with open(self.log, "rb") as f:
+                f.seek(self._offset)
+                chunk = f.read()
+        except FileNotFoundError:
+            chunk = b""
+        self._offset += len(chunk)
+        data = self._partial + chunk
+        lines = data.split(b"\n")
+        self._partial = lines.pop()
+        self.frames.extend(_candump(b"\n".join(lines).decode(errors="replace")))
+        return [f for f in self.frames if f.t >= since]
+
+    def close(self) -> None:
+        pass
 
     def statuses(self, since: float = 0.0) -> list[tuple[float, GatewayStatus]]:
         out = []
@@ -177,12 +175,16 @@ def rig(vcan: str) -> Iterator[Rig]:
     if RECORDINGS.exists():
         for f in RECORDINGS.glob("*"):
             f.unlink()
-    monitor = Monitor(vcan, codecs)
+    for tool in ("candump", "chrt"):
+        if shutil.which(tool) is None:
+            pytest.skip(f"{tool} not installed (apt-get install can-utils util-linux)")
+    before = link_counters(vcan)
+    witness = procs.start(
+        "candump",
+        ["chrt", "-f", "10", *_LINEBUF, "candump", "-d", "-r", str(8 << 20), "-L", vcan],
+    )
+    monitor = Monitor(vcan, codecs, witness.log)
     try:
-        before = link_counters(vcan)
-        witness = procs.start(
-            "candump", ["chrt", "-f", "10", "candump", "-d", "-r", str(8 << 20), "-L", vcan]
-        )
         cfgp = str(HIL_CONFIG)
         at, factor = DENSITY_STEP
         sim = procs.cli("sim", "sim", "--config", cfgp, "--density-step", f"{at}:{factor}")
