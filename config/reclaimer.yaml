@@ -48,11 +48,11 @@ plant:                        # the nominal model the controller is designed on
 
 controller:                   # Smith predictor + PID primary (gains: t/h error -> mA)
   kp_ma_per_t_h: 0.0           # proportional gain, mA per t/h (tuned: reclaimer-gateway tune)
-  ki_ma_per_t_h_s: 0.001483    # integral gain, mA per (t/h s) (tuned)
-  kd_ma_s_per_t_h: 0.000101    # derivative gain, mA s per t/h (tuned)
-  derivative_filter_s: 0.5348  # derivative filter time constant, s (tuned)
+  ki_ma_per_t_h_s: 0.001102    # integral gain, mA per (t/h s) (tuned)
+  kd_ma_s_per_t_h: 0.0001082   # derivative gain, mA s per t/h (tuned)
+  derivative_filter_s: 0.5846  # derivative filter time constant, s (tuned)
   setpoint_weight: 1.0        # set-point weight b on the proportional term, 0..1
-  antiwindup_tracking_s: 0.1842  # back-calculation tracking time constant, s (tuned; > 0.74 s winds up)
+  antiwindup_tracking_s: 0.2478  # back-calculation tracking time constant, s (tuned; > 0.99 s winds up)
   setpoint_ramp_t_h_s: 50.0   # set-point ramp limit, t/h per s
   current_limit_ma: 10.0      # valve current command limit (magnitude), mA
   current_slew_ma_s: 20.0     # valve current command slew-rate limit, mA/s

@@ -255,19 +255,19 @@ class ControllerConfig(_Section):
 
     kp_ma_per_t_h: float = Field(0.0, ge=0.0, le=1.0, description="proportional gain, mA per t/h")
     ki_ma_per_t_h_s: float = Field(
-        0.001483, gt=0.0, le=1.0, description="integral gain, mA per (t/h * s)"
+        0.001102, gt=0.0, le=1.0, description="integral gain, mA per (t/h * s)"
     )
     kd_ma_s_per_t_h: float = Field(
-        0.000101, ge=0.0, le=1.0, description="derivative gain, mA * s per t/h"
+        0.0001082, ge=0.0, le=1.0, description="derivative gain, mA * s per t/h"
     )
     derivative_filter_s: float = Field(
-        0.5348, gt=0.0, le=10.0, description="time constant of the derivative filter, in s"
+        0.5846, gt=0.0, le=10.0, description="time constant of the derivative filter, in s"
     )
     setpoint_weight: float = Field(
         1.0, ge=0.0, le=1.0, description="set-point weight b on the proportional term (0..1)"
     )
     antiwindup_tracking_s: float = Field(
-        0.1842, gt=0.0, le=100.0, description="back-calculation tracking time constant, in s"
+        0.2478, gt=0.0, le=100.0, description="back-calculation tracking time constant, in s"
     )
     setpoint_ramp_t_h_s: float = Field(
         50.0, gt=0.0, le=10_000.0, description="maximum set-point rate of change, in t/h per s"

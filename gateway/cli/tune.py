@@ -1,7 +1,9 @@
 """``reclaimer-gateway tune --config F``: tune the PID primary for the config's nominal model.
 
 Prints the gains (rounded down to 4 significant digits, as they would go into the YAML), the worst
-robust value max|T_o Delta| of the rounded gains and the frequency where it occurs, the ITAE of
+robust value max|T_o Delta| of the rounded gains over the whole delay-mismatch interval and the
+lag mismatch around ``plant.measurement_lag_s``, with the frequency, delay mismatch and true lag
+structure where it occurs, the ITAE of
 the nominal step response and its step metrics, and a ``controller:`` snippet for the config.
 """
 
@@ -90,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
             delay_mismatch_s=args.delay_mismatch_s,
             step_t_h=args.step_t_h,
             seed=args.seed,
+            measurement_lag_s=float(cfg.plant.measurement_lag_s),
         )
         g = result.gains
         rounded = replace(
@@ -102,7 +105,13 @@ def run(args: argparse.Namespace) -> int:
             ),
             antiwindup_tracking_s=_sig(result.recommended_tracking_s),
         )
-        check = robust_check_pid(rounded, model, result.theta_op_deg, result.delay_mismatch_s)
+        check = robust_check_pid(
+            rounded,
+            model,
+            result.theta_op_deg,
+            result.delay_mismatch_s,
+            measurement_lag_s=result.measurement_lag_s,
+        )
     except ControlError as e:
         print(f"tune: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -117,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
     )
     out.write(
         f"# design: max|T_o Delta| <= {result.margin:g}, Delta = Eq 32 (z^+k) with a "
-        f"delay mismatch of +-{result.delay_mismatch_s:.4g} s; current limit "
+        f"delay mismatch anywhere in +-{result.delay_mismatch_s:.4g} s, modelled lag "
+        f"{result.measurement_lag_s:g} s against its split into two lags; current limit "
         f"{rounded.current_limit_ma:g} mA for a {args.step_t_h:g} t/h step\n"
     )
     out.write(f"kp_ma_per_t_h: {rg.kp_ma_per_t_h:.4g}\n")
@@ -127,6 +137,9 @@ def run(args: argparse.Namespace) -> int:
     out.write(f"antiwindup_tracking_s: {rounded.antiwindup_tracking_s:.4g}\n")
     out.write(f"worst_robust_margin: {check.worst:.4f}  # max|T_o Delta| (< 1 required)\n")
     out.write(f"worst_at_rad_s: {check.omega_worst_rad_s:.4g}\n")
+    out.write(f"worst_at_delay_mismatch_s: {check.delay_worst_s:.4g}  # true minus nominal delay\n")
+    lags = ", ".join(f"{t:.4g}" for t in check.true_lags_worst_s)
+    out.write(f"worst_at_true_lags_s: [{lags}]  # vs modelled {result.measurement_lag_s:g} s\n")
     out.write(
         f"itae_t_h_s2: {step.itae_t_h_s2:.4g}  # nominal delay-free step "
         f"({step.itae_norm_s2:.4g} s^2 per unit step)\n"

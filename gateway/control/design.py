@@ -28,8 +28,16 @@ Uncertainty Delta
     (all poles outside the unit circle, see :func:`eq32_polynomials`). With the ``z^{+k}``
     reading the denominator is Eq 28's ``z^2 - 0.2592 z + 0.2166`` times a second-order factor
     and the numerator coefficients sum to zero (no DC error: the gain of Eq 28 is exact), so
-    ``Delta_G = N_32(z) / (b0 z F(z))``. The default takes the larger of ``+dT`` and ``-dT``
-    at each frequency. Eq 32 says nothing above its Nyquist frequency (15/2 Hz, 47.1 rad/s), so
+    ``Delta_G = N_32(z) / (b0 z F(z))``. The bound covers the whole delay interval
+    ``-D <= dT <= D``, not only its ends: ``|exp(-j omega dT) c - 1|`` peaks where the phase
+    of ``c exp(-j omega dT)`` is pi, which for ``omega D`` beyond the phase of ``c`` lies
+    inside the interval (with the gains shipped before this bound, ``dT = +0.195 s`` of a
+    +-0.39 s interval gave max|T_o Delta| = 0.513 at 24.5 rad/s while both ends gave < 0.5);
+    :func:`delay_interval_uncertainty` finds that maximum exactly. With a modelled
+    measurement lag ``L_model = 1/(1 + tau s)`` the true lag may be belt spreading and the
+    transmitter filter in series (:func:`default_true_lags`), so ``Delta`` also carries
+    ``L_true / L_model``; :func:`uncertainty_bound` takes the worst lag case per frequency.
+    Eq 32 says nothing above its Nyquist frequency (15/2 Hz, 47.1 rad/s), so
     the criterion is evaluated on ``(1e-3, 47.1)`` rad/s (or the loop's Nyquist if lower).
 
 Tuner
@@ -46,6 +54,7 @@ Tuner
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -68,6 +77,11 @@ EQ32_SAMPLE_RATE_HZ = 15.0
 EQ31_GAINS = (10.3, 0.17, 20.2)
 #: Lowest frequency of the default design grid, rad/s.
 OMEGA_MIN_RAD_S = 1e-3
+#: Points of the frequency grid the tuner and the robust check use (log-spaced, ~0.5 %
+#: apart); the check refines around its worst point.
+CHECK_POINTS = 2000
+#: Relative tightening of the tuner's bound on the grid (covers a peak between grid points).
+GRID_MARGIN_REL = 1e-3
 
 
 # ----------------------------------------------------------------------------- Eq 32
@@ -120,15 +134,151 @@ def delay_mismatch_uncertainty(
     )
 
 
-def default_uncertainty(
-    model: NominalModel, omega_rad_s: FloatArray, delay_mismatch_s: float
-) -> FloatArray:
-    """|Delta(j omega)| from Eq 32 and a delay mismatch of +-``delay_mismatch_s`` (s)."""
-    dg = eq32_multiplicative_uncertainty(model, omega_rad_s)
-    return np.maximum(
-        delay_mismatch_uncertainty(dg, omega_rad_s, delay_mismatch_s),
-        delay_mismatch_uncertainty(dg, omega_rad_s, -delay_mismatch_s),
+def lag_response(omega_rad_s: FloatArray, lags_s: Sequence[float]) -> ComplexArray:
+    """``prod 1/(1 + j omega tau)`` over the first-order lags ``lags_s`` (s); 1 for none."""
+    w = np.asarray(omega_rad_s, dtype=float)
+    out = np.ones(w.shape, dtype=np.complex128)
+    for tau in lags_s:
+        out = out / (1.0 + 1j * w * float(tau))
+    return out
+
+
+def default_true_lags(measurement_lag_s: float, splits: int = 6) -> tuple[tuple[float, ...], ...]:
+    """The lag structures a modelled single lag of ``measurement_lag_s`` (s) may really be.
+
+    The measurement lag is belt spreading in series with the transmitter filter: two first-order
+    lags whose sum the single modelled lag matches. The cases are the split ``(f tau, (1-f) tau)``
+    for ``f`` from 1 (no mismatch: one lag) down to 1/2 (two equal lags, the largest mismatch)
+    in ``splits`` steps. No lag (``measurement_lag_s = 0``) gives the single case ``()``.
+    """
+    tau = float(measurement_lag_s)
+    if not tau > 0.0:
+        return ((),)
+    cases: list[tuple[float, ...]] = [(tau,)]
+    for i in range(1, splits + 1):
+        f = 1.0 - 0.5 * i / splits
+        cases.append((f * tau, (1.0 - f) * tau))
+    return tuple(cases)
+
+
+def delay_interval_uncertainty(
+    multiplier: ComplexArray, omega_rad_s: FloatArray, delay_mismatch_s: float
+) -> tuple[FloatArray, FloatArray]:
+    """``max |exp(-j omega dT) c - 1|`` over the whole interval ``-D <= dT <= D`` (exact).
+
+    ``c = multiplier`` (dimensionless, per frequency) is the true/nominal ratio of everything
+    but the delay, ``D = delay_mismatch_s`` (s, >= 0). With ``c = r exp(j alpha)`` and
+    ``phi = omega dT``, ``|r exp(j(alpha - phi)) - 1|`` is largest where ``alpha - phi`` is
+    closest to pi: the value is ``1 + r`` if ``phi* = alpha - pi`` (wrapped) lies in
+    ``[-omega D, omega D]``, else the larger of the two ends. So the interior worst case is
+    found exactly, with no delay grid. Returns ``(|Delta|, dT)``: the bound per frequency and
+    the delay mismatch (s) where it is reached.
+    """
+    d = float(delay_mismatch_s)
+    if not (d >= 0.0 and math.isfinite(d)):
+        raise ControlError(f"delay mismatch must be a finite number >= 0 s (got {d!r})")
+    w = np.asarray(omega_rad_s, dtype=float)
+    c = np.asarray(multiplier, dtype=np.complex128)
+    r = np.abs(c)
+    span = w * d
+    phi_star = np.angle(c) - math.pi
+    phi_star = (phi_star + math.pi) % (2.0 * math.pi) - math.pi  # wrapped to [-pi, pi)
+    inside = np.abs(phi_star) <= span
+    lo = np.abs(np.exp(1j * span) * c - 1.0)  # dT = -D: exp(-j omega dT) = exp(+j omega D)
+    hi = np.abs(np.exp(-1j * span) * c - 1.0)  # dT = +D
+    ends = np.maximum(lo, hi)
+    value = np.where(inside, 1.0 + r, ends)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dt_inside = np.where(w > 0, phi_star / np.where(w > 0, w, 1.0), 0.0)
+    dt = np.where(inside, dt_inside, np.where(hi >= lo, d, -d))
+    return np.asarray(value, dtype=float), np.asarray(dt, dtype=float)
+
+
+@dataclass(frozen=True, eq=False)
+class UncertaintyBound:
+    """``|Delta(j omega)|`` over a delay interval and a set of lag mismatches.
+
+    ``delta_mag``: the bound per frequency (dimensionless); ``delay_s``: the delay mismatch
+    (true minus nominal, s) where it is reached; ``true_lags_s``: the true lag structure
+    (time constants, s) where it is reached; ``model_lag_s``: the modelled lag (s);
+    ``delay_mismatch_s``: the half-width D of the interval (s).
+    """
+
+    omega_rad_s: FloatArray
+    delta_mag: FloatArray
+    delay_s: FloatArray
+    true_lags_s: tuple[tuple[float, ...], ...]
+    model_lag_s: float
+    delay_mismatch_s: float
+
+
+def uncertainty_bound(
+    model: NominalModel,
+    omega_rad_s: FloatArray,
+    delay_mismatch_s: float,
+    *,
+    measurement_lag_s: float = 0.0,
+    true_lags_s: Sequence[Sequence[float]] | None = None,
+) -> UncertaintyBound:
+    """|Delta| from Eq 32, every delay mismatch in ``[-D, D]`` and every lag case.
+
+    ``Delta = exp(-j omega dT) (1 + Delta_G) L_true / L_model - 1`` with ``L_model`` the
+    modelled first-order lag ``measurement_lag_s`` (s) and ``L_true`` each structure of
+    ``true_lags_s`` (default :func:`default_true_lags`). The delay interval is covered exactly
+    (:func:`delay_interval_uncertainty`), the lag cases by their maximum.
+    """
+    w = np.asarray(omega_rad_s, dtype=float)
+    cases = (
+        default_true_lags(measurement_lag_s)
+        if true_lags_s is None
+        else tuple(tuple(float(t) for t in c) for c in true_lags_s)
     )
+    if not cases:
+        raise ControlError("need at least one true lag case")
+    for c in (*cases, (measurement_lag_s,)):
+        if any(not (t >= 0.0 and math.isfinite(t)) for t in c):
+            raise ControlError(f"lag time constants must be finite and >= 0 s (got {c!r})")
+    one_plus = 1.0 + eq32_multiplicative_uncertainty(model, w)
+    l_model = lag_response(w, (measurement_lag_s,) if measurement_lag_s > 0 else ())
+    best = np.full(w.shape, -1.0)
+    best_dt = np.zeros(w.shape)
+    best_case = np.zeros(w.shape, dtype=int)
+    for i, case in enumerate(cases):
+        mag, dt = delay_interval_uncertainty(
+            one_plus * lag_response(w, case) / l_model, w, delay_mismatch_s
+        )
+        better = mag > best
+        best = np.where(better, mag, best)
+        best_dt = np.where(better, dt, best_dt)
+        best_case = np.where(better, i, best_case)
+    return UncertaintyBound(
+        omega_rad_s=w,
+        delta_mag=np.asarray(best, dtype=float),
+        delay_s=np.asarray(best_dt, dtype=float),
+        true_lags_s=tuple(cases[int(i)] for i in best_case),
+        model_lag_s=float(measurement_lag_s),
+        delay_mismatch_s=float(delay_mismatch_s),
+    )
+
+
+def default_uncertainty(
+    model: NominalModel,
+    omega_rad_s: FloatArray,
+    delay_mismatch_s: float,
+    *,
+    measurement_lag_s: float = 0.0,
+    true_lags_s: Sequence[Sequence[float]] | None = None,
+) -> FloatArray:
+    """|Delta(j omega)| from Eq 32 and every delay mismatch in ``[-D, +D]``, D =
+    ``delay_mismatch_s`` (s), and the lag mismatch of :func:`uncertainty_bound` (none by
+    default)."""
+    return uncertainty_bound(
+        model,
+        omega_rad_s,
+        delay_mismatch_s,
+        measurement_lag_s=measurement_lag_s,
+        true_lags_s=true_lags_s,
+    ).delta_mag
 
 
 # ----------------------------------------------------------------------------- loop algebra
@@ -239,7 +389,10 @@ class RobustCheck:
 
     ``omega_rad_s`` (rad/s), ``t_mag`` = |T_o|, ``delta_mag`` = |Delta|, ``t_delta`` =
     |T_o||Delta| (< 1 required), ``slack`` = 1/|Delta| - |T_o| (> 0 required; +inf where
-    Delta = 0); ``worst`` = max t_delta at ``omega_worst_rad_s``.
+    Delta = 0); ``worst`` = max t_delta at ``omega_worst_rad_s``. When the check was made
+    against an :class:`UncertaintyBound`, ``delay_worst_s`` is the delay mismatch (true minus
+    nominal, s) and ``true_lags_worst_s`` the true lag structure (s) of the worst case, and
+    ``delay_mismatch_s`` the half-width of the delay interval covered (s); else 0, () and 0.
     """
 
     omega_rad_s: FloatArray
@@ -249,6 +402,9 @@ class RobustCheck:
     slack: FloatArray
     worst: float
     omega_worst_rad_s: float
+    delay_worst_s: float = 0.0
+    true_lags_worst_s: tuple[float, ...] = ()
+    delay_mismatch_s: float = 0.0
 
     @property
     def satisfied(self) -> bool:
@@ -279,19 +435,51 @@ def robust_check(
     )
 
 
+def robust_check_bound(t: ComplexArray | FloatArray, bound: UncertaintyBound) -> RobustCheck:
+    """Eq 18 against an :class:`UncertaintyBound`; the result names the worst delay and lags."""
+    check = robust_check(t, bound.delta_mag, bound.omega_rad_s)
+    i = int(np.argmax(check.t_delta))
+    return replace(
+        check,
+        delay_worst_s=float(bound.delay_s[i]),
+        true_lags_worst_s=bound.true_lags_s[i],
+        delay_mismatch_s=bound.delay_mismatch_s,
+    )
+
+
 def robust_check_pid(
     params: PidParams,
     model: NominalModel,
     theta_op_deg: float,
     delay_mismatch_s: float,
     omega_rad_s: FloatArray | None = None,
+    *,
+    measurement_lag_s: float = 0.0,
+    true_lags_s: Sequence[Sequence[float]] | None = None,
 ) -> RobustCheck:
-    """Eq 18 for the PID ``params`` on the nominal loop against the default uncertainty."""
-    w = design_frequencies(1.0 / params.period_s) if omega_rad_s is None else omega_rad_s
+    """Eq 18 for the PID ``params`` on the nominal loop against the default uncertainty over
+    the whole delay interval ``[-delay_mismatch_s, +delay_mismatch_s]`` (s) and the lag
+    mismatch of :func:`uncertainty_bound` (``measurement_lag_s``, s: the modelled lag).
+
+    The default grid (:func:`design_frequencies` with ``CHECK_POINTS`` points) is refined
+    around its worst point, so a narrow peak between grid points is not missed.
+    """
     loop = nominal_loop(params, model, theta_op_deg)
-    return robust_check(
-        loop.complementary_sensitivity(w), default_uncertainty(model, w, delay_mismatch_s), w
-    )
+
+    def at(w: FloatArray) -> RobustCheck:
+        bound = uncertainty_bound(
+            model, w, delay_mismatch_s, measurement_lag_s=measurement_lag_s, true_lags_s=true_lags_s
+        )
+        return robust_check_bound(loop.complementary_sensitivity(w), bound)
+
+    if omega_rad_s is not None:
+        return at(np.asarray(omega_rad_s, dtype=float))
+    w = design_frequencies(1.0 / params.period_s, CHECK_POINTS)
+    coarse = at(w)
+    i = int(np.argmax(coarse.t_delta))
+    local = np.linspace(w[max(i - 1, 0)], w[min(i + 1, w.size - 1)], 201)
+    fine = at(np.unique(np.concatenate([w, local])))
+    return fine
 
 
 # ----------------------------------------------------------------------------- step response
@@ -375,7 +563,8 @@ class TuneResult:
     ``params``: the PID with the tuned gains (kp mA per t/h, ki mA per (t/h s), kd mA s per
     t/h, Tf s); ``robust``: Eq 18 check against the design uncertainty; ``step``: the nominal
     step response; ``margin``: the bound on max|T_o Delta| used; ``delay_mismatch_s``: the
-    design delay mismatch (s); ``theta_op_deg``: linearisation angle (deg);
+    design delay mismatch: half-width of the interval covered (s); ``measurement_lag_s``: the
+    modelled lag the lag mismatch was taken around (s); ``theta_op_deg``: linearisation angle (deg);
     ``plant_gain_t_h_per_ma``: static gain of P_o (t/h per mA); ``evaluations``: objective
     evaluations. ``params.antiwindup_tracking_s`` is set to :attr:`recommended_tracking_s`.
     """
@@ -388,6 +577,7 @@ class TuneResult:
     theta_op_deg: float
     plant_gain_t_h_per_ma: float
     evaluations: int
+    measurement_lag_s: float = 0.0
 
     @property
     def gains(self) -> PidGains:
@@ -441,14 +631,17 @@ def tune(
     maxiter: int = 60,
     popsize: int = 12,
     max_filter_s: float = 10.0,
+    measurement_lag_s: float = 0.0,
+    true_lags_s: Sequence[Sequence[float]] | None = None,
 ) -> TuneResult:
     """Tune kp, ki, kd, Tf of ``template`` (period, set-point weight, current limit kept).
 
     Minimises the ITAE of the nominal primary loop's response to a ``step_t_h`` (t/h) step
     over ``horizon_s`` (s) subject to stability, ``max |T_o Delta| <= margin`` (Delta from
-    Eq 32 and a delay mismatch ``delay_mismatch_s``, default 5 % of the nominal delay, s)
-    and peak current <= ``template.current_limit_ma`` (mA), and settling (2 %) within the
-    horizon. Deterministic for a ``seed``.
+    Eq 32, every delay mismatch in ``[-delay_mismatch_s, +delay_mismatch_s]``, default 5 % of
+    the nominal delay, s, and the lag mismatch of :func:`uncertainty_bound` around the modelled
+    ``measurement_lag_s``, s) and peak current <= ``template.current_limit_ma`` (mA), and
+    settling (2 %) within the horizon. Deterministic for a ``seed``.
 
     Raises:
         ControlError: the step needs more than the current limit in steady state, or no
@@ -460,8 +653,11 @@ def tune(
         raise ControlError("margin must be > 0")
     dT = 0.05 * model.delay_s if delay_mismatch_s is None else delay_mismatch_s
     rate = 1.0 / template.period_s
-    w = design_frequencies(rate)
-    delta = default_uncertainty(model, w, dT)
+    w = design_frequencies(rate, CHECK_POINTS)
+    bound = uncertainty_bound(
+        model, w, dT, measurement_lag_s=measurement_lag_s, true_lags_s=true_lags_s
+    )
+    delta = bound.delta_mag
     pnum, pden = plant_polynomials(model, rate, theta_op_deg)
     k_static = float(np.sum(pnum) / np.sum(pden))  # t/h per mA
     if not k_static > 0:
@@ -482,6 +678,9 @@ def tune(
     ]
     # The lowest half decade of the kp and kd ranges means "off" (exactly 0).
     off_below = (bounds[0][0] + 0.5, bounds[2][0] + 0.5)
+    # The grid's bound is a hair tighter than the margin: the final check refines the grid
+    # around its worst point, where the true peak may sit between two grid frequencies.
+    grid_margin = margin * (1.0 - GRID_MARGIN_REL)
     count = 0
 
     def evaluate(x: FloatArray) -> tuple[float, PidParams, LoopPolynomials]:
@@ -493,7 +692,7 @@ def tune(
             return 1e9 * (1.0 + rho), params, loop
         worst = float(np.max(np.abs(loop.complementary_sensitivity(w)) * delta))
         m = step_metrics(loop, step_t_h, horizon_s)
-        penalty = max(0.0, worst / margin - 1.0) + max(0.0, m.peak_current_ma / limit - 1.0)
+        penalty = max(0.0, worst / grid_margin - 1.0) + max(0.0, m.peak_current_ma / limit - 1.0)
         if not math.isfinite(m.settling_s):  # not settled within the horizon
             penalty += 1.0
         if penalty > 0:
@@ -532,7 +731,14 @@ def tune(
             f"no PID gains meet max|T_o Delta| <= {margin:g} and the current limit "
             f"{limit:g} mA for a {step_t_h:g} t/h step"
         )
-    robust = robust_check(loop.complementary_sensitivity(w), delta, w)
+    robust = robust_check_pid(
+        params,
+        model,
+        theta_op_deg,
+        dT,
+        measurement_lag_s=measurement_lag_s,
+        true_lags_s=true_lags_s,
+    )
     params = replace(params, antiwindup_tracking_s=recommended_tracking_s(params, k_static))
     return TuneResult(
         params=params,
@@ -543,6 +749,7 @@ def tune(
         theta_op_deg=theta_op_deg,
         plant_gain_t_h_per_ma=k_static,
         evaluations=count,
+        measurement_lag_s=measurement_lag_s,
     )
 
 
@@ -555,18 +762,24 @@ __all__ = [
     "RobustCheck",
     "StepMetrics",
     "TuneResult",
+    "UncertaintyBound",
+    "default_true_lags",
     "default_uncertainty",
+    "delay_interval_uncertainty",
     "delay_mismatch_uncertainty",
     "design_frequencies",
     "eq32_multiplicative_uncertainty",
     "eq32_polynomials",
+    "lag_response",
     "loop_polynomials",
     "nominal_loop",
     "pid_polynomials",
     "plant_polynomials",
     "recommended_tracking_s",
     "robust_check",
+    "robust_check_bound",
     "robust_check_pid",
     "step_metrics",
     "tune",
+    "uncertainty_bound",
 ]

@@ -24,6 +24,8 @@ def test_prints_gains_that_meet_the_margin(capsys: pytest.CaptureFixture[str]) -
         "derivative_filter_s",
         "worst_robust_margin",
         "worst_at_rad_s",
+        "worst_at_delay_mismatch_s",
+        "worst_at_true_lags_s",
         "itae_t_h_s2",
     ):
         assert key in out
@@ -39,8 +41,17 @@ def test_prints_gains_that_meet_the_margin(capsys: pytest.CaptureFixture[str]) -
         )
     )
     model = NominalModel.from_config(cfg)
-    check = robust_check_pid(params, model, 45.0, 0.05 * model.delay_s)
+    lag = cfg.plant.measurement_lag_s
+    check = robust_check_pid(params, model, 45.0, 0.05 * model.delay_s, measurement_lag_s=lag)
     assert check.worst == pytest.approx(out["worst_robust_margin"], abs=1e-4)
+    assert abs(out["worst_at_delay_mismatch_s"]) <= 0.05 * model.delay_s + 1e-9
+    assert check.omega_worst_rad_s == pytest.approx(out["worst_at_rad_s"], rel=1e-3)
+    # The config's gains are the ones tune prints: the shipped gains meet the bound over the
+    # whole interval and the lag mismatch.
+    shipped = robust_check_pid(
+        PidParams.from_config(cfg), model, 45.0, 0.05 * model.delay_s, measurement_lag_s=lag
+    )
+    assert shipped.worst <= 0.5
 
 
 def test_bad_config_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -12,16 +12,20 @@ import pytest
 from gateway.control.design import (
     EQ31_GAINS,
     TuneResult,
+    default_true_lags,
     default_uncertainty,
+    delay_interval_uncertainty,
     delay_mismatch_uncertainty,
     design_frequencies,
     eq32_multiplicative_uncertainty,
     eq32_polynomials,
+    lag_response,
     nominal_loop,
     robust_check,
     robust_check_pid,
     step_metrics,
     tune,
+    uncertainty_bound,
 )
 from gateway.control.model import NominalModel
 from gateway.control.pid import PidGains, PidParams
@@ -162,3 +166,83 @@ def test_paper_eq31_gains_are_unusable_with_the_15hz_model(
     fastest = min(stable)
     assert fastest > 300.0
     assert fastest > 100.0 * tuned.step.settling_s
+
+
+#: The PID gains shipped before the bound covered the whole delay interval (kp, ki, kd, Tf).
+PRE_INTERVAL_GAINS = (0.0, 0.001483, 0.000101, 0.5348)
+
+
+def test_interval_bound_is_the_brute_force_maximum_over_the_delay(model: NominalModel) -> None:
+    """The exact interval maximum equals a dense delay grid's, and is reached at the reported
+    delay; the two ends alone can be far below it."""
+    w = design_frequencies(50.0, 400)
+    dg = eq32_multiplicative_uncertainty(model, w)
+    d = 0.39
+    got, at = delay_interval_uncertainty(1.0 + dg, w, d)
+    grid = np.linspace(-d, d, 4001)
+    brute = np.max([delay_mismatch_uncertainty(dg, w, x) for x in grid], axis=0)
+    assert np.all(got >= brute - 1e-12)
+    np.testing.assert_allclose(got, brute, atol=2e-5)
+    assert np.all(np.abs(at) <= d + 1e-12)
+    reached = np.abs(np.exp(-1j * w * at) * (1.0 + dg) - 1.0)
+    np.testing.assert_allclose(reached, got, rtol=1e-12)
+    ends = default_uncertainty(model, w, 0.0)  # no delay error: the interval can only add
+    assert np.all(got >= ends - 1e-12)
+    assert np.max(got - np.maximum(*(delay_mismatch_uncertainty(dg, w, s) for s in (d, -d)))) > 0.1
+
+
+def test_interval_check_catches_the_interior_worst_case(model: NominalModel) -> None:
+    """The pre-interval gains passed at dT = +-0.39 s but reach 0.513 at dT = +0.195 s,
+    24.5 rad/s; the interval check finds it (the reported dT is one of the equivalent
+    delays, dT + 2 pi k / omega, inside the interval)."""
+    kp, ki, kd, tf = PRE_INTERVAL_GAINS
+    params = template_params().with_gains(PidGains(kp, ki, kd, tf))
+    w = design_frequencies(50.0, 2000)
+    t = np.abs(nominal_loop(params, model, 45.0).complementary_sensitivity(w))
+    dg = eq32_multiplicative_uncertainty(model, w)
+    ends = max(float(np.max(t * delay_mismatch_uncertainty(dg, w, s))) for s in (0.39, -0.39))
+    assert ends < 0.5
+    interior = float(np.max(t * delay_mismatch_uncertainty(dg, w, 0.195)))
+    assert interior > 0.51
+    check = robust_check_pid(params, model, 45.0, 0.39)
+    assert check.worst >= interior - 1e-9 and check.worst > 0.51
+    assert check.omega_worst_rad_s == pytest.approx(24.5, abs=0.3)
+    wrapped = (check.delay_worst_s - 0.195) * check.omega_worst_rad_s / (2 * math.pi)
+    assert abs(wrapped - round(wrapped)) < 0.02
+    assert check.delay_mismatch_s == 0.39
+
+
+def test_lag_mismatch_cases_and_bound(model: NominalModel) -> None:
+    cases = default_true_lags(0.7)
+    assert cases[0] == (0.7,) and cases[-1] == pytest.approx((0.35, 0.35))
+    assert all(sum(c) == pytest.approx(0.7) for c in cases)
+    assert default_true_lags(0.0) == ((),)
+    w = design_frequencies(50.0, 300)
+    same = uncertainty_bound(model, w, 0.2, measurement_lag_s=0.7, true_lags_s=[(0.7,)])
+    np.testing.assert_allclose(same.delta_mag, default_uncertainty(model, w, 0.2), rtol=1e-12)
+    split = uncertainty_bound(model, w, 0.2, measurement_lag_s=0.7, true_lags_s=[(0.5, 0.2)])
+    ratio = lag_response(w, (0.5, 0.2)) / lag_response(w, (0.7,))
+    direct, _ = delay_interval_uncertainty(
+        (1.0 + eq32_multiplicative_uncertainty(model, w)) * ratio, w, 0.2
+    )
+    np.testing.assert_allclose(split.delta_mag, direct, rtol=1e-12)
+    both = uncertainty_bound(model, w, 0.2, measurement_lag_s=0.7, true_lags_s=[(0.7,), (0.5, 0.2)])
+    np.testing.assert_allclose(both.delta_mag, np.maximum(same.delta_mag, split.delta_mag))
+    with pytest.raises(ControlError):
+        uncertainty_bound(model, w, -0.1)
+    with pytest.raises(ControlError):
+        uncertainty_bound(model, w, 0.1, measurement_lag_s=0.7, true_lags_s=[(-0.1,)])
+
+
+def test_shipped_gains_hold_the_margin_over_the_interval_and_lags(model: NominalModel) -> None:
+    from gateway.config import DEFAULT_CONFIG_PATH, load_config
+
+    cfg = load_config(DEFAULT_CONFIG_PATH)
+    check = robust_check_pid(
+        PidParams.from_config(cfg),
+        NominalModel.from_config(cfg),
+        45.0,
+        cfg.controller.design_delay_mismatch_s,
+        measurement_lag_s=cfg.plant.measurement_lag_s,
+    )
+    assert check.worst <= cfg.controller.design_margin
