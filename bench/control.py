@@ -6,7 +6,7 @@ named wall), frequency in rad/s, IAE in (t/h) s; |T_o Delta| is dimensionless.
 Plant
     Every closed loop runs in simulated time against the nonlinear simulator
     (:class:`gateway.sim.plant.SimulatedReclaimer`: hydraulic slew drive, pile, belt, load
-    cell, encoder) through :func:`gateway.control.closedloop.run_closed_loop` at the shipped
+    cell, encoder) through :func:`gateway.sim.closedloop.run_closed_loop` at the shipped
     loop rate, the load cell read at its 20 Hz frame rate. The true belt delay is 5 % longer
     than the nominal one (``sim.belt.delay_s = 1.05 plant.delay_s``); the belt's spreading lag
     and the transmitter filter come on top, as on the machine.
@@ -14,7 +14,7 @@ Plant
 Eq 32 inserted into the plant (controllers "+eq32")
     Additively on the slew speed: ``omega + G_Delta(s) i``, ``G_Delta(s)`` being the exact ZOH
     continuous equivalent of Eq 32 (read ``z^{+k}``; sampled at 15 Hz it *is* Eq 32), i the
-    valve current (``speed_perturbation`` of :func:`~gateway.control.closedloop.run_closed_loop`).
+    valve current (``speed_perturbation`` of :func:`~gateway.sim.closedloop.run_closed_loop`).
     The encoder reads the perturbed speed and angle, and the rate cut at the perturbed speed
     reaches the load cell through the belt and the transmitter (superposition through copies
     of those linear parts); the hydraulics and the pile do not see it. So the current -> speed
@@ -44,12 +44,12 @@ Controllers
     the linear nominal model with the delay (``k(45 deg) G_o(z) z^-390`` at 50 Hz) for minimum
     ITAE with <= 10 % overshoot (differential evolution over kp, ki, kd, Tf plus a Nelder-Mead
     polish; responses by ``lfilter``); it runs as the daemon's controller with a null
-    prediction model (:func:`~gateway.control.closedloop.without_predictor`: same limits,
+    prediction model (:func:`~gateway.sim.closedloop.without_predictor`: same limits,
     anti-windup, bumpless transfer and sequencer). ``ideal_sp``: the shipped primary on the
     linearised truth - the simulator's drive linearised at 2000 t/h and 45 deg (Jacobian of
     the full hydraulic model plus the amplifier's current loop, 5 states), the true delay, the
     true k(theta) and the exact belt and transmitter lags on the delayed branch
-    (:class:`~gateway.control.closedloop.LaggedPredictionAdapter`). ``robust_sp``: the shipped
+    (:class:`~gateway.sim.closedloop.LaggedPredictionAdapter`). ``robust_sp``: the shipped
     configuration as the daemon runs it. Step only: two diagnostics (the shipped predictor
     with the true delay, with the linearised drive), and a sweep of primaries tuned by
     :func:`gateway.control.design.tune` on the nominal model with ``max|T_o Delta| <= 1, 2``
@@ -89,18 +89,6 @@ import numpy as np
 import numpy.typing as npt
 
 from gateway.config import GatewayConfig, load_config, parse_config
-from gateway.control.closedloop import (
-    ClosedLoopTrace,
-    Eq32Plant,
-    LaggedPredictionAdapter,
-    ReclaimAdapter,
-    Sample,
-    eq32_plant,
-    first_order_lags,
-    run_closed_loop,
-    with_params,
-    without_predictor,
-)
 from gateway.control.design import (
     LoopPolynomials,
     default_uncertainty,
@@ -112,6 +100,18 @@ from gateway.control.model import DelaySpec, DiscreteBoomModel, NominalModel
 from gateway.control.pid import PidGains, PidParams
 from gateway.control.reclaim import ReclaimController, ReclaimParams
 from gateway.control.smith import SmithParams
+from gateway.sim.closedloop import (
+    ClosedLoopTrace,
+    Eq32Plant,
+    LaggedPredictionAdapter,
+    ReclaimAdapter,
+    Sample,
+    eq32_plant,
+    first_order_lags,
+    run_closed_loop,
+    with_params,
+    without_predictor,
+)
 from gateway.sim.config import SimConfig
 from gateway.sim.faults import DensityStep, FaultSchedule
 from gateway.sim.plant import SimulatedReclaimer

@@ -40,7 +40,8 @@ Why the paper's theta term of C_o(s) is not in the primary loop
 Delay line
     The nominal delay ``delay_s`` at the loop period ``h`` is ``n + f`` ticks with integer ``n``
     and fraction ``0 <= f < 1``; the delayed value is ``(1 - f) x[k-n] + f x[k-n-1]``
-    (linear interpolation).
+    (linear interpolation). The line is a ring buffer written in place (O(1) per tick; a
+    copied buffer costs O(delay ticks), 140-190 us per tick at 1 kHz with a long delay).
 """
 
 from __future__ import annotations
@@ -165,31 +166,132 @@ class DelaySpec:
         return self.ticks + 2
 
 
-@dataclass(frozen=True)
-class DelayLineState:
-    """Past inputs of a delay line, oldest first, newest last (same unit as the input)."""
+class DelayRing:
+    """Fixed-size ring of past samples, mutated in place (O(1) per push).
 
-    buffer: tuple[float, ...]
+    ``data[head]`` is the newest sample, ``data[(head - k) % size]`` the one ``k`` pushes
+    older. ``version`` counts pushes; a :class:`DelayLineState` remembers the version it was
+    made at, so a state that has already been advanced cannot silently be advanced again.
+    """
+
+    __slots__ = ("data", "head", "version")
+
+    def __init__(self, size: int, fill: float) -> None:
+        if size < 1:
+            raise ControlError(f"delay ring needs at least 1 sample (got {size})")
+        self.data = [float(fill)] * size
+        self.head = 0
+        self.version = 0
+
+    @property
+    def size(self) -> int:
+        """Number of samples kept."""
+        return len(self.data)
+
+    def push(self, x: float) -> None:
+        """Enter the newest sample, dropping the oldest."""
+        self.head = (self.head + 1) % len(self.data)
+        self.data[self.head] = x
+        self.version += 1
+
+    def ago(self, k: int) -> float:
+        """The sample ``k`` pushes older than the newest (``0 <= k < size``)."""
+        return self.data[(self.head - k) % len(self.data)]
+
+    def oldest_first(self) -> tuple[float, ...]:
+        """All samples, oldest first (O(size): for inspection, not for the loop)."""
+        n = len(self.data)
+        return tuple(self.data[(self.head + 1 + i) % n] for i in range(n))
+
+    def copy(self) -> DelayRing:
+        """An independent copy (same contents and version)."""
+        other = DelayRing(1, 0.0)
+        other.data = list(self.data)
+        other.head = self.head
+        other.version = self.version
+        return other
+
+
+@dataclass(frozen=True, eq=False)
+class DelayLineState:
+    """Past inputs of a delay line: a :class:`DelayRing` and the push count it was made at.
+
+    Stepping is O(1): :func:`delay_line_step` writes into the ring in place and returns a new
+    state; the state it was given is then *spent* and stepping it again raises (use
+    :meth:`fork` first to branch a simulation). Units: those of the input.
+    """
+
+    ring: DelayRing
+    version: int = 0
+
+    @property
+    def buffer(self) -> tuple[float, ...]:
+        """Past inputs, oldest first, newest last (O(n), for inspection)."""
+        return self.ring.oldest_first()
+
+    @property
+    def current(self) -> bool:
+        """True while this state is the ring's latest (it may be stepped)."""
+        return self.version == self.ring.version
+
+    def fork(self) -> DelayLineState:
+        """An independent copy of a current state (O(n)); both may then be stepped."""
+        self._require_current()
+        ring = self.ring.copy()
+        return DelayLineState(ring=ring, version=ring.version)
+
+    def _require_current(self) -> None:
+        if not self.current:
+            raise ControlError(
+                "delay-line state already advanced (its ring has moved on); fork() a state "
+                "before stepping it twice"
+            )
 
 
 def delay_line_init(spec: DelaySpec, fill: float = 0.0) -> DelayLineState:
     """A delay line whose past is the constant ``fill``."""
-    return DelayLineState(buffer=(fill,) * spec.buffer_length)
+    return DelayLineState(ring=DelayRing(spec.buffer_length, fill))
+
+
+def _delayed(spec: DelaySpec, ring: DelayRing, x: float | None) -> float:
+    """``(1 - f) x[k-n] + f x[k-n-1]`` where ``x[k]`` is ``x`` (not yet pushed) or the newest."""
+    n, f = spec.ticks, spec.fraction
+    if n + (1 if f else 0) >= ring.size:
+        raise ControlError(
+            f"delay of {spec.delay_s:g} s needs {n + 2} samples, the line keeps {ring.size}"
+        )
+
+    def sample(k: int) -> float:
+        if x is not None:
+            return x if k == 0 else ring.ago(k - 1)
+        return ring.ago(k)
+
+    newer = sample(n)
+    return newer if f == 0.0 else (1.0 - f) * newer + f * sample(n + 1)
 
 
 def delay_line_step(
     spec: DelaySpec, state: DelayLineState, x: float
 ) -> tuple[DelayLineState, float]:
-    """Push ``x`` (present sample) and return the sample delayed by ``spec.delay_s``.
+    """Push ``x`` (present sample) and return the sample delayed by ``spec.delay_s``; O(1).
 
     The output is ``(1 - f) x[k-n] + f x[k-n-1]``; with ``n = 0, f = 0`` it is ``x`` itself.
+    ``spec`` may be shorter than the line was made for (a variable delay read from one line).
+
+    Raises:
+        ControlError: ``state`` was already stepped, or ``spec`` is longer than the line.
     """
-    buf = (*state.buffer[1:], x)
-    # buf[-1] is x[k], buf[-1-n] is x[k-n].
-    n, f = spec.ticks, spec.fraction
-    newer = buf[-1 - n]
-    y = newer if f == 0.0 else (1.0 - f) * newer + f * buf[-2 - n]
-    return DelayLineState(buffer=buf), y
+    state._require_current()
+    ring = state.ring
+    ring.push(x)
+    y = _delayed(spec, ring, None)
+    return DelayLineState(ring=ring, version=ring.version), y
+
+
+def delay_line_peek(spec: DelaySpec, state: DelayLineState, x: float) -> float:
+    """What :func:`delay_line_step` would return for ``x``, without changing ``state``."""
+    state._require_current()
+    return _delayed(spec, state.ring, x)
 
 
 @dataclass(frozen=True)
@@ -418,11 +520,13 @@ def from_config(cfg: Any) -> NominalModel:
 
 __all__ = [
     "DelayLineState",
+    "DelayRing",
     "DelaySpec",
     "DiscreteBoomModel",
     "NominalModel",
     "PaperOutputFilter",
     "delay_line_init",
+    "delay_line_peek",
     "delay_line_step",
     "from_config",
 ]

@@ -31,12 +31,12 @@ class LinearPlant:
     angle_deg: float = 0.0
     fixed_angle: bool = False
     x: tuple[float, ...] = field(default=())
-    line: DelayLineState = field(default_factory=lambda: DelayLineState(buffer=()))
+    line: DelayLineState | None = None
 
     def __post_init__(self) -> None:
         if not self.x:
             self.x = (0.0,) * self.boom.order
-        if not self.line.buffer:
+        if self.line is None:
             self.line = delay_line_init(self.delay, 0.0)
 
     @property
@@ -51,6 +51,7 @@ class LinearPlant:
     def measure(self) -> tuple[float, float, float]:
         """(measured rate t/h, angle deg, speed deg/s) at the present tick; advances the
         delay line by one tick (call exactly once per tick, before :meth:`apply`)."""
+        assert self.line is not None
         self.line, q = delay_line_step(self.delay, self.line, self.undelayed_rate_t_h())
         return q, self.angle_deg, self.speed_deg_s
 

@@ -53,7 +53,7 @@ from gateway.control.model import (
     DelaySpec,
     DiscreteBoomModel,
     NominalModel,
-    delay_line_step,
+    delay_line_peek,
 )
 from gateway.control.reclaim import (
     Mode,
@@ -335,7 +335,7 @@ class LaggedPredictionAdapter:
         # The delayed prediction the wrapped predictor will compute this tick.
         omega_hat = sp.boom.output(inner.smith.model_x)
         yhat_u = sp.nominal.output_gain(s.angle_deg) * abs(omega_hat)
-        _, yhat_d = delay_line_step(sp.delay, inner.smith.delay, yhat_u)
+        yhat_d = delay_line_peek(sp.delay, inner.smith.delay, yhat_u)
         lagged = self.lag.output(lag_x, yhat_d)
         lag_x = self.lag.advance(lag_x, yhat_d)
         corrected = replace(s, measured_rate_t_h=s.measured_rate_t_h - lagged + yhat_d)

@@ -12,7 +12,13 @@ import numpy as np
 import pytest
 
 from gateway.config import GatewayConfig, load_config
-from gateway.control.closedloop import (
+from gateway.control.design import eq32_polynomials
+from gateway.control.model import NominalModel
+from gateway.control.pid import Pid, PidInputs
+from gateway.control.reclaim import ReclaimController, ReclaimParams
+from gateway.control.smith import SmithInputs, SmithPredictor
+from gateway.errors import ControlError
+from gateway.sim.closedloop import (
     DiscreteFilter,
     LaggedPredictionAdapter,
     ReclaimAdapter,
@@ -24,12 +30,6 @@ from gateway.control.closedloop import (
     without_predictor,
     zoh_continuous_equivalent,
 )
-from gateway.control.design import eq32_polynomials
-from gateway.control.model import NominalModel
-from gateway.control.pid import Pid, PidInputs
-from gateway.control.reclaim import ReclaimController, ReclaimParams
-from gateway.control.smith import SmithInputs, SmithPredictor
-from gateway.errors import ControlError
 from gateway.sim.plant import SimulatedReclaimer
 from tests.control.plant import LinearPlant
 
