@@ -15,6 +15,7 @@ from gateway.control.model import (
     DelaySpec,
     NominalModel,
     delay_line_init,
+    delay_line_peek,
     delay_line_step,
     from_config,
 )
@@ -150,6 +151,28 @@ def test_delay_line_delays_a_ramp_exactly(delay_s: float, period_s: float) -> No
         if k * period_s >= delay_s + period_s:
             assert y == pytest.approx(expected, abs=1e-9)
     assert len(state.buffer) == spec.ticks + 2
+
+
+def test_delay_line_ring_state_is_spent_after_a_step_and_forks_independently() -> None:
+    spec = DelaySpec.from_seconds(0.25, 0.1)  # 2.5 ticks
+    state = delay_line_init(spec, 1.0)
+    for k in range(5):
+        state, _ = delay_line_step(spec, state, float(k))
+    assert state.buffer == (1.0, 2.0, 3.0, 4.0)  # oldest first
+    peek = delay_line_peek(spec, state, 5.0)
+    branch = state.fork()
+    state2, y = delay_line_step(spec, state, 5.0)
+    assert y == peek == pytest.approx(0.5 * 3.0 + 0.5 * 2.0)
+    with pytest.raises(ControlError, match="already advanced"):
+        delay_line_step(spec, state, 5.0)  # the spent state
+    with pytest.raises(ControlError, match="already advanced"):
+        delay_line_peek(spec, state, 5.0)
+    _, y_branch = delay_line_step(spec, branch, 50.0)  # the fork is unaffected by state2
+    assert (
+        y_branch == y and state2.buffer[-1] == 5.0 and branch.buffer == (*state2.buffer[:-1], 50.0)
+    )
+    with pytest.raises(ControlError, match="needs"):
+        delay_line_step(DelaySpec.from_seconds(0.5, 0.1), state2, 0.0)
 
 
 def _cfg() -> SimpleNamespace:
