@@ -62,7 +62,7 @@ controller:                   # Smith predictor + PID primary (gains: t/h error 
   prediction_filter_s: 2.0    # prediction-error filter time constant (filtered_smith), s
   setpoint_t_h: 2000.0        # reclaim-rate set-point at start, t/h (the PLC overrides it)
   design_margin: 0.5          # robust design bound on max|T_o Delta| (Eq 18 needs < 1)
-  design_delay_mismatch_s: 0.39  # delay error dT the robust design allows for, s (5 % of 7.8 s)
+  design_delay_mismatch_s: 0.39  # the robust design holds for every delay error dT in +-this, s (5 % of 7.8 s)
   sequencer:                  # slew direction: decelerate, reverse, hold while advancing
     decel_zone_deg: 3.0       # decelerate this far before a soft limit, deg
     reversal_speed_deg_s: 0.05  # reverse once |omega| is below this, deg/s
@@ -139,7 +139,10 @@ sim:                          # the simulated reclaimer (the TRUE plant; may dif
     delay_s: 7.8                # true transport delay cut -> load cell, in s (may differ from plant.delay_s)
     max_delay_s: 30.0           # longest delay the belt buffer holds (delay faults are limited to it), in s
     spreading_time_constant_s: 0.5  # first-order spreading lag of the material, in s
-    belt_speed_m_s: 4.0         # belt speed, for the belt load in kg/m, in m/s
+    belt_speed_m_s: 4.0         # nominal belt speed, m/s; the belt length is delay_s x this speed
+    speed_profile: []           # belt-speed schedule: breakpoints (time s, factor of belt_speed_m_s); two at one time = a step
+    speed_drift_rel: 0.0        # amplitude of a slow sinusoidal belt-speed drift, relative (0.25 = +-25 %)
+    speed_drift_period_s: 600.0 # period of that drift, s
   loadcell:                     # belt-scale transmitter
     filter_time_constant_s: 0.2  # first-order filter of the transmitter, in s
     noise_std_t_h: 10.0         # std of the white noise on the output, in t/h

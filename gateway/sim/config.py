@@ -142,6 +142,12 @@ ProfilePoint = tuple[
 """(travel position in m, relative factor): a breakpoint of a piecewise-linear profile."""
 
 
+SpeedPoint = tuple[
+    Annotated[float, Field(ge=0.0, le=1e6)], Annotated[float, Field(ge=0.05, le=4.0)]
+]
+"""(simulated time in s, factor of the nominal belt speed): a breakpoint of the speed schedule."""
+
+
 class PileConfig(_Section):
     """The stockpile: density and bench height along the pile, cutting resistance.
 
@@ -219,13 +225,46 @@ class BeltConfig(_Section):
         0.5, ge=0.0, le=10.0, description="first-order spreading lag of the material, in s"
     )
     belt_speed_m_s: float = Field(
-        4.0, gt=0.1, le=15.0, description="belt speed, for the belt load in kg/m, in m/s"
+        4.0,
+        gt=0.1,
+        le=15.0,
+        description="nominal belt speed, in m/s; the belt length is delay_s x this speed",
+    )
+    speed_profile: tuple[SpeedPoint, ...] = Field(
+        (),
+        max_length=256,
+        description="breakpoints (time s, factor of belt_speed_m_s) of the belt-speed schedule, "
+        "linear between points, held before the first and after the last; two points at one "
+        "time make a step (the sinter plant's demand slows or speeds the belt)",
+    )
+    speed_drift_rel: float = Field(
+        0.0,
+        ge=0.0,
+        le=0.5,
+        description="amplitude of a slow sinusoidal drift of the belt speed, relative to "
+        "belt_speed_m_s (multiplies the schedule)",
+    )
+    speed_drift_period_s: float = Field(
+        600.0, gt=1.0, le=1e6, description="period of the belt-speed drift, in s"
     )
 
     @model_validator(mode="after")
     def _fits(self) -> BeltConfig:
         if self.delay_s > self.max_delay_s:
             raise ValueError("sim.belt.delay_s: must be <= sim.belt.max_delay_s")
+        ts = [pt[0] for pt in self.speed_profile]
+        if any(b < a for a, b in itertools.pairwise(ts)):
+            raise ValueError("sim.belt.speed_profile: times must not decrease")
+        for a, b, c in zip(ts, ts[1:], ts[2:], strict=False):
+            if a == b == c:
+                raise ValueError("sim.belt.speed_profile: at most two points at one time")
+        slowest = min((pt[1] for pt in self.speed_profile), default=1.0)
+        slowest *= 1.0 - self.speed_drift_rel
+        if self.delay_s / slowest > self.max_delay_s:
+            raise ValueError(
+                f"sim.belt: the slowest belt ({slowest:.3g} x belt_speed_m_s) makes the delay "
+                f"{self.delay_s / slowest:.3g} s, beyond max_delay_s {self.max_delay_s:g} s"
+            )
         return self
 
 

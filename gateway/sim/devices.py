@@ -328,6 +328,8 @@ class SimDevices:
             overload=sample.overload,
             sensor_fault=sample.sensor_fault,
             calibrating=sample.calibrating,
+            belt_speed_m_s=sample.belt_speed_m_s,
+            speed_fault=sample.speed_fault,
         )
         return self._encode(lambda: self.codecs.loadcell.encode(reading))
 

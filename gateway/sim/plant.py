@@ -78,10 +78,12 @@ class PlantState:
         bench_height_m: bench height at the wheel, m.
         delta_m: crescent width delta(theta), m.
         cutting_torque_n_m: magnitude of the cutting resistance, N m.
-        delay_s: true transport delay, s.
+        delay_s: true transport delay at the nominal belt speed (belt length / nominal
+            speed), s.
         at_stop: the boom rests against a hard stop.
         stop_hits: hard-stop impacts so far.
         clip_count: steps at which a pressure had to be clipped to [0, p_s].
+        belt_speed_m_s: belt speed now, m/s.
     """
 
     t_s: float
@@ -107,6 +109,7 @@ class PlantState:
     at_stop: bool
     stop_hits: int
     clip_count: int
+    belt_speed_m_s: float = math.nan
 
 
 class SimulatedReclaimer:
@@ -199,13 +202,14 @@ class SimulatedReclaimer:
         t = self.t_s
         if self._dropped("loadcell", t):
             return None
-        sample = self.loadcell.sample(t, self.noise_rng)
+        speed = self.belt.speed_m_s
+        sample = self.loadcell.sample(t, self.noise_rng, belt_speed_m_s=speed)
         value = self._faulted_value("loadcell", t, sample.mass_flow_t_h)
         if value != sample.mass_flow_t_h:
             sample = replace(
                 sample,
                 mass_flow_t_h=value,
-                belt_load_kg_m=max(value, 0.0) * 1000.0 / 3600.0 / self.cfg.belt.belt_speed_m_s,
+                belt_load_kg_m=min(max(value, 0.0) * 1000.0 / 3600.0 / speed, 6000.0),
             )
         out = self._stuck_value("loadcell", t, sample)
         assert isinstance(out, LoadCellSample)
@@ -254,6 +258,7 @@ class SimulatedReclaimer:
             at_stop=d.at_stop,
             stop_hits=d.stop_hits,
             clip_count=d.clip_count,
+            belt_speed_m_s=self.belt.speed_m_s,
         )
 
     # -- internals ----------------------------------------------------------------------------

@@ -49,6 +49,8 @@ class LoadCellSample:
         overload: the measurement saturated at the range.
         sensor_fault: sensor fault flag (set by fault injection).
         calibrating: calibration flag (always False here).
+        belt_speed_m_s: belt speed the integrator measures, m/s (NaN: none).
+        speed_fault: speed-sensor fault flag (set by fault injection).
     """
 
     timestamp_s: float
@@ -57,6 +59,8 @@ class LoadCellSample:
     overload: bool = False
     sensor_fault: bool = False
     calibrating: bool = False
+    belt_speed_m_s: float = math.nan
+    speed_fault: bool = False
 
 
 class Encoder:
@@ -90,7 +94,8 @@ class LoadCell:
     Args:
         cfg: the load-cell section.
         step_s: physics step at which :meth:`advance` is called, s.
-        belt_speed_m_s: belt speed for the belt load, m/s.
+        belt_speed_m_s: nominal belt speed for the belt load, m/s (a sample may give the
+            speed of its moment).
     """
 
     def __init__(self, cfg: LoadCellConfig, step_s: float, belt_speed_m_s: float) -> None:
@@ -106,9 +111,16 @@ class LoadCell:
         self.filtered_t_h += self._alpha * (rate_at_scale_t_h - self.filtered_t_h)
 
     def sample(
-        self, t_s: float, rng: np.random.Generator, extra_noise_std_t_h: float = 0.0
+        self,
+        t_s: float,
+        rng: np.random.Generator,
+        extra_noise_std_t_h: float = 0.0,
+        belt_speed_m_s: float | None = None,
     ) -> LoadCellSample:
-        """One output sample at time ``t_s`` (s); noise drawn from ``rng`` (std in t/h)."""
+        """One output sample at time ``t_s`` (s); noise drawn from ``rng`` (std in t/h).
+
+        ``belt_speed_m_s`` (m/s) is the belt speed now (default: the nominal one); the belt
+        load is rate / speed and the speed is reported with the sample."""
         c = self.cfg
         value = self.filtered_t_h + c.zero_offset_t_h
         std = math.hypot(c.noise_std_t_h, extra_noise_std_t_h)
@@ -119,9 +131,15 @@ class LoadCell:
         overload = value > c.range_max_t_h
         if overload:
             value = c.range_max_t_h
+        if belt_speed_m_s is None:
+            kg_m_per_t_h, speed = self._kg_m_per_t_h, 1000.0 / 3600.0 / self._kg_m_per_t_h
+        else:
+            speed = belt_speed_m_s
+            kg_m_per_t_h = 1000.0 / 3600.0 / speed if speed > 0.0 else 0.0
         return LoadCellSample(
             timestamp_s=t_s,
             mass_flow_t_h=value,
-            belt_load_kg_m=max(value, 0.0) * self._kg_m_per_t_h,
+            belt_load_kg_m=min(max(value, 0.0) * kg_m_per_t_h, 6000.0),
             overload=overload,
+            belt_speed_m_s=speed,
         )

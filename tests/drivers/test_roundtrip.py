@@ -48,14 +48,31 @@ def test_encoder(codecs: Codecs, angle: float, speed: float, ts: float) -> None:
     flow=_in_range(-1000.0, 30000.0),
     load=_in_range(0.0, 6000.0),
     bits=st.tuples(st.booleans(), st.booleans(), st.booleans()),
+    speed=_in_range(0.0, 65.535),
+    speed_fault=st.booleans(),
 )
-def test_loadcell(codecs: Codecs, flow: float, load: float, bits: tuple[bool, bool, bool]) -> None:
-    reading = LoadCellReading(1.5, flow, load, *bits)
+def test_loadcell(
+    codecs: Codecs,
+    flow: float,
+    load: float,
+    bits: tuple[bool, bool, bool],
+    speed: float,
+    speed_fault: bool,
+) -> None:
+    reading = LoadCellReading(1.5, flow, load, *bits, belt_speed_m_s=speed, speed_fault=speed_fault)
     r = codecs.loadcell.decode(codecs.loadcell.encode(reading))
     assert isinstance(r, LoadCellReading)
     assert _close(r.mass_flow_t_h, flow, 0.01)
     assert _close(r.belt_load_kg_m, load, 0.1)
     assert (r.overload, r.sensor_fault, r.calibrating) == bits
+    assert _close(r.belt_speed_m_s, speed, 0.001)
+    assert r.speed_fault == speed_fault and r.speed_valid == (not speed_fault)
+
+
+def test_loadcell_without_a_speed_reports_a_speed_fault(codecs: Codecs) -> None:
+    r = codecs.loadcell.decode(codecs.loadcell.encode(LoadCellReading(0.0, 100.0, 5.0)))
+    assert isinstance(r, LoadCellReading)
+    assert r.speed_fault and not r.speed_valid and r.mass_flow_t_h == 100.0
 
 
 @settings(max_examples=200)

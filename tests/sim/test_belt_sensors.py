@@ -156,3 +156,68 @@ def test_delayed_step_centroid_includes_spreading_and_transmitter_lags() -> None
         + cfg.loadcell.filter_time_constant_s
     )
     assert centroid == pytest.approx(expected, abs=LC_PERIOD_S)
+
+
+def test_belt_speed_step_moves_the_delay_and_scales_the_rate_at_the_scale() -> None:
+    """A belt slowed to 0.8x at t = 1 s: material cut after it arrives length / (0.8 v)
+    later; material already on the belt arrives later too, and passes the scale at 0.8 of
+    the speed it was loaded at (same load per metre, so 0.8x the rate)."""
+    h, delay = 1e-3, 4.0
+    cfg = BeltConfig(
+        delay_s=delay,
+        spreading_time_constant_s=0.0,
+        speed_profile=((1.0, 1.0), (1.0, 0.8)),
+    )
+    belt = Belt(cfg, h)
+    assert belt.length_m == pytest.approx(delay * cfg.belt_speed_m_s)
+    # Cut 100 t/h from 0.5 s on (before the step) and 200 t/h from 2 s on (after it).
+    out = []
+    for k in range(1, 12001):
+        t = k * h
+        out.append(belt.push(200.0 if t >= 2.0 else 100.0 if t >= 0.5 else 0.0))
+    assert belt.speed_m_s == pytest.approx(0.8 * cfg.belt_speed_m_s)
+    t_out = np.arange(1, 12001) * h
+    # The first material (cut at 0.5 s) has travelled 0.5 s at v and then 0.8 v: it arrives
+    # when 0.5 v + 0.8 v (t - 1) = 4 v, t = 1 + 3.5/0.8 = 5.375 s, at 0.8 x 100 t/h.
+    first = t_out[np.argmax(np.asarray(out) > 1.0)]
+    assert first == pytest.approx(1.0 + 3.5 / 0.8, abs=2 * h)
+    assert out[round(6.0 / h) - 1] == pytest.approx(80.0)
+    # Material cut at 2 s (after the step, at 0.8 v) arrives length / (0.8 v) = 5 s later,
+    # loaded and unloaded at the same speed: the cut rate itself.
+    second = t_out[np.argmax(np.asarray(out) > 150.0)]
+    assert second == pytest.approx(2.0 + delay / 0.8, abs=2 * h)
+    assert out[-1] == pytest.approx(200.0)
+
+
+def test_belt_mass_is_conserved_through_a_speed_drift() -> None:
+    """Whatever the speed does, every tonne cut reaches the scale once."""
+    h = 1e-3
+    cfg = BeltConfig(
+        delay_s=3.0, spreading_time_constant_s=0.0, speed_drift_rel=0.25, speed_drift_period_s=7.0
+    )
+    belt = Belt(cfg, h)
+    n_cut, n = round(5.0 / h), round(20.0 / h)
+    delivered = sum(belt.push(360.0 if k < n_cut else 0.0) for k in range(n)) * h
+    assert delivered == pytest.approx(360.0 * 5.0, rel=2e-3)
+
+
+def test_belt_speed_schedule_is_validated() -> None:
+    with pytest.raises(ValueError, match="slowest belt"):
+        BeltConfig(delay_s=10.0, max_delay_s=12.0, speed_profile=((0.0, 0.5),))
+    with pytest.raises(ValueError, match="must not decrease"):
+        BeltConfig(speed_profile=((5.0, 1.0), (4.0, 1.0)))
+
+
+def test_load_cell_reports_the_belt_speed_it_integrates_with() -> None:
+    cfg = SimConfig.model_validate(
+        {"belt": {"speed_profile": [[0.0, 1.0], [0.5, 1.0], [0.5, 0.75]]}}
+    )
+    plant = SimulatedReclaimer(cfg)
+    plant.advance_to(0.4)
+    s0 = plant.read_loadcell()
+    plant.advance_to(0.6)
+    s1 = plant.read_loadcell()
+    assert s0 is not None and s1 is not None
+    assert s0.belt_speed_m_s == pytest.approx(cfg.belt.belt_speed_m_s)
+    assert s1.belt_speed_m_s == pytest.approx(0.75 * cfg.belt.belt_speed_m_s)
+    assert plant.state.belt_speed_m_s == pytest.approx(0.75 * cfg.belt.belt_speed_m_s)
