@@ -38,6 +38,8 @@ plant:                        # the nominal model the controller is designed on
     b0: 0.1429                # deg/s per mA
   delay_s: 7.8                # nominal transport delay, bucket -> load cell, s
   measurement_lag_s: 0.7      # lag after the delay: belt spreading (0.5) + transmitter filter (0.2), s
+  belt_speed_m_s: 4.0         # belt speed at which delay_s holds, m/s (belt length = delay_s x speed); 0 = time-based delay only
+  belt_speed_min_m_s: 1.0     # slowest plausible reported belt speed, m/s (slower = invalid: time-based fallback with an alarm)
   boom_length_m: 50.0         # boom length L, m
   advance_m: 0.5              # travel advance d1 per slew reversal, m
   bench_height_m: 2.5         # bench height h' of one cut, m

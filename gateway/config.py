@@ -188,6 +188,20 @@ class PlantConfig(_Section):
         description="first-order lag of the measurement after the delay (belt spreading + "
         "transmitter filter), in s",
     )
+    belt_speed_m_s: float = Field(
+        4.0,
+        ge=0.0,
+        le=20.0,
+        description="belt speed at which delay_s holds, in m/s: the belt length is delay_s x "
+        "this speed; 0 = the delay line is time-based only (no belt speed used)",
+    )
+    belt_speed_min_m_s: float = Field(
+        1.0,
+        gt=0.0,
+        le=20.0,
+        description="slowest plausible belt speed, in m/s: a reported speed below it (or above "
+        "4 x belt_speed_m_s) is invalid, and the delay line holds belt_length / this",
+    )
     boom_length_m: float = Field(50.0, gt=5.0, le=150.0, description="boom length L, in m")
     advance_m: float = Field(
         0.5, gt=0.0, le=5.0, description="travel advance d1 per slew reversal, in m"

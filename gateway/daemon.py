@@ -65,6 +65,8 @@ ALARM_RECORDER_OVERFLOW = 1 << 1
 ALARM_RX_OVERFLOW = 1 << 2
 ALARM_LOOP_OVERRUN = 1 << 3
 ALARM_SEND_FAILURE = 1 << 4
+#: The predictor's distance-based delay line has no valid belt speed (time-based fallback).
+ALARM_BELT_SPEED_FALLBACK = 1 << 8
 
 # Receive-path device names -> the recorder's /devices topics.
 _DEVICE_TOPICS = {
@@ -300,6 +302,7 @@ class Gateway:
                 angle_deg=enc.angle_deg if enc is not None else 0.0,
                 speed_deg_s=enc.speed_deg_s if enc is not None else 0.0,
                 manual_current_ma=out.manual_current_ma or 0.0,
+                belt_speed_m_s=(lc.belt_speed_m_s if lc is not None and lc.speed_valid else None),
             ),
         )
         self.control_out = cout
@@ -382,6 +385,9 @@ class Gateway:
             bits |= ALARM_LOOP_OVERRUN
         if self.send_failure_streak > 0:
             bits |= ALARM_SEND_FAILURE
+        c = self.control_out
+        if c is not None and c.smith.belt_speed_fallback:
+            bits |= ALARM_BELT_SPEED_FALLBACK
         return bits
 
     def _predicted(self) -> tuple[float, float]:

@@ -212,6 +212,76 @@ class DelayRing:
         return other
 
 
+class BeltTrack:
+    """Belt positions (m) and speeds (m/s) of the samples of a :class:`DelayRing`.
+
+    Pushed in lockstep with the ring (the sample of push count ``c`` sits at ``c % size`` in
+    both), so a delay line can be read by *distance*: the sample whose belt position is the
+    present one minus the belt length is the material now arriving at the scale. Positions
+    only increase (speeds are >= 0); a read pointer follows the target position, so a read
+    costs O(1) amortised (a change of the length moves it by the change).
+    ``last_invalid_m`` is the position of the newest sample whose speed was not measured.
+    """
+
+    __slots__ = ("last_invalid_m", "pos", "read", "speed")
+
+    def __init__(self, size: int, speed_m_s: float, period_s: float) -> None:
+        if not speed_m_s > 0.0:
+            raise ControlError(f"belt speed must be > 0 m/s (got {speed_m_s!r})")
+        # Push count 0 is the newest of the initial fill; count -k sits at (-k) % size.
+        self.pos = [0.0] * size
+        for k in range(size):
+            self.pos[(-k) % size] = -k * speed_m_s * period_s
+        self.speed = [float(speed_m_s)] * size
+        self.read = -(size - 1)
+        self.last_invalid_m = -math.inf
+
+    def push(self, count: int, step_m: float, speed_m_s: float, measured: bool) -> None:
+        """Record sample ``count`` (the ring's new version): the belt moved ``step_m`` (m)
+        since the previous one at ``speed_m_s`` (m/s); ``measured`` False marks it as
+        assumed."""
+        size = len(self.pos)
+        now = self.pos[(count - 1) % size] + step_m
+        self.pos[count % size] = now
+        self.speed[count % size] = speed_m_s
+        if not measured:
+            self.last_invalid_m = now
+
+    def position_m(self, count: int) -> float:
+        """Belt position of sample ``count``, m."""
+        return self.pos[count % len(self.pos)]
+
+    def locate(self, count: int, length_m: float) -> tuple[int, float] | None:
+        """``(j, frac)``: the material a belt length behind the newest sample ``count`` lies
+        at ``pos[j] + frac (pos[j+1] - pos[j])``; None if older than the ring holds or if a
+        sample since it had no measured speed."""
+        size = len(self.pos)
+        pos = self.pos
+        target = pos[count % size] - length_m
+        oldest = count - size + 1
+        if target < pos[oldest % size] or target <= self.last_invalid_m:
+            return None
+        j = min(max(self.read, oldest), count)
+        while j < count and pos[(j + 1) % size] <= target:
+            j += 1
+        while j > oldest and pos[j % size] > target:
+            j -= 1
+        self.read = j
+        if j >= count:
+            return count, 0.0
+        a, b = pos[j % size], pos[(j + 1) % size]
+        return j, ((target - a) / (b - a) if b > a else 0.0)
+
+    def copy(self) -> BeltTrack:
+        """An independent copy."""
+        other = BeltTrack.__new__(BeltTrack)
+        other.pos = list(self.pos)
+        other.speed = list(self.speed)
+        other.read = self.read
+        other.last_invalid_m = self.last_invalid_m
+        return other
+
+
 @dataclass(frozen=True, eq=False)
 class DelayLineState:
     """Past inputs of a delay line: a :class:`DelayRing` and the push count it was made at.
@@ -223,6 +293,7 @@ class DelayLineState:
 
     ring: DelayRing
     version: int = 0
+    track: BeltTrack | None = None
 
     @property
     def buffer(self) -> tuple[float, ...]:
@@ -238,7 +309,8 @@ class DelayLineState:
         """An independent copy of a current state (O(n)); both may then be stepped."""
         self._require_current()
         ring = self.ring.copy()
-        return DelayLineState(ring=ring, version=ring.version)
+        track = None if self.track is None else self.track.copy()
+        return DelayLineState(ring=ring, version=ring.version, track=track)
 
     def _require_current(self) -> None:
         if not self.current:
@@ -285,7 +357,7 @@ def delay_line_step(
     ring = state.ring
     ring.push(x)
     y = _delayed(spec, ring, None)
-    return DelayLineState(ring=ring, version=ring.version), y
+    return DelayLineState(ring=ring, version=ring.version, track=state.track), y
 
 
 def delay_line_peek(spec: DelaySpec, state: DelayLineState, x: float) -> float:
@@ -519,6 +591,7 @@ def from_config(cfg: Any) -> NominalModel:
 
 
 __all__ = [
+    "BeltTrack",
     "DelayLineState",
     "DelayRing",
     "DelaySpec",

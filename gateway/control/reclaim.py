@@ -89,6 +89,8 @@ class ReclaimInputs:
         angle_deg: measured slew angle, deg.
         speed_deg_s: measured slew speed (signed), deg/s.
         manual_current_ma: signed manual current, mA (MANUAL only).
+        belt_speed_m_s: belt speed reported by the belt scale, m/s; None if missing, stale
+            or invalid (the predictor's distance-based delay line falls back).
     """
 
     mode: Mode
@@ -97,6 +99,7 @@ class ReclaimInputs:
     angle_deg: float
     speed_deg_s: float
     manual_current_ma: float = 0.0
+    belt_speed_m_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -171,6 +174,7 @@ class ReclaimController:
                     current_cap_ma=seq.current_cap_ma,
                     hold=seq.hold,
                     integrate=restart == 0,
+                    belt_speed_m_s=inp.belt_speed_m_s,
                 ),
             )
             if restart > 0:
@@ -195,6 +199,7 @@ class ReclaimController:
                     angle_deg=inp.angle_deg,
                     auto=False,
                     manual_current_ma=abs(manual),
+                    belt_speed_m_s=inp.belt_speed_m_s,
                 ),
             )
             direction = seq_state.direction if manual == 0.0 else (1 if manual > 0 else -1)

@@ -25,6 +25,19 @@ the delay line (sized for the nominal delay plus the range) is read at the estim
 moves by a fraction of beta per transient tick and stays within the range.
     u[k]          = K_o(r - y_fb)                                 (PID, mA, >= 0, limited)
 
+Distance-based delay (``belt_length_m`` > 0)
+    The transport delay is the belt's length over its speed, and the belt scale reports the
+    speed. With a valid speed each tick advances the belt position by ``v h``; the delayed
+    prediction is the material cut where the belt has since travelled the belt length: the
+    sample at position ``x_now - L`` (interpolated), scaled by ``v_now / v_cut`` (the load per
+    metre passes the scale at today's speed). So the delay is exact whatever the speed does;
+    the delay estimate becomes a slow trim of ``L`` (``beta v`` per transient). When the speed
+    is missing, stale, implausible (below ``belt_speed_min_m_s``, above
+    ``BELT_SPEED_MAX_FACTOR`` x nominal), or a sample within the last belt length had no
+    measured speed, the time-based line is read at the last distance-equivalent delay and
+    ``belt_speed_fallback`` is raised (an alarm); the position then advances at the speed the
+    delay estimate implies. The line is a ring buffer: O(1) per tick either way.
+
 which is ``u = K_o(r - (y_meas - yhat_delayed + yhat_undelayed))`` for ``F = 1`` (classic
 Smith predictor). With ``predictor = "filtered_smith"`` (Normey-Rico et al.)
 ``F`` is the first-order low-pass ``1/(1 + Tr s)``, ``Tr = prediction_filter_s``, discretised
@@ -53,6 +66,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from gateway.control.model import (
+    BeltTrack,
     DelayLineState,
     DelaySpec,
     DiscreteBoomModel,
@@ -84,6 +98,8 @@ DELAY_EXCITATION_FRACTION = 0.05
 DELAY_STEP_FRACTION = 0.05
 #: RLS state (alpha, beta, P11, P12, P22) at start: no knowledge, P0 = diag(0.01, 1 s^2).
 DELAY_RLS_INIT = (0.0, 0.0, 0.01, 0.0, 1.0)
+#: A reported belt speed above this multiple of the nominal one is implausible.
+BELT_SPEED_MAX_FACTOR = 4.0
 
 
 def _adapt_delay(
@@ -129,7 +145,12 @@ class SmithParams:
             at least ``GAIN_ADAPT_MIN_FRACTION`` of the set-point, clipped to
             ``GAIN_ADAPT_LIMITS``; both predictions are scaled by it.
         delay_adaptation_range_s: how far the delay estimate may move from the nominal
-            delay, s (0 = fixed delay). See :func:`_adapt_delay`.
+            delay, s (0 = fixed delay). See :func:`_adapt_delay`. With a distance-based
+            line the belt-length trim may move ``L`` by this times the nominal speed.
+        belt_length_m: belt length from the bucket wheel to the scale, m (0 = time-based
+            line only); the nominal belt speed is ``belt_length_m / delay.delay_s``.
+        belt_speed_min_m_s: slowest plausible belt speed, m/s; the line holds
+            ``belt_length_m / belt_speed_min_m_s`` (plus the adaptation range).
     """
 
     pid: PidParams
@@ -141,6 +162,8 @@ class SmithParams:
     measurement_lag_s: float = 0.0
     gain_adaptation_s: float = 0.0
     delay_adaptation_range_s: float = 0.0
+    belt_length_m: float = 0.0
+    belt_speed_min_m_s: float = 1.0
 
     def __post_init__(self) -> None:
         if self.predictor not in (SMITH, FILTERED_SMITH):
@@ -153,6 +176,16 @@ class SmithParams:
             raise ControlError("boom model and PID must share the loop period")
         if not math.isclose(self.delay.period_s, self.pid.period_s, rel_tol=1e-9):
             raise ControlError("delay line and PID must share the loop period")
+        if not (self.belt_length_m >= 0.0 and math.isfinite(self.belt_length_m)):
+            raise ControlError("belt_length_m must be finite and >= 0")
+        if self.belt_length_m > 0.0:
+            if not self.delay.delay_s > 0.0:
+                raise ControlError("a distance-based delay needs a nominal delay > 0 s")
+            if not 0.0 < self.belt_speed_min_m_s < self.nominal_belt_speed_m_s:
+                raise ControlError(
+                    f"belt_speed_min_m_s must be in (0, {self.nominal_belt_speed_m_s:g}) m/s "
+                    "(the nominal speed)"
+                )
 
     @staticmethod
     def build(
@@ -165,6 +198,8 @@ class SmithParams:
         measurement_lag_s: float = 0.0,
         gain_adaptation_s: float = 0.0,
         delay_adaptation_range_s: float = 0.0,
+        belt_length_m: float = 0.0,
+        belt_speed_min_m_s: float = 1.0,
     ) -> SmithParams:
         """Discretise ``nominal`` at ``pid.period_s``; ``delay_s`` (s) defaults to the nominal."""
         rate = 1.0 / pid.period_s
@@ -178,6 +213,8 @@ class SmithParams:
             measurement_lag_s=measurement_lag_s,
             gain_adaptation_s=gain_adaptation_s,
             delay_adaptation_range_s=delay_adaptation_range_s,
+            belt_length_m=belt_length_m,
+            belt_speed_min_m_s=belt_speed_min_m_s,
         )
 
     @staticmethod
@@ -191,6 +228,8 @@ class SmithParams:
             measurement_lag_s=float(cfg.plant.measurement_lag_s),
             gain_adaptation_s=float(cfg.controller.gain_adaptation_s),
             delay_adaptation_range_s=float(cfg.controller.delay_adaptation_range_s),
+            belt_length_m=float(cfg.plant.delay_s * cfg.plant.belt_speed_m_s),
+            belt_speed_min_m_s=float(cfg.plant.belt_speed_min_m_s),
         )
 
     @property
@@ -201,11 +240,31 @@ class SmithParams:
         return 0.0
 
     @property
+    def distance_based(self) -> bool:
+        """True if the delay line is read by belt distance (``belt_length_m`` > 0)."""
+        return self.belt_length_m > 0.0
+
+    @property
+    def nominal_belt_speed_m_s(self) -> float:
+        """Belt speed at which the nominal delay holds, m/s (0 for a time-based line)."""
+        if self.belt_length_m > 0.0 and self.delay.delay_s > 0.0:
+            return self.belt_length_m / self.delay.delay_s
+        return 0.0
+
+    @property
+    def belt_length_range_m(self) -> tuple[float, float]:
+        """Bounds of the belt-length trim, m."""
+        d = self.delay_adaptation_range_s * self.nominal_belt_speed_m_s
+        return max(self.belt_length_m - d, 0.0), self.belt_length_m + d
+
+    @property
     def longest_delay(self) -> DelaySpec:
-        """The delay line's length: the nominal delay plus the adaptation range."""
-        return DelaySpec.from_seconds(
-            self.delay.delay_s + self.delay_adaptation_range_s, self.pid.period_s
-        )
+        """The delay line's length: the nominal delay plus the adaptation range, or for a
+        distance-based line the longest belt over the slowest plausible speed."""
+        longest = self.delay.delay_s + self.delay_adaptation_range_s
+        if self.distance_based:
+            longest = max(longest, self.belt_length_range_m[1] / self.belt_speed_min_m_s)
+        return DelaySpec.from_seconds(longest, self.pid.period_s)
 
     @property
     def adaptation_rate(self) -> float:
@@ -235,6 +294,7 @@ class SmithState:
     gain_estimate: float = 1.0
     delay_estimate_s: float | None = None
     delay_rls: tuple[float, ...] = DELAY_RLS_INIT
+    belt_length_estimate_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -250,6 +310,8 @@ class SmithInputs:
         current_cap_ma: upper limit on the current magnitude this tick, mA (sequencer).
         hold: command 0 and freeze the integrator (sequencer advance pause).
         integrate: False suspends integration (conditional integration, see PidInputs).
+        belt_speed_m_s: belt speed reported with the load-cell reading, m/s; None when it
+            is missing, stale or flagged faulty (the distance-based line falls back).
     """
 
     setpoint_t_h: float
@@ -260,6 +322,7 @@ class SmithInputs:
     current_cap_ma: float = math.inf
     hold: bool = False
     integrate: bool = True
+    belt_speed_m_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -270,6 +333,9 @@ class SmithOutputs:
     slew speed (deg/s); ``output_gain`` k(theta) (t/h per deg/s); ``predicted_rate_t_h`` the
     undelayed prediction, ``predicted_delayed_t_h`` the delayed one, ``prediction_error_t_h`` the
     (filtered) prediction error and ``feedback_t_h`` what the PID sees, all in t/h.
+    ``delay_s`` is the delay the delayed prediction was read at (s; distance-based: the age
+    of the material now at the scale); ``belt_speed_fallback`` is True when a distance-based
+    line had to fall back to the time-based one (no valid belt speed: an alarm).
     """
 
     current_ma: float
@@ -280,6 +346,8 @@ class SmithOutputs:
     prediction_error_t_h: float
     feedback_t_h: float
     pid: PidOutputs
+    delay_s: float = math.nan
+    belt_speed_fallback: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -313,10 +381,19 @@ class SmithPredictor:
                 current_ma=current_ma, feedback_t_h=y, setpoint_t_h=setpoint_t_h
             ),
             model_x=x,
-            delay=delay_line_init(p.longest_delay, y),
+            delay=self._initial_line(y),
             prediction_error_t_h=0.0,
             delayed_lagged_t_h=y,
+            belt_length_estimate_m=p.belt_length_m if p.distance_based else None,
         )
+
+    def _initial_line(self, fill_t_h: float) -> DelayLineState:
+        p = self.params
+        line = delay_line_init(p.longest_delay, fill_t_h)
+        if not p.distance_based:
+            return line
+        track = BeltTrack(line.ring.size, p.nominal_belt_speed_m_s, p.pid.period_s)
+        return DelayLineState(ring=line.ring, version=line.version, track=track)
 
     def step(self, state: SmithState, inputs: SmithInputs) -> tuple[SmithState, SmithOutputs]:
         """One tick (see the module docstring)."""
@@ -331,6 +408,12 @@ class SmithPredictor:
             else DelaySpec.from_seconds(delay_s, p.pid.period_s)
         )
         delay_state, y0_line = delay_line_step(spec, state.delay, y0)
+        length = state.belt_length_estimate_m
+        fallback = False
+        if length is not None and delay_state.track is not None:
+            y0_line, delay_s, fallback = self._distance_read(
+                delay_state, y0_line, delay_s, length, inputs.belt_speed_m_s
+            )
         b = p.lag_pole
         y0_d = b * state.delayed_lagged_t_h + (1.0 - b) * y0_line
         g = state.gain_estimate
@@ -341,13 +424,22 @@ class SmithPredictor:
                 rls, beta = _adapt_delay(
                     rls, inputs.measured_rate_t_h - g * y0_d, g * y0_d, g * slope
                 )
-                nominal_s = p.delay.delay_s
                 move = DELAY_STEP_FRACTION * beta
-                lo = max(nominal_s - p.delay_adaptation_range_s, 0.0)
-                hi = nominal_s + p.delay_adaptation_range_s
-                new_delay = min(hi, max(lo, delay_s + move))
-                rls = (rls[0], rls[1] - (new_delay - delay_s), *rls[2:])
-                delay_s = new_delay
+                speed = inputs.belt_speed_m_s
+                if length is not None and not fallback and speed is not None:
+                    # Distance-based: trim the belt length by the delay error times the speed.
+                    lo_m, hi_m = p.belt_length_range_m
+                    new_length = min(hi_m, max(lo_m, length + move * speed))
+                    rls = (rls[0], rls[1] - (new_length - length) / speed, *rls[2:])
+                    length = new_length
+                else:
+                    nominal_s = p.delay.delay_s
+                    # Never jump: a fallback may start outside the range.
+                    lo = min(max(nominal_s - p.delay_adaptation_range_s, 0.0), delay_s)
+                    hi = max(nominal_s + p.delay_adaptation_range_s, delay_s)
+                    new_delay = min(hi, max(lo, delay_s + move))
+                    rls = (rls[0], rls[1] - (new_delay - delay_s), *rls[2:])
+                    delay_s = new_delay
         rate = p.adaptation_rate
         if rate > 0.0 and y0_d >= GAIN_ADAPT_MIN_FRACTION * max(inputs.setpoint_t_h, 1.0):
             lo, hi = GAIN_ADAPT_LIMITS
@@ -378,8 +470,11 @@ class SmithPredictor:
             prediction_error_t_h=err,
             delayed_lagged_t_h=y0_d,
             gain_estimate=g,
-            delay_estimate_s=delay_s if p.delay_adaptation_range_s > 0.0 else None,
+            delay_estimate_s=(
+                delay_s if (p.delay_adaptation_range_s > 0.0 or p.distance_based) else None
+            ),
             delay_rls=rls,
+            belt_length_estimate_m=length,
         )
         out = SmithOutputs(
             current_ma=u,
@@ -390,8 +485,57 @@ class SmithPredictor:
             prediction_error_t_h=err,
             feedback_t_h=y_fb,
             pid=pid_out,
+            delay_s=delay_s,
+            belt_speed_fallback=fallback,
         )
         return new_state, out
+
+    def _distance_read(
+        self,
+        line: DelayLineState,
+        time_read_t_h: float,
+        delay_s: float,
+        length_m: float,
+        speed_m_s: float | None,
+    ) -> tuple[float, float, bool]:
+        """Advance the belt track by this tick and read the line by distance.
+
+        Returns ``(delayed nominal prediction t/h, delay s, fallback)``: with a valid speed and
+        a measured belt over the last belt length, the sample a belt length back scaled by
+        ``v_now / v_cut`` and its age; else the time-based read ``time_read_t_h`` at
+        ``delay_s`` (the belt then advances at ``length / delay_s``) and True.
+        """
+        p = self.params
+        track = line.track
+        assert track is not None
+        h = p.pid.period_s
+        count = line.ring.version
+        valid = (
+            speed_m_s is not None
+            and math.isfinite(speed_m_s)
+            and p.belt_speed_min_m_s
+            <= speed_m_s
+            <= BELT_SPEED_MAX_FACTOR * p.nominal_belt_speed_m_s
+        )
+        if valid:
+            assert speed_m_s is not None
+            v = speed_m_s
+        else:
+            v = length_m / delay_s if delay_s > 0.0 else p.nominal_belt_speed_m_s
+        track.push(count, v * h, v, valid)
+        if not valid:
+            return time_read_t_h, delay_s, True
+        found = track.locate(count, length_m)
+        if found is None:
+            return time_read_t_h, delay_s, True
+        j, frac = found
+        ring = line.ring
+        size = ring.size
+        load = ring.data[j % size] / track.speed[j % size]
+        if frac > 0.0:
+            nxt = (j + 1) % size
+            load += frac * (ring.data[nxt] / track.speed[nxt] - load)
+        return load * v, (count - j - frac) * h, False
 
 
 __all__ = [

@@ -236,6 +236,7 @@ class Sample:
         measured_rate_t_h: last load-cell reading (noisy, transport-delayed), t/h.
         angle_deg: encoder angle, deg.
         speed_deg_s: encoder speed (signed), deg/s.
+        belt_speed_m_s: belt speed of the last load-cell frame, m/s (None: not valid).
     """
 
     t_s: float
@@ -243,6 +244,7 @@ class Sample:
     measured_rate_t_h: float
     angle_deg: float
     speed_deg_s: float
+    belt_speed_m_s: float | None = None
 
 
 ControllerStep = Callable[[S, Sample], tuple[S, float]]
@@ -275,6 +277,7 @@ class ReclaimAdapter:
                 angle_deg=s.angle_deg,
                 speed_deg_s=s.speed_deg_s,
                 manual_current_ma=self.manual_current_ma,
+                belt_speed_m_s=s.belt_speed_m_s,
             ),
         )
         return state, out.current_ma
@@ -314,6 +317,8 @@ class LaggedPredictionAdapter:
     lag: DiscreteFilter
 
     def __post_init__(self) -> None:
+        if self.adapter.controller.params.smith.distance_based:
+            raise ControlError("the wrapped predictor must use a time-based delay line")
         if self.adapter.controller.params.smith.measurement_lag_s != 0.0:
             raise ControlError(
                 "the wrapped predictor must have no measurement lag of its own "
@@ -367,7 +372,8 @@ class ClosedLoopTrace:
     ``cut_rate_t_h`` (at the wheel, undelayed), all t/h; ``angle_deg`` (true, deg);
     ``speed_deg_s`` (true, deg/s); ``command_ma`` (controller output), ``valve_ma`` (after the
     input filter, as commanded to the valve), ``coil_ma`` (amplifier output), all mA;
-    ``final``: the plant state after the last tick.
+    ``final``: the plant state after the last tick; ``belt_speed_m_s`` the true belt speed
+    (m/s) or None.
     """
 
     t_s: FloatArray
@@ -381,6 +387,7 @@ class ClosedLoopTrace:
     valve_ma: FloatArray
     coil_ma: FloatArray
     final: PlantState
+    belt_speed_m_s: FloatArray | None = None
 
 
 class _SpeedPerturbation:
@@ -450,6 +457,7 @@ def run_closed_loop(
     input_filter: control.StateSpace | control.TransferFunction | None = None,
     speed_perturbation: control.StateSpace | control.TransferFunction | None = None,
     loadcell_rate_hz: float | None = None,
+    belt_speed_valid: Callable[[float], bool] | None = None,
 ) -> tuple[S, ClosedLoopTrace]:
     """Run ``step`` against ``sim`` for ``duration_s`` (s) of simulated time at ``rate_hz`` (Hz).
 
@@ -468,6 +476,9 @@ def run_closed_loop(
             through copies of the simulator's linear belt and transmitter filter); the
             hydraulics and the pile do not see it. Or None.
         loadcell_rate_hz: load-cell frame rate, Hz (default ``sim.cfg.devices``).
+        belt_speed_valid: whether the belt speed of a frame at time t (s) reaches the
+            controller (a speed-sensor fault or an integrator without a speed output);
+            default always. A frame flagged with a speed fault never delivers it.
 
     Returns:
         The controller's final state and the trace.
@@ -486,17 +497,23 @@ def run_closed_loop(
     pert = None if speed_perturbation is None else _SpeedPerturbation(sim, speed_perturbation)
 
     n = round(duration_s * rate_hz)
-    cols = np.zeros((10, n))
+    cols = np.zeros((11, n))
     t0 = sim.t_s
     angle, speed = 0.0, 0.0
     frames = 0  # load-cell frames read so far; frame m is sent at t0 + m * lc_period
     measured = [0.0]  # the last frame's value (a cell, so the helper can update it)
+    belt_speed: list[float | None] = [None]
 
     def read_frame(m: int) -> int:
         """Read load-cell frame ``m`` now; returns ``m + 1``."""
         lc = sim.read_loadcell()
         if lc is not None:
             measured[0] = lc.mass_flow_t_h + (0.0 if pert is None else pert.measured_t_h)
+            v = lc.belt_speed_m_s
+            ok = not lc.speed_fault and math.isfinite(v)
+            if ok and belt_speed_valid is not None:
+                ok = belt_speed_valid(sim.t_s)
+            belt_speed[0] = v if ok else None
         return m + 1
 
     def read_due_frames(now: float) -> int:
@@ -527,7 +544,7 @@ def run_closed_loop(
             th, om = th + pert.angle_deg, om + pert.speed_deg_s
         r = setpoint(t)
         measured_before = measured[0]
-        state, u = step(state, Sample(t, r, measured_before, a_meas, s_meas))
+        state, u = step(state, Sample(t, r, measured_before, a_meas, s_meas, belt_speed[0]))
         t_next = t0 + (k + 1) * h
         if filt is None and pert is None:
             valve = u
@@ -550,7 +567,19 @@ def run_closed_loop(
                 if pert is not None:
                     pert.step(sim, truth, valve)
                 frames = read_due_frames(now)
-        cols[:, k] = (t, r, measured_before, rate, cut, th, om, u, valve, truth.coil_current_ma)
+        cols[:, k] = (
+            t,
+            r,
+            measured_before,
+            rate,
+            cut,
+            th,
+            om,
+            u,
+            valve,
+            truth.coil_current_ma,
+            truth.belt_speed_m_s,
+        )
     c = [np.ascontiguousarray(row) for row in cols]
     trace = ClosedLoopTrace(
         t_s=c[0],
@@ -564,6 +593,7 @@ def run_closed_loop(
         valve_ma=c[8],
         coil_ma=c[9],
         final=sim.state,
+        belt_speed_m_s=c[10],
     )
     return state, trace
 
