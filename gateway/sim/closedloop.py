@@ -292,7 +292,9 @@ def without_predictor(smith: SmithParams) -> SmithParams:
     """
     h = smith.pid.period_s
     null = DiscreteBoomModel(period_s=h, A=((0.0,),), B=(0.0,), C=(0.0,), D=0.0)
-    return replace(smith, boom=null, delay=DelaySpec(ticks=0, fraction=0.0, period_s=h))
+    return replace(
+        smith, boom=null, delay=DelaySpec(ticks=0, fraction=0.0, period_s=h), belt_length_m=0.0
+    )
 
 
 def with_params(controller: ReclaimController, smith: SmithParams) -> ReclaimController:

@@ -111,7 +111,7 @@ def test_lagged_prediction_adapter_makes_a_lagged_plant_perfectly_predicted(
     """Defining property: with the exact lags on the delayed branch the prediction error of a
     lagged plant is zero, so the currents equal those for the same plant without the lags."""
     base = ReclaimController(ReclaimParams.from_config(cfg))
-    smith = replace(base.params.smith, measurement_lag_s=0.0)
+    smith = replace(base.params.smith, measurement_lag_s=0.0, belt_length_m=0.0)
     controller = with_params(base, smith)
     h = smith.pid.period_s
     lags = first_order_lags((0.5, 0.2), h)
