@@ -38,6 +38,8 @@ plant:                        # the nominal model the controller is designed on
     b0: 0.1429                # deg/s per mA
   delay_s: 7.8                # nominal transport delay, bucket -> load cell, s
   measurement_lag_s: 0.7      # lag after the delay: belt spreading (0.5) + transmitter filter (0.2), s
+  belt_speed_m_s: 4.0         # belt speed at which delay_s holds, m/s (belt length = delay_s x speed); 0 = time-based delay only
+  belt_speed_min_m_s: 1.0     # slowest plausible reported belt speed, m/s (slower = invalid: time-based fallback with an alarm)
   boom_length_m: 50.0         # boom length L, m
   advance_m: 0.5              # travel advance d1 per slew reversal, m
   bench_height_m: 2.5         # bench height h' of one cut, m
@@ -48,11 +50,11 @@ plant:                        # the nominal model the controller is designed on
 
 controller:                   # Smith predictor + PID primary (gains: t/h error -> mA)
   kp_ma_per_t_h: 0.0           # proportional gain, mA per t/h (tuned: reclaimer-gateway tune)
-  ki_ma_per_t_h_s: 0.001483    # integral gain, mA per (t/h s) (tuned)
-  kd_ma_s_per_t_h: 0.000101    # derivative gain, mA s per t/h (tuned)
-  derivative_filter_s: 0.5348  # derivative filter time constant, s (tuned)
+  ki_ma_per_t_h_s: 0.001102    # integral gain, mA per (t/h s) (tuned)
+  kd_ma_s_per_t_h: 0.0001082   # derivative gain, mA s per t/h (tuned)
+  derivative_filter_s: 0.5846  # derivative filter time constant, s (tuned)
   setpoint_weight: 1.0        # set-point weight b on the proportional term, 0..1
-  antiwindup_tracking_s: 0.1842  # back-calculation tracking time constant, s (tuned; > 0.74 s winds up)
+  antiwindup_tracking_s: 0.2478  # back-calculation tracking time constant, s (tuned; > 0.99 s winds up)
   setpoint_ramp_t_h_s: 50.0   # set-point ramp limit, t/h per s
   current_limit_ma: 10.0      # valve current command limit (magnitude), mA
   current_slew_ma_s: 20.0     # valve current command slew-rate limit, mA/s
@@ -62,7 +64,7 @@ controller:                   # Smith predictor + PID primary (gains: t/h error 
   prediction_filter_s: 2.0    # prediction-error filter time constant (filtered_smith), s
   setpoint_t_h: 2000.0        # reclaim-rate set-point at start, t/h (the PLC overrides it)
   design_margin: 0.5          # robust design bound on max|T_o Delta| (Eq 18 needs < 1)
-  design_delay_mismatch_s: 0.39  # delay error dT the robust design allows for, s (5 % of 7.8 s)
+  design_delay_mismatch_s: 0.39  # the robust design holds for every delay error dT in +-this, s (5 % of 7.8 s)
   sequencer:                  # slew direction: decelerate, reverse, hold while advancing
     decel_zone_deg: 3.0       # decelerate this far before a soft limit, deg
     reversal_speed_deg_s: 0.05  # reverse once |omega| is below this, deg/s
@@ -152,7 +154,10 @@ sim:                          # the simulated reclaimer (the TRUE plant; may dif
     delay_s: 7.8                # true transport delay cut -> load cell, in s (may differ from plant.delay_s)
     max_delay_s: 30.0           # longest delay the belt buffer holds (delay faults are limited to it), in s
     spreading_time_constant_s: 0.5  # first-order spreading lag of the material, in s
-    belt_speed_m_s: 4.0         # belt speed, for the belt load in kg/m, in m/s
+    belt_speed_m_s: 4.0         # nominal belt speed, m/s; the belt length is delay_s x this speed
+    speed_profile: []           # belt-speed schedule: breakpoints (time s, factor of belt_speed_m_s); two at one time = a step
+    speed_drift_rel: 0.0        # amplitude of a slow sinusoidal belt-speed drift, relative (0.25 = +-25 %)
+    speed_drift_period_s: 600.0 # period of that drift, s
   loadcell:                     # belt-scale transmitter
     filter_time_constant_s: 0.2  # first-order filter of the transmitter, in s
     noise_std_t_h: 10.0         # std of the white noise on the output, in t/h

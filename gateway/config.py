@@ -199,6 +199,20 @@ class PlantConfig(_Section):
         description="first-order lag of the measurement after the delay (belt spreading + "
         "transmitter filter), in s",
     )
+    belt_speed_m_s: float = Field(
+        4.0,
+        ge=0.0,
+        le=20.0,
+        description="belt speed at which delay_s holds, in m/s: the belt length is delay_s x "
+        "this speed; 0 = the delay line is time-based only (no belt speed used)",
+    )
+    belt_speed_min_m_s: float = Field(
+        1.0,
+        gt=0.0,
+        le=20.0,
+        description="slowest plausible belt speed, in m/s: a reported speed below it (or above "
+        "4 x belt_speed_m_s) is invalid, and the delay line holds belt_length / this",
+    )
     boom_length_m: float = Field(50.0, gt=5.0, le=150.0, description="boom length L, in m")
     advance_m: float = Field(
         0.5, gt=0.0, le=5.0, description="travel advance d1 per slew reversal, in m"
@@ -266,19 +280,19 @@ class ControllerConfig(_Section):
 
     kp_ma_per_t_h: float = Field(0.0, ge=0.0, le=1.0, description="proportional gain, mA per t/h")
     ki_ma_per_t_h_s: float = Field(
-        0.001483, gt=0.0, le=1.0, description="integral gain, mA per (t/h * s)"
+        0.001102, gt=0.0, le=1.0, description="integral gain, mA per (t/h * s)"
     )
     kd_ma_s_per_t_h: float = Field(
-        0.000101, ge=0.0, le=1.0, description="derivative gain, mA * s per t/h"
+        0.0001082, ge=0.0, le=1.0, description="derivative gain, mA * s per t/h"
     )
     derivative_filter_s: float = Field(
-        0.5348, gt=0.0, le=10.0, description="time constant of the derivative filter, in s"
+        0.5846, gt=0.0, le=10.0, description="time constant of the derivative filter, in s"
     )
     setpoint_weight: float = Field(
         1.0, ge=0.0, le=1.0, description="set-point weight b on the proportional term (0..1)"
     )
     antiwindup_tracking_s: float = Field(
-        0.1842, gt=0.0, le=100.0, description="back-calculation tracking time constant, in s"
+        0.2478, gt=0.0, le=100.0, description="back-calculation tracking time constant, in s"
     )
     setpoint_ramp_t_h_s: float = Field(
         50.0, gt=0.0, le=10_000.0, description="maximum set-point rate of change, in t/h per s"

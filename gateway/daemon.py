@@ -72,6 +72,7 @@ ALARM_RECORDER_OVERFLOW = Alarm.RECORDER_OVERFLOW
 ALARM_RX_OVERFLOW = Alarm.RX_OVERFLOW
 ALARM_LOOP_OVERRUN = Alarm.LOOP_OVERRUN
 ALARM_SEND_FAILURE = Alarm.SEND_FAILURE
+ALARM_BELT_SPEED_FALLBACK = Alarm.BELT_SPEED_FALLBACK
 
 # Receive-path devices -> the recorder's /devices topics.
 _DEVICE_TOPICS: dict[Device, str] = {
@@ -337,6 +338,7 @@ class Gateway:
                 angle_deg=enc.angle_deg if enc is not None else 0.0,
                 speed_deg_s=enc.speed_deg_s if enc is not None else 0.0,
                 manual_current_ma=out.manual_current_ma or 0.0,
+                belt_speed_m_s=(lc.belt_speed_m_s if lc is not None and lc.speed_valid else None),
             ),
         )
         self.control_out = cout
@@ -463,6 +465,9 @@ class Gateway:
             bits |= ALARM_LOOP_OVERRUN
         if self.send_failure_streak > 0:
             bits |= ALARM_SEND_FAILURE
+        c = self.control_out
+        if c is not None and c.smith.belt_speed_fallback:
+            bits |= ALARM_BELT_SPEED_FALLBACK
         return int(bits)
 
     def _predicted(self) -> tuple[float, float]:

@@ -106,6 +106,8 @@ class Alarm(IntFlag):
     """Sustained oscillation of the tracking error (control-performance supervisor)."""
     ADAPTATION_PINNED = 1 << 9
     """An adaptation estimate sits at its range limit (control-performance supervisor)."""
+    BELT_SPEED_FALLBACK = 1 << 10
+    """The predictor's distance-based delay line has no valid belt speed (time-based fallback)."""
 
 
 NO_ALARM = Alarm(0)

@@ -11,7 +11,13 @@ import control
 import numpy as np
 import pytest
 
-from gateway.control.closedloop import (
+from gateway.control.design import eq32_polynomials
+from gateway.control.model import NominalModel
+from gateway.control.pid import Pid, PidInputs
+from gateway.control.reclaim import ReclaimController, ReclaimParams
+from gateway.control.smith import SmithInputs, SmithPredictor
+from gateway.errors import ControlError
+from gateway.sim.closedloop import (
     DiscreteFilter,
     LaggedPredictionAdapter,
     ReclaimAdapter,
@@ -23,12 +29,6 @@ from gateway.control.closedloop import (
     without_predictor,
     zoh_continuous_equivalent,
 )
-from gateway.control.design import eq32_polynomials
-from gateway.control.model import NominalModel
-from gateway.control.pid import Pid, PidInputs
-from gateway.control.reclaim import ReclaimController, ReclaimParams
-from gateway.control.smith import SmithInputs, SmithPredictor
-from gateway.errors import ControlError
 from gateway.sim.composed import SimGatewayConfig, load_sim_config
 from gateway.sim.plant import SimulatedReclaimer
 from tests.control.plant import LinearPlant
@@ -111,7 +111,7 @@ def test_lagged_prediction_adapter_makes_a_lagged_plant_perfectly_predicted(
     """Defining property: with the exact lags on the delayed branch the prediction error of a
     lagged plant is zero, so the currents equal those for the same plant without the lags."""
     base = ReclaimController(ReclaimParams.from_config(cfg))
-    smith = replace(base.params.smith, measurement_lag_s=0.0)
+    smith = replace(base.params.smith, measurement_lag_s=0.0, belt_length_m=0.0)
     controller = with_params(base, smith)
     h = smith.pid.period_s
     lags = first_order_lags((0.5, 0.2), h)
