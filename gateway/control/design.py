@@ -46,6 +46,7 @@ Tuner
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -441,6 +442,7 @@ def tune(
     maxiter: int = 60,
     popsize: int = 12,
     max_filter_s: float = 10.0,
+    uncertainty: Callable[[FloatArray], FloatArray] | None = None,
 ) -> TuneResult:
     """Tune kp, ki, kd, Tf of ``template`` (period, set-point weight, current limit kept).
 
@@ -448,7 +450,8 @@ def tune(
     over ``horizon_s`` (s) subject to stability, ``max |T_o Delta| <= margin`` (Delta from
     Eq 32 and a delay mismatch ``delay_mismatch_s``, default 5 % of the nominal delay, s)
     and peak current <= ``template.current_limit_ma`` (mA), and settling (2 %) within the
-    horizon. Deterministic for a ``seed``.
+    horizon. Deterministic for a ``seed``. ``uncertainty``, if given, maps the design grid
+    (rad/s) to |Delta| there and replaces the Eq 32 default (e.g. a bound found from data).
 
     Raises:
         ControlError: the step needs more than the current limit in steady state, or no
@@ -461,7 +464,7 @@ def tune(
     dT = 0.05 * model.delay_s if delay_mismatch_s is None else delay_mismatch_s
     rate = 1.0 / template.period_s
     w = design_frequencies(rate)
-    delta = default_uncertainty(model, w, dT)
+    delta = default_uncertainty(model, w, dT) if uncertainty is None else uncertainty(w)
     pnum, pden = plant_polynomials(model, rate, theta_op_deg)
     k_static = float(np.sum(pnum) / np.sum(pden))  # t/h per mA
     if not k_static > 0:
