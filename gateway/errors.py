@@ -40,3 +40,18 @@ class RecordingError(GatewayError):
 
 class SafetyError(GatewayError):
     """The safety layer cannot put the valve into its safe state."""
+
+
+class AnalysisError(GatewayError):
+    """A recording or CSV file cannot be analysed (bad column, unparsable row, no data)."""
+
+
+class NotIdentifiableError(AnalysisError):
+    """The data do not determine the model (too little excitation, too few samples).
+
+    The message is ``"not identifiable: <reason>"``.
+    """
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+        super().__init__(f"not identifiable: {reason}")

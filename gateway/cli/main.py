@@ -18,6 +18,8 @@ SUBCOMMANDS: dict[str, str] = {
     "tune": "gateway.cli.tune",
     "log": "gateway.cli.log",
     "replay": "gateway.cli.replay",
+    "analyze": "gateway.cli.analyze",
+    "experiment": "gateway.cli.experiment",
 }
 
 
