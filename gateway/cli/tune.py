@@ -40,6 +40,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--step-t-h", type=float, default=500.0, help="set-point step of the design, t/h (500)"
     )
     parser.add_argument("--seed", type=int, default=0, help="optimiser seed (0)")
+    parser.add_argument(
+        "--delta-from",
+        default=None,
+        metavar="RESULT_JSON",
+        help="design against the |Delta| bound found from data (analyze's result.json) "
+        "instead of Eq 32",
+    )
 
 
 def _sig(x: float, digits: int = 4) -> float:
@@ -61,7 +68,14 @@ def run(args: argparse.Namespace) -> int:
     """Tune and print; 0 on success, 2 for a bad config or infeasible constraints."""
     from dataclasses import replace
 
-    from gateway.control.design import nominal_loop, robust_check_pid, step_metrics, tune
+    from gateway.control.design import (
+        design_frequencies,
+        nominal_loop,
+        robust_check,
+        robust_check_pid,
+        step_metrics,
+        tune,
+    )
     from gateway.control.model import NominalModel
     from gateway.control.pid import PidGains, PidParams
     from gateway.errors import ControlError
@@ -79,6 +93,19 @@ def run(args: argparse.Namespace) -> int:
     if args.delay_mismatch_s is not None and args.delay_mismatch_s < 0:
         print("--delay-mismatch-s: must be >= 0", file=sys.stderr)
         return EXIT_BAD_INPUT
+    uncertainty = None
+    if args.delta_from is not None:
+        import json
+
+        from gateway.analysis.recheck import delta_from_result
+
+        try:
+            with open(args.delta_from, encoding="utf-8") as fh:
+                doc = json.load(fh)
+            uncertainty = delta_from_result(doc, cfg)
+        except (OSError, ValueError, ControlError, KeyError, TypeError) as e:
+            print(f"--delta-from: {args.delta_from}: {e}", file=sys.stderr)
+            return EXIT_BAD_INPUT
     try:
         model = NominalModel.from_config(cfg)
         template = PidParams.from_config(cfg)
@@ -90,6 +117,7 @@ def run(args: argparse.Namespace) -> int:
             delay_mismatch_s=args.delay_mismatch_s,
             step_t_h=args.step_t_h,
             seed=args.seed,
+            uncertainty=uncertainty,
         )
         g = result.gains
         rounded = replace(
@@ -102,7 +130,12 @@ def run(args: argparse.Namespace) -> int:
             ),
             antiwindup_tracking_s=_sig(result.recommended_tracking_s),
         )
-        check = robust_check_pid(rounded, model, result.theta_op_deg, result.delay_mismatch_s)
+        if uncertainty is None:
+            check = robust_check_pid(rounded, model, result.theta_op_deg, result.delay_mismatch_s)
+        else:
+            w = design_frequencies(1.0 / rounded.period_s)
+            loop = nominal_loop(rounded, model, result.theta_op_deg)
+            check = robust_check(loop.complementary_sensitivity(w), uncertainty(w), w)
     except ControlError as e:
         print(f"tune: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -116,8 +149,13 @@ def run(args: argparse.Namespace) -> int:
         f"P_o static gain {result.plant_gain_t_h_per_ma:.4g} t/h per mA\n"
     )
     out.write(
-        f"# design: max|T_o Delta| <= {result.margin:g}, Delta = Eq 32 (z^+k) with a "
-        f"delay mismatch of +-{result.delay_mismatch_s:.4g} s; current limit "
+        f"# design: max|T_o Delta| <= {result.margin:g}, Delta = "
+        + (
+            f"Eq 32 (z^+k) with a delay mismatch of +-{result.delay_mismatch_s:.4g} s"
+            if uncertainty is None
+            else f"the data bound of {args.delta_from} (delay interval included)"
+        )
+        + "; current limit "
         f"{rounded.current_limit_ma:g} mA for a {args.step_t_h:g} t/h step\n"
     )
     out.write(f"kp_ma_per_t_h: {rg.kp_ma_per_t_h:.4g}\n")
