@@ -191,13 +191,28 @@ def estimate_delay(
             y = model_output(x, t, dl, t1, t2, h)
             return np.asarray((k * y + c - q)[mask], dtype=float)
 
-        return scipy.optimize.least_squares(resid, x0, method="trf", x_scale="jac")
+        if taus is None:
+            lo_b = [min_s, math.log(1e-3), math.log(1e-3), -np.inf, -np.inf]
+            hi_b = [max_s, math.log(30.0), math.log(30.0), np.inf, np.inf]
+        else:
+            lo_b, hi_b = [min_s, -np.inf, -np.inf], [max_s, np.inf, np.inf]
+        x0 = np.clip(x0, np.array(lo_b) + 1e-9, np.array(hi_b) - 1e-9)
+        return scipy.optimize.least_squares(
+            resid, x0, method="trf", x_scale="jac", bounds=(lo_b, hi_b)
+        )
 
     t0 = d_best * h
     qs = q[keep]
     xs0 = model_output(x, t, t0, 0.3, 0.3, h)[keep]
     k0, c0 = np.linalg.lstsq(np.column_stack([xs0, np.ones(xs0.size)]), qs, rcond=None)[0]
-    sol = fit_window(keep, np.array([t0, math.log(0.3), math.log(0.1), k0, c0]), None)
+    try:
+        sol = fit_window(keep, np.array([t0, math.log(0.3), math.log(0.1), k0, c0]), None)
+    except (ValueError, OverflowError, np.linalg.LinAlgError) as e:
+        raise NotIdentifiableError(f"the delay/lag fit failed ({e})") from e
+    if not sol.success or not abs(sol.x[3]) > 1e-3:
+        raise NotIdentifiableError(
+            "the load-cell rate does not follow the slew speed (no delay/lag fit)"
+        )
     dl, l1, l2, k_ratio, off = (float(v) for v in sol.x)
     tau1, tau2 = sorted((math.exp(l1), math.exp(l2)), reverse=True)
     r = sol.fun
