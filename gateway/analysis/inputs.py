@@ -277,20 +277,7 @@ def read_csv(path: str | Path) -> Recording:
 # ----------------------------------------------------------------------------- MCAP
 
 
-class _Acc:
-    """Column accumulator for one topic."""
-
-    def __init__(self, keys: Iterable[str]) -> None:
-        self.t: list[int] = []
-        self.cols: dict[str, list[Any]] = {k: [] for k in keys}
-
-    def add(self, t_ns: int, rec: Any) -> None:
-        self.t.append(t_ns)
-        for k, col in self.cols.items():
-            col.append(rec[k] if isinstance(rec, dict) else getattr(rec, k))
-
-
-def _channel(t_ns: list[int], values: list[Any], t0_ns: int) -> Channel:
+def _channel(t_ns: list[int], values: Any, t0_ns: int) -> Channel:
     t = (np.asarray(t_ns, dtype=np.int64) - t0_ns).astype(float) * 1e-9
     v = np.asarray(values, dtype=float)
     order = np.argsort(t, kind="stable")
@@ -309,70 +296,93 @@ def read_mcap(path: str | Path) -> Recording:
     Raises:
         AnalysisError: not an MCAP file, or a topic the analysis needs is absent or empty.
     """
-    from gateway.recording.reader import RecordingReader
+    from gateway.analysis import mcapcols
+    from gateway.recording.reader import McapScanner
 
     p = Path(path)
     warnings: list[str] = []
-    reader = RecordingReader(p, strict=True)
-    ctl = _Acc(("command_ma", "state"))
-    enc = _Acc(("angle_deg", "speed_deg_s"))
-    lc = _Acc(("mass_flow_t_h", "belt_load_kg_m"))
-    exp = _Acc(("time_s", "segment", "active"))
-    accs = {CONTROL_TOPIC: ctl, ENCODER_TOPIC: enc, LOADCELL_TOPIC: lc, EXPERIMENT_TOPIC: exp}
+    fields = {
+        CONTROL_TOPIC: ("command_ma", "state"),
+        ENCODER_TOPIC: ("angle_deg", "speed_deg_s"),
+        LOADCELL_TOPIC: ("mass_flow_t_h", "belt_load_kg_m"),
+        EXPERIMENT_TOPIC: ("segment", "active"),
+    }
     try:
-        for ch, m, value in reader.decoded(accs):
-            try:
-                accs[ch.topic].add(m.log_time, value)
-            except (KeyError, AttributeError, TypeError) as e:
-                raise AnalysisError(
-                    f"{p}: topic {ch.topic} lacks field {e} (not a reclaimer-gateway recording?)"
-                ) from e
+        scanner = McapScanner(p)
     except RecordingError as e:
-        if reader.scanner is None or not (ctl.t or enc.t or lc.t):
+        raise AnalysisError(str(e)) from e
+    try:
+        try:
+            raw = mcapcols.scan(scanner, fields)
+        except RecordingError as e:
             raise AnalysisError(f"{p}: {e}") from e
-        warnings.append(f"{p}: damaged or truncated recording, analysed up to the damage: {e}")
-    except OSError as e:
-        raise AnalysisError(f"{p}: cannot read ({e.strerror})") from e
+        except OSError as e:
+            raise AnalysisError(f"{p}: cannot read ({e.strerror})") from e
+    finally:
+        scanner.close()
+    if scanner.problem is not None:
+        if not any(raw[t].payloads for t in (CONTROL_TOPIC, ENCODER_TOPIC, LOADCELL_TOPIC)):
+            raise AnalysisError(scanner.problem)
+        warnings.append(
+            f"{p}: damaged or truncated recording, analysed up to the damage: {scanner.problem}"
+        )
+    cols: dict[str, dict[str, Any]] = {}
+    times: dict[str, list[int]] = {}
+    for topic, names in fields.items():
+        td = raw[topic]
+        times[topic] = td.log_time_ns
+        if not td.payloads:
+            cols[topic] = {k: [] for k in names}
+            continue
+        try:
+            cols[topic] = mcapcols.decode_columns(scanner, topic, td, names)
+        except mcapcols.NotFlatError as e:
+            raise AnalysisError(
+                f"{p}: topic {topic} cannot be read ({e}; not a reclaimer-gateway recording?)"
+            ) from e
+    ctl_t, enc_t, lc_t = times[CONTROL_TOPIC], times[ENCODER_TOPIC], times[LOADCELL_TOPIC]
     config, config_yaml = None, None
-    scanner = reader.scanner
-    if scanner is not None:
-        if any(name == "reclaimer_gateway.recovery" for name, _ in scanner.metadata):
-            warnings.append(f"{p}: recovered recording (its tail was lost in a crash)")
-        for att in scanner.attachments:
-            if att.name == "config.yaml":
-                config_yaml = att.data.decode("utf-8", errors="replace")
-                try:
-                    config = _parse_config_text(config_yaml, p.parent)
-                except ConfigError as e:
-                    warnings.append(
-                        f"{p}: the recorded config does not validate, ignored: "
-                        + "; ".join(e.problems[:3])
-                    )
-                    config = None
-    for topic, acc in ((CONTROL_TOPIC, ctl), (ENCODER_TOPIC, enc), (LOADCELL_TOPIC, lc)):
-        if len(acc.t) < 2:
-            raise AnalysisError(f"{p}: no {topic} data (found {len(acc.t)} messages)")
-    t0 = min(ctl.t[0], enc.t[0], lc.t[0])
-    state = [1.0 if str(s) in COMMANDING_STATES else 0.0 for s in ctl.cols["state"]]
+    if any(name == "reclaimer_gateway.recovery" for name, _ in scanner.metadata):
+        warnings.append(f"{p}: recovered recording (its tail was lost in a crash)")
+    for att in scanner.attachments:
+        if att.name == "config.yaml":
+            config_yaml = att.data.decode("utf-8", errors="replace")
+            try:
+                config = _parse_config_text(config_yaml, p.parent)
+            except ConfigError as e:
+                warnings.append(
+                    f"{p}: the recorded config does not validate, ignored: "
+                    + "; ".join(e.problems[:3])
+                )
+                config = None
+    for topic in (CONTROL_TOPIC, ENCODER_TOPIC, LOADCELL_TOPIC):
+        if len(times[topic]) < 2:
+            raise AnalysisError(f"{p}: no {topic} data (found {len(times[topic])} messages)")
+    t0 = min(ctl_t[0], enc_t[0], lc_t[0])
+    ctl, enc, lc = cols[CONTROL_TOPIC], cols[ENCODER_TOPIC], cols[LOADCELL_TOPIC]
+    state = [1.0 if str(s) in COMMANDING_STATES else 0.0 for s in ctl["state"]]
     segments: list[Segment] = []
-    if exp.t:
+    exp = cols[EXPERIMENT_TOPIC]
+    if times[EXPERIMENT_TOPIC]:
         open_at: dict[str, float] = {}
-        for t_ns, seg, active in zip(exp.t, exp.cols["segment"], exp.cols["active"], strict=True):
+        for t_ns, seg, active in zip(
+            times[EXPERIMENT_TOPIC], exp["segment"], exp["active"], strict=True
+        ):
             ts = (t_ns - t0) * 1e-9
             if active:
                 open_at.setdefault(str(seg), ts)
             elif str(seg) in open_at:
                 segments.append(Segment(open_at.pop(str(seg)), ts, str(seg)))
-        end = (max(ctl.t[-1], enc.t[-1], lc.t[-1]) - t0) * 1e-9
+        end = (max(ctl_t[-1], enc_t[-1], lc_t[-1]) - t0) * 1e-9
         segments.extend(Segment(s, end, label) for label, s in open_at.items())
     return Recording(
         source=str(p),
-        current_ma=_channel(ctl.t, ctl.cols["command_ma"], t0),
-        speed_deg_s=_channel(enc.t, enc.cols["speed_deg_s"], t0),
-        angle_deg=_channel(enc.t, enc.cols["angle_deg"], t0),
-        rate_t_h=_channel(lc.t, lc.cols["mass_flow_t_h"], t0),
-        commanding=_channel(ctl.t, state, t0),
-        belt_load_kg_m=_channel(lc.t, lc.cols["belt_load_kg_m"], t0),
+        current_ma=_channel(ctl_t, ctl["command_ma"], t0),
+        speed_deg_s=_channel(enc_t, enc["speed_deg_s"], t0),
+        angle_deg=_channel(enc_t, enc["angle_deg"], t0),
+        rate_t_h=_channel(lc_t, lc["mass_flow_t_h"], t0),
+        commanding=_channel(ctl_t, state, t0),
+        belt_load_kg_m=_channel(lc_t, lc["belt_load_kg_m"], t0),
         segments=tuple(sorted(segments, key=lambda s: s.start_s)),
         config=config,
         config_yaml=config_yaml,
@@ -385,8 +395,9 @@ def _parse_config_text(text: str, base_dir: Path) -> GatewayConfig:
 
     from gateway.config import parse_config
 
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=loader)  # a safe loader (C if built)
     except yaml.YAMLError as e:
         raise ConfigError([f"config.yaml attachment: not YAML ({e})"]) from e
     return parse_config(data, base_dir=base_dir)
