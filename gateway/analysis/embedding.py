@@ -270,8 +270,8 @@ def fit(
     rate_hz: float,
     u_rms: float,
     seed: int = 0,
-    maxiter: int = 60,
-    popsize: int = 15,
+    maxiter: int = 40,
+    popsize: int = 8,
 ) -> EmbeddingFit:
     """ML estimate by differential evolution (the analogue of the paper's genetic algorithm)
     over ``log10 M``, ``zeta`` and ``log10 sigma_v``, polished with L-BFGS-B.
