@@ -182,3 +182,20 @@ def test_copy_of_the_folder_pools(
     doc = json.loads((tmp_path / "o" / "result.json").read_text())
     assert doc["pooled"]["files_pooled"] == 2
     assert doc["pooled"]["arx"]["a1"] == pytest.approx(doc["files"][0]["arx"]["a1"])
+
+
+def test_analyze_file_is_pure_and_picklable(
+    experiment: tuple[Path, Path, dict[str, Any]],
+) -> None:
+    """The per-file entry point a batch job (e.g. Dask) maps over files."""
+    import pickle
+
+    from gateway.analysis.pipeline import AnalysisOptions, analyze_file
+    from gateway.analysis.result import json_ready
+
+    mcap, _, result = experiment
+    opts = AnalysisOptions(retune=False)
+    fn, cfg, o = pickle.loads(pickle.dumps((analyze_file, load_config(), opts)))
+    row = pickle.loads(pickle.dumps(fn(mcap, cfg, o)))
+    assert row["status"] == "ok"
+    assert json_ready(row)["arx"]["a1"] == pytest.approx(result["files"][0]["arx"]["a1"])
