@@ -54,7 +54,7 @@ Tuner
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -633,6 +633,7 @@ def tune(
     max_filter_s: float = 10.0,
     measurement_lag_s: float = 0.0,
     true_lags_s: Sequence[Sequence[float]] | None = None,
+    uncertainty: Callable[[FloatArray], FloatArray] | None = None,
 ) -> TuneResult:
     """Tune kp, ki, kd, Tf of ``template`` (period, set-point weight, current limit kept).
 
@@ -642,6 +643,8 @@ def tune(
     the nominal delay, s, and the lag mismatch of :func:`uncertainty_bound` around the modelled
     ``measurement_lag_s``, s) and peak current <= ``template.current_limit_ma`` (mA), and
     settling (2 %) within the horizon. Deterministic for a ``seed``.
+    ``uncertainty``, if given, maps the design grid (rad/s) to |Delta| there and replaces
+    the Eq 32 default (e.g. a bound found from data, its delay interval included).
 
     Raises:
         ControlError: the step needs more than the current limit in steady state, or no
@@ -654,10 +657,13 @@ def tune(
     dT = 0.05 * model.delay_s if delay_mismatch_s is None else delay_mismatch_s
     rate = 1.0 / template.period_s
     w = design_frequencies(rate, CHECK_POINTS)
-    bound = uncertainty_bound(
-        model, w, dT, measurement_lag_s=measurement_lag_s, true_lags_s=true_lags_s
-    )
-    delta = bound.delta_mag
+    if uncertainty is None:
+        bound = uncertainty_bound(
+            model, w, dT, measurement_lag_s=measurement_lag_s, true_lags_s=true_lags_s
+        )
+        delta = bound.delta_mag
+    else:
+        delta = uncertainty(w)
     pnum, pden = plant_polynomials(model, rate, theta_op_deg)
     k_static = float(np.sum(pnum) / np.sum(pden))  # t/h per mA
     if not k_static > 0:
