@@ -13,7 +13,10 @@ frames on the same feed in the same run:
    - ``mcap_recorder``: :class:`gateway.recording.Recorder`, the gateway's recorder (producer
      in the draining thread, writer in its own process);
    - ``mcap_plugin``: :class:`gateway.recording.canio.McapWriter`, our python-can plugin,
-     writing synchronously in the draining thread (for reference).
+     writing synchronously in the draining thread (for reference);
+   - ``mcap_format1``: the recorder's file layout before frame batching (one
+     ``reclaimer_msgs/msg/CanFrame`` message per frame, same chunk size and zstd level),
+     written synchronously: the *before* of the bytes-per-frame change, on the same feed.
 
    CPU per frame = (process CPU of the drain - feed_only's at the same rate + the writer
    process's CPU) / N, in us. A run is *lossless* when the file holds all N frames and
@@ -30,7 +33,8 @@ frames on the same feed in the same run:
    stall-free (ticks on which the VM host stalled the machine dropped, see bench.loop).
 
 Targets: >= 74,000 frames/s lossless; CPU per frame <= 4x BLF's; the recorder raises loop
-p99 lateness by <= 20 %. Run: ``python -m bench.recording [--quick]``.
+p99 lateness by <= 20 %; bytes per frame on disk <= BLF's (standard MCAP that Foxglove and
+the mcap / mcap_ros2 readers read). Run: ``python -m bench.recording [--quick]``.
 """
 
 from __future__ import annotations
@@ -74,7 +78,14 @@ from bench.loop import (
 from gateway.loop import Tick, period_ns_from_rate
 from gateway.realtime import RealtimeOptions, apply_realtime
 from gateway.recording import Direction, Recorder, RecordingReader, RecordingSettings
+from gateway.recording.canframe import (
+    CAN_FRAME_MSGDEF,
+    CAN_FRAME_SCHEMA_NAME,
+    FRAMES_TOPIC,
+    FrameRecordEncoder,
+)
 from gateway.recording.canio import McapWriter
+from gateway.recording.mcapfile import McapFileWriter
 from gateway.recording.schemas import CONTROL_TICK_SCHEMA, CONTROL_TOPIC
 
 OUT = Path("logs/bench/recording.json")
@@ -82,6 +93,7 @@ TMP = Path("logs/bench/tmp-recording")
 TARGET_FRAMES_S = 74_000.0
 TARGET_CPU_RATIO = 4.0
 TARGET_LATENESS_RATIO = 1.2
+TARGET_BYTES_RATIO = 1.0
 RATES = (74_000.0, 100_000.0, 150_000.0, 200_000.0, 300_000.0, 400_000.0)
 
 
@@ -209,6 +221,51 @@ class McapPlugin(Variant):
         )
 
 
+class McapFormat1(Variant):
+    """The layout before batching: one CanFrame message (and index entry) per frame."""
+
+    name = "mcap_format1"
+
+    def open(self, directory: Path) -> Callable[[can.Message], None]:
+        self.path = directory / "format1.mcap"
+        self.f = self.path.open("wb")
+        w = McapFileWriter(self.f, compression_level=RecordingSettings.compression_level)
+        w.start()
+        w.add_schema(1, CAN_FRAME_SCHEMA_NAME, "ros2msg", CAN_FRAME_MSGDEF.encode())
+        w.add_channel(1, FRAMES_TOPIC, "cdr", 1)
+        self.w = w
+        enc = FrameRecordEncoder(1)
+        index = w.index[1]
+        limit = RecordingSettings.chunk_size_bytes
+        seq = 0
+
+        def listener(msg: can.Message) -> None:
+            nonlocal seq
+            log_ns, rec = enc.pack(
+                msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame,
+                msg.is_error_frame, msg.is_fd, msg.bitrate_switch, msg.error_state_indicator,
+                Direction.RX, msg.dlc, bytes(msg.data), "can0", seq,
+            )  # fmt: skip
+            seq += 1
+            index.append(log_ns)
+            index.append(len(w.chunk))
+            w.chunk += rec
+            if len(w.chunk) >= limit:
+                w.finalize_chunk()
+
+        return listener
+
+    def close(self) -> tuple[float, int]:
+        self.w.finish()
+        self.f.close()
+        return 0.0, 0
+
+    def count(self, directory: Path) -> tuple[int, int]:
+        return sum(1 for _ in RecordingReader(self.path).frames(ordered=False)), (
+            self.path.stat().st_size
+        )
+
+
 class McapRecorder(Variant):
     name = "mcap_recorder"
 
@@ -295,7 +352,7 @@ def throughput(frames_per_run: int, rates: Sequence[float]) -> dict[str, Any]:
     runs: dict[str, Run] = {}
     # the three CPU comparisons, interleaved twice; keep each variant's lower CPU figure
     for _ in range(2):
-        for v in (FeedOnly(), Blf(), McapRecorder(), McapPlugin()):
+        for v in (FeedOnly(), Blf(), McapRecorder(), McapPlugin(), McapFormat1()):
             r = drain(v, traffic, at)
             old = runs.get(v.name)
             if old is None or r.main_cpu_s + r.writer_cpu_s < old.main_cpu_s + old.writer_cpu_s:
@@ -550,6 +607,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     lat = part2["recorder_on_vs_off"]
     # the gateway runs with the switch-interval fix; 5 ms is reported too
     lat_ratio = lat["switch_0.5ms"]["p99_ratio_stall_free"]
+    rec_bytes = float(rec["bytes_per_frame_on_disk"])
+    blf_bytes = float(part1["variants"]["blf"]["bytes_per_frame_on_disk"])
     report = {
         "benchmark": "recording",
         "baseline": "python-can BLFWriter as a Listener, same feed, same run",
@@ -566,6 +625,16 @@ def main(argv: Sequence[str] | None = None) -> None:
                 "blf_us": part1["variants"]["blf"]["cpu_us_per_frame_net_of_feed"],
                 "met": part1["cpu_ratio_recorder_to_blf"] <= TARGET_CPU_RATIO,
             },
+            "bytes_per_frame_ratio_to_blf": {
+                "target": TARGET_BYTES_RATIO,
+                "measured": round(rec_bytes / blf_bytes, 3),
+                "recorder_bytes_per_frame": rec_bytes,
+                "blf_bytes_per_frame": blf_bytes,
+                "before_batching_bytes_per_frame": part1["variants"]["mcap_format1"][
+                    "bytes_per_frame_on_disk"
+                ],
+                "met": rec_bytes <= TARGET_BYTES_RATIO * blf_bytes,
+            },
             "loop_p99_lateness_ratio_on_off": {
                 "target": TARGET_LATENESS_RATIO,
                 "measured_stall_free_switch_0.5ms": lat_ratio,
@@ -575,6 +644,10 @@ def main(argv: Sequence[str] | None = None) -> None:
         },
         "bytes_per_frame_on_disk": {
             "mcap_recorder": rec["bytes_per_frame_on_disk"],
+            "mcap_plugin": part1["variants"]["mcap_plugin"]["bytes_per_frame_on_disk"],
+            "mcap_format1_before_batching": part1["variants"]["mcap_format1"][
+                "bytes_per_frame_on_disk"
+            ],
             "blf": part1["variants"]["blf"]["bytes_per_frame_on_disk"],
         },
         "throughput_and_cpu": part1,

@@ -3,7 +3,8 @@
 Registered through the entry points ``can.io.message_writer`` and ``can.io.message_reader``
 with key ``.mcap`` (see pyproject.toml), so ``python -m can.logger -f x.mcap`` and
 ``python -m can.player x.mcap`` work, and files are the same ``/can/frames`` recordings the
-gateway writes (``reclaimer_msgs/msg/CanFrame``, CDR; Foxglove reads them natively).
+gateway writes (``reclaimer_msgs/msg/CanFrameBatch``, CDR: one message per bus holding up
+to ``frames_per_message`` frames; Foxglove reads them natively).
 
 :class:`McapWriter` writes synchronously in the calling thread (as python-can's BLFWriter
 does); the gateway itself uses :class:`gateway.recording.Recorder`, which keeps the work off
@@ -23,12 +24,14 @@ from can.typechecking import StringPathLike
 
 from gateway import __version__
 from gateway.recording.canframe import (
-    CAN_FRAME_MSGDEF,
-    CAN_FRAME_SCHEMA_NAME,
+    CAN_FRAME_BATCH_MSGDEF,
+    CAN_FRAME_BATCH_SCHEMA_NAME,
     FRAMES_TOPIC,
     Direction,
-    FrameRecordEncoder,
+    FrameBatch,
+    FrameBatcher,
     check_channel_name,
+    split_timestamp,
 )
 from gateway.recording.mcapfile import McapFileWriter
 from gateway.recording.reader import RecordingReader
@@ -46,6 +49,8 @@ class McapWriter(BinaryIOMessageWriter):
     :param chunk_size: uncompressed chunk size limit (bytes)
     :param flush_interval_s: write the open chunk once it is this old (s), bounding loss
     :param compression_level: zstd level (0 = uncompressed)
+    :param frames_per_message: frames per ``/can/frames`` batch message (at most)
+    :param message_span_s: a batch spans at most this long (s)
     """
 
     def __init__(
@@ -56,6 +61,8 @@ class McapWriter(BinaryIOMessageWriter):
         chunk_size: int = 4 * 1024 * 1024,
         flush_interval_s: float = 1.0,
         compression_level: int = 3,
+        frames_per_message: int = 256,
+        message_span_s: float = 0.25,
         **kwargs: Any,
     ) -> None:
         if append:
@@ -74,11 +81,13 @@ class McapWriter(BinaryIOMessageWriter):
             "reclaimer_gateway.recording",
             {"writer": "python-can plugin", "start_unix_ns": str(time.time_ns())},
         )
-        self._w.add_schema(1, CAN_FRAME_SCHEMA_NAME, "ros2msg", CAN_FRAME_MSGDEF.encode())
+        self._w.add_schema(
+            1, CAN_FRAME_BATCH_SCHEMA_NAME, "ros2msg", CAN_FRAME_BATCH_MSGDEF.encode()
+        )
         self._w.add_channel(_CH, FRAMES_TOPIC, "cdr", 1)
-        self._enc = FrameRecordEncoder(_CH)
-        self._index = self._w.index[_CH]
-        self._names: dict[object, str] = {}
+        self._batcher = FrameBatcher(int(frames_per_message), int(float(message_span_s) * 1e9))
+        self._names: dict[object, FrameBatch] = {}
+        self._pending = 0  # entry bytes in open batches
         self._seq = 0
         self._chunk_t0 = 0
         self._stopped = False
@@ -86,36 +95,52 @@ class McapWriter(BinaryIOMessageWriter):
     def on_message_received(self, msg: can.Message) -> None:
         """Append one frame (``is_rx`` gives the direction)."""
         ch = msg.channel
-        name = self._names.get(ch)
-        if name is None:
+        batch = self._names.get(ch)
+        if batch is None:
             name = check_channel_name(ch) if ch is not None else self._channel
-            self._names[ch] = name
-        log_ns, rec = self._enc.pack(
-            msg.timestamp or time.time(), msg.arbitration_id, msg.is_extended_id,
-            msg.is_remote_frame, msg.is_error_frame, msg.is_fd, msg.bitrate_switch,
-            msg.error_state_indicator, Direction.RX if msg.is_rx else Direction.TX,
-            msg.dlc, bytes(msg.data), name, self._seq,
-        )  # fmt: skip
-        self._seq += 1
-        chunk = self._w.chunk
-        if not chunk:
+            batch = self._names[ch] = self._batcher.batch(name)
+        log_ns = split_timestamp(msg.timestamp or time.time())[0]
+        w = self._w
+        if not w.chunk and not self._pending:
             self._chunk_t0 = time.monotonic_ns()
-        self._index.append(log_ns)
-        self._index.append(len(chunk))
-        chunk += rec
-        if len(chunk) >= self._chunk_size or time.monotonic_ns() - self._chunk_t0 >= self._flush_ns:
-            self._w.finalize_chunk()
-            self.file.flush()
+        done = self._batcher.add(
+            batch, log_ns, msg.arbitration_id, msg.is_remote_frame, msg.is_extended_id,
+            msg.is_error_frame, msg.dlc, msg.is_fd, msg.bitrate_switch,
+            msg.error_state_indicator, Direction.RX if msg.is_rx else Direction.TX,
+            bytes(msg.data),
+        )  # fmt: skip
+        if done is not None:
+            self._emit(done)
+        self._pending = sum(len(b.entries) for b in self._batcher.batches.values())
+        if (
+            len(w.chunk) + self._pending >= self._chunk_size
+            or time.monotonic_ns() - self._chunk_t0 >= self._flush_ns
+        ):
+            self._flush()
+
+    def _emit(self, batch: tuple[int, bytes, int]) -> None:
+        log_ns, payload, _frames = batch
+        self._w.add_message(_CH, log_ns, payload, self._seq)
+        self._seq += 1
+
+    def _flush(self) -> None:
+        for b in self._batcher.drain():
+            self._emit(b)
+        self._pending = 0
+        self._w.finalize_chunk()
+        self.file.flush()
 
     def file_size(self) -> int:
         """Bytes written so far plus the open chunk's uncompressed size (an upper bound)."""
-        return self._w.offset + len(self._w.chunk)
+        return self._w.offset + len(self._w.chunk) + self._pending
 
     def stop(self) -> None:
         """Finish the file (summary, index, footer) and close it."""
         if self._stopped:
             return
         self._stopped = True
+        for b in self._batcher.drain():
+            self._emit(b)
         self._w.finish()
         super().stop()
 

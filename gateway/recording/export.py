@@ -1,7 +1,8 @@
 """``log export --csv``: one CSV file per topic, for spreadsheets.
 
 Columns: ``log_time_ns`` (ns since the UNIX epoch), ``log_time_utc`` (ISO 8601), then the
-message fields. ``/can/frames`` gets ``timestamp_s, channel, direction (rx|tx), id (hex),
+message fields. ``/can/frames`` gets one row per frame (batches expanded, the log time being
+the frame's own), with ``timestamp_s, channel, direction (rx|tx), id (hex),
 is_extended, is_rtr, is_error, is_fd, bitrate_switch, error_state_indicator, dlc, data (hex)``;
 other topics their decoded fields, nested ones joined with dots, sequences joined with ``;``,
 byte arrays in hex. Damaged files export every complete chunk (the problem is returned).
@@ -89,6 +90,11 @@ def export_csv(
             fh, w, p, cols = h
             if isinstance(value, DecodedFrame):
                 w.writerow([m.log_time, _utc(m.log_time), *_frame_row(value)])
+            elif ch.topic == FRAMES_TOPIC and isinstance(value, list):  # a CanFrameBatch
+                for f in value:
+                    t = f.sec * _NS + f.nanosec
+                    w.writerow([t, _utc(t), *_frame_row(f)])
+                rows[ch.topic] += len(value) - 1
             else:
                 flat: dict[str, str] = {}
                 _flat(value, "", flat)

@@ -1,8 +1,9 @@
 """``log info``: what a recording holds, whether it is whole, where data is missing.
 
 Per topic: message count, time range, gaps (intervals between consecutive messages longer
-than ``gap_s``), and for ``/can/frames`` the writer's sequence holes (frames lost inside the
-writer, e.g. a chunk lost to a crash). For the file: finished or not (and why), chunks,
+than ``gap_s``), and for ``/can/frames`` the same over frames (batches expanded: ``count``
+is frames, ``messages`` the batch messages) plus the writer's sequence holes (messages lost
+inside the writer, e.g. a chunk lost to a crash). For the file: finished or not (and why), chunks,
 sizes, compression, metadata/attachments, and the recorder's own drop / write-error counters
 from the last ``/recording/status`` message. Times ns since the UNIX epoch, sizes bytes.
 """
@@ -37,6 +38,7 @@ class TopicInfo:
     gap_count: int
     largest_gaps: list[tuple[int, int]]  # (start ns, length ns), largest first
     sequence_missing: int
+    messages: int = 0  #: MCAP messages (for /can/frames the batches holding ``count`` frames)
 
     @property
     def rate_hz(self) -> float:
@@ -77,16 +79,23 @@ def inspect_recording(path: Path, gap_s: float = 1.0) -> RecordingInfo:
     status: dict[str, Any] | None = None
     drop_events = 0
     frames_cid: int | None = None
+    n_messages: dict[int, int] = {}
     for ch, m in reader.messages():
         t = times.get(ch.id)
         if t is None:
             t = times[ch.id] = []
             seqs[ch.id] = []
+            n_messages[ch.id] = 0
             if ch.topic == FRAMES_TOPIC:
                 frames_cid = ch.id
-        t.append(m.log_time)
+        n_messages[ch.id] += 1
         if ch.id == frames_cid:
             seqs[ch.id].append(m.sequence)
+            value = reader.decoder(ch)(m.data)
+            for fr in value if isinstance(value, list) else [value]:
+                t.append(fr.sec * _NS + fr.nanosec)
+        else:
+            t.append(m.log_time)
         if ch.topic == STATUS_TOPIC:
             st = RECORDER_STATUS_SCHEMA.decode(m.data)
             if st["reason"] == "drops":
@@ -98,6 +107,8 @@ def inspect_recording(path: Path, gap_s: float = 1.0) -> RecordingInfo:
     gap_ns = int(gap_s * _NS)
     topics: list[TopicInfo] = []
     for cid, tl in sorted(times.items()):
+        if not tl:
+            continue
         ch = scanner.channels[cid]
         schema = scanner.schemas.get(ch.schema_id)
         arr = np.sort(np.asarray(tl, dtype=np.int64))
@@ -121,6 +132,7 @@ def inspect_recording(path: Path, gap_s: float = 1.0) -> RecordingInfo:
                 len(big),
                 largest,
                 missing,
+                n_messages[cid],
             )
         )
     meta = dict(scanner.metadata)
@@ -134,7 +146,7 @@ def inspect_recording(path: Path, gap_s: float = 1.0) -> RecordingInfo:
         problem=scanner.problem,
         library=scanner.header[1] if scanner.header else "",
         chunks=scanner.chunks,
-        messages=sum(t.count for t in topics),
+        messages=sum(t.messages for t in topics),
         uncompressed_bytes=sizes[0],
         compressed_bytes=sizes[1],
         start_ns=start,
@@ -206,7 +218,9 @@ def format_info(info: RecordingInfo) -> str:
     w = max((len(t.topic) for t in info.topics), default=5)
     for t in info.topics:
         lines.append(
-            f"  {t.topic:<{w}}  {t.count:>9} msgs  {t.rate_hz:>9.1f} Hz  "
+            f"  {t.topic:<{w}}  {t.count:>9} "
+            + (f"frames in {t.messages} msgs" if t.topic == FRAMES_TOPIC else "msgs")
+            + f"  {t.rate_hz:>9.1f} Hz  "
             f"{t.gap_count:>4} gaps > {info.gap_s:g} s  {t.schema}"
             + (f"  sequence_missing={t.sequence_missing}" if t.sequence_missing else "")
         )

@@ -29,10 +29,12 @@ import zstandard
 
 from gateway.errors import RecordingError
 from gateway.recording.canframe import (
+    CAN_FRAME_BATCH_SCHEMA_NAME,
     CAN_FRAME_SCHEMA_NAME,
     FRAMES_TOPIC,
     DecodedFrame,
     decode_frame,
+    decode_frame_batch,
     frame_to_message,
 )
 from gateway.recording.mcapfile import MAGIC, Op
@@ -488,8 +490,10 @@ class RecordingReader:
         schema = self.scanner.schemas.get(sid)
         if schema is None or channel.message_encoding != "cdr" or schema.encoding != "ros2msg":
             raise RecordingError(f"{self.path}: topic {channel.topic!r} is not ros2msg/cdr")
-        if schema.name == CAN_FRAME_SCHEMA_NAME:
+        if schema.name == CAN_FRAME_SCHEMA_NAME:  # format 1: one frame per message
             dec = decode_frame
+        elif schema.name == CAN_FRAME_BATCH_SCHEMA_NAME:
+            dec = decode_frame_batch
         else:
             flat: MessageSchema | None = schema_from_msgdef(schema.name, schema.data.decode())
             if flat is not None:
@@ -509,17 +513,47 @@ class RecordingReader:
     def decoded(
         self, topics: Iterable[str] | None = None
     ) -> Iterator[tuple[ChannelInfo, RawMessage, Any]]:
-        """(channel, message, decoded payload) in file order."""
+        """(channel, message, decoded payload) in file order.
+
+        ``/can/frames`` payloads decode to a list of :class:`DecodedFrame` (a
+        ``CanFrameBatch``) or, in recordings written before batching, one DecodedFrame.
+        """
         for ch, m in self.messages(topics):
             yield ch, m, self.decoder(ch)(m.data)
+
+    def decoded_frames(
+        self, *, ordered: bool = True, window_ns: int = 5_000_000_000
+    ) -> Iterator[DecodedFrame]:
+        """Every ``/can/frames`` frame, batches expanded; ``ordered``: by frame time, given
+        disorder <= ``window_ns`` (ns) in the file (the recorder's is tens of ms)."""
+        heap: list[tuple[int, int, DecodedFrame]] = []
+        n = 0
+        try:
+            for ch, m in self.messages([FRAMES_TOPIC]):
+                value = self.decoder(ch)(m.data)
+                batch: list[DecodedFrame] = value if isinstance(value, list) else [value]
+                if not ordered:
+                    yield from batch
+                    continue
+                last = 0
+                for fr in batch:
+                    last = fr.sec * 1_000_000_000 + fr.nanosec
+                    heapq.heappush(heap, (last, n, fr))
+                    n += 1
+                while heap and heap[0][0] <= last - window_ns:
+                    yield heapq.heappop(heap)[2]
+        except RecordingError:
+            while heap:  # a damaged file: everything read so far first, then the error
+                yield heapq.heappop(heap)[2]
+            raise
+        while heap:
+            yield heapq.heappop(heap)[2]
 
     def frames(
         self, directions: Iterable[int] | None = None, *, ordered: bool = True
     ) -> Iterator[can.Message]:
         """``/can/frames`` as :class:`can.Message` (``directions``: Direction values)."""
         dirs = set(directions) if directions is not None else None
-        source = self.ordered_messages([FRAMES_TOPIC]) if ordered else self.messages([FRAMES_TOPIC])
-        for _, m in source:
-            fr: DecodedFrame = decode_frame(m.data)
+        for fr in self.decoded_frames(ordered=ordered):
             if dirs is None or fr.direction in dirs:
                 yield frame_to_message(fr)

@@ -46,7 +46,10 @@ class RecordingSettings:
     for measuring the GIL cost), ``status_interval_s`` (writer status cadence),
     ``term_drain_s`` (after SIGTERM the writer process keeps draining this long, then
     finishes its file), ``writer_nice`` (the writer process runs SCHED_BATCH at this nice
-    level so its bursts never delay the control loop's wake-up; 0 leaves it as is).
+    level so its bursts never delay the control loop's wake-up; 0 leaves it as is),
+    ``frames_per_message`` / ``frame_message_span_s`` (``/can/frames`` batches: a message
+    holds one bus's frames, at most this many, spanning at most this long (s); a chunk
+    write always closes the open batches, so they never add to what a crash loses).
     """
 
     enabled: bool = True
@@ -71,6 +74,8 @@ class RecordingSettings:
     status_interval_s: float = 0.25
     term_drain_s: float = 3.0
     writer_nice: int = 10
+    frames_per_message: int = 256
+    frame_message_span_s: float = 0.25
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "directory", Path(self.directory))
@@ -99,6 +104,10 @@ class RecordingSettings:
             problems.append("recording.compression_level: must be 0..22")
         if not 0 <= self.writer_nice <= 19:
             problems.append("recording.writer_nice: must be 0..19")
+        if not 1 <= self.frames_per_message <= 65_536:
+            problems.append("recording.frames_per_message: must be 1..65536")
+        if not 0 < self.frame_message_span_s <= 2.0:
+            problems.append("recording.frame_message_span_s: must be > 0 and <= 2.0")
         if self.lanes > 255:
             problems.append("recording.lanes: must be <= 255")
         if problems:

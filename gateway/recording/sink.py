@@ -7,7 +7,9 @@ feeds it bytes from the lanes and calls :meth:`RecordingSink.poll`.
 What it does:
 
 - decodes lane records (:mod:`gateway.recording.wire`) into CDR / MCAP messages: ``/can/frames``
-  (hot path, inlined), registered topics, and ``/recording/status`` (its own counters);
+  (hot path, inlined: each frame becomes an entry of its bus's open ``CanFrameBatch``, which
+  becomes one message when full, when it spans ``frame_message_span_s`` or when the chunk is
+  written), registered topics, and ``/recording/status`` (its own counters);
 - writes one file at a time, ``<host>-<UTC start>.mcap``, starting each with the effective
   config (Metadata ``reclaimer_gateway.config`` flattened, plus an attachment
   ``config.yaml``) and the recorder metadata, then every known schema and channel;
@@ -30,7 +32,6 @@ import errno
 import fcntl
 import json
 import os
-import struct
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -43,10 +44,12 @@ from gateway import __version__
 from gateway.errors import RecordingError
 from gateway.recording import wire
 from gateway.recording.canframe import (
-    CAN_FRAME_MSGDEF,
-    CAN_FRAME_SCHEMA_NAME,
+    CAN_FRAME_BATCH_MSGDEF,
+    CAN_FRAME_BATCH_SCHEMA_NAME,
     FRAMES_TOPIC,
-    FrameRecordEncoder,
+    MAX_STAMP_NS,
+    FrameBatch,
+    FrameBatcher,
 )
 from gateway.recording.files import enforce_retention, new_recording_path, sanitize_host
 from gateway.recording.mcapfile import McapFileWriter
@@ -141,7 +144,7 @@ class SinkStats:
     bytes_written: int = 0
     files: list[str] = field(default_factory=list)
     deleted: list[str] = field(default_factory=list)
-    open_chunk_messages: int = 0
+    open_chunk_messages: int = 0  # records (frames, not batches) in the open chunk
     current_file: str = ""
 
     def as_dict(self) -> dict[str, Any]:
@@ -177,10 +180,14 @@ class RecordingSink:
         self.stats = SinkStats()
         self._topics: dict[int, _Topic] = {}
         self._lane_names: dict[int, list[str]] = {}
-        self._lane_cache: dict[int, dict[int, tuple[Callable[..., bytes], bytes, int]]] = {}
+        self._lane_cache: dict[int, dict[int, FrameBatch]] = {}
         self._lane_drops: dict[int, int] = {}
         self._frame_seq = 0
-        self._frame_encoder = FrameRecordEncoder(_FRAMES_CH)
+        self._batcher = FrameBatcher(
+            settings.frames_per_message, int(settings.frame_message_span_s * _NS)
+        )
+        self._chunk_frames = 0  # frames in the batches already in the open chunk
+        self._chunk_batches = 0  # those batches (messages)
         self._topic_seq: dict[int, int] = {}
         # per file
         self._w: McapFileWriter | None = None
@@ -227,6 +234,7 @@ class RecordingSink:
         self._file_index += 1
         self._file_t0 = self._mono()
         self._chunk_t0 = None
+        self._chunk_frames = self._chunk_batches = 0
         self._schema_ids = {}
         self._topic_channels = {}
         w = McapFileWriter(
@@ -238,7 +246,7 @@ class RecordingSink:
         try:
             w.start()
             self._write_file_metadata(w)
-            sid = self._schema_id(CAN_FRAME_SCHEMA_NAME, CAN_FRAME_MSGDEF)
+            sid = self._schema_id(CAN_FRAME_BATCH_SCHEMA_NAME, CAN_FRAME_BATCH_MSGDEF)
             w.add_channel(_FRAMES_CH, FRAMES_TOPIC, "cdr", sid)
             sid = self._schema_id(RECORDER_STATUS_SCHEMA.name, RECORDER_STATUS_SCHEMA.msgdef())
             w.add_channel(_STATUS_CH, STATUS_TOPIC, "cdr", sid)
@@ -299,7 +307,10 @@ class RecordingSink:
         self.stats.degraded = True
         if self._w is not None:  # producer records in the open chunk (not our own status)
             own = len(self._w.index.get(_STATUS_CH, ())) // 2
-            self.stats.lost_write_error += self._w.open_chunk_messages - own
+            others = self._w.open_chunk_messages - own - self._chunk_batches
+            self.stats.lost_write_error += others + self._chunk_frames
+        self.stats.lost_write_error += self._batcher.discard()  # frames not yet in a chunk
+        self._chunk_frames = self._chunk_batches = 0
         self._close_stream()
         self._retry_at = self._mono() + int(self.settings.retry_interval_s * _NS)
 
@@ -339,6 +350,7 @@ class RecordingSink:
             return
         assert self._stream is not None
         try:
+            self._flush_batches()
             self._write_status("close")
             n = w.open_chunk_messages
             had_chunk = bool(w.chunk)
@@ -354,9 +366,32 @@ class RecordingSink:
         self._close_stream()
 
     # ------------------------------------------------------------------ chunks
+    def _emit_batch(self, b: FrameBatch) -> None:
+        """Append batch ``b`` to the open chunk as one ``/can/frames`` message; empty it."""
+        w = self._w
+        assert w is not None
+        w.add_message(_FRAMES_CH, b.stamp_ns, b.payload(), self._frame_seq & 0xFFFFFFFF)
+        self._frame_seq += 1
+        self._chunk_frames += b.count
+        self._chunk_batches += 1
+        b.reset()
+
+    def _flush_batches(self) -> None:
+        """Every open frame batch into the open chunk (before the chunk is written)."""
+        for b in self._batcher.batches.values():
+            if b.count:
+                self._emit_batch(b)
+
+    def _pending_bytes(self) -> int:
+        """Bytes of frame entries in open batches (they belong to the open chunk)."""
+        return sum(len(b.entries) for b in self._batcher.batches.values())
+
     def _finalize_chunk(self) -> None:
         w = self._w
-        if w is None or not w.chunk:
+        if w is None:
+            return
+        self._flush_batches()
+        if not w.chunk:
             return
         stream = self._stream
         assert stream is not None
@@ -369,6 +404,7 @@ class RecordingSink:
             self._failed(e, "write")
             return
         self._chunk_t0 = None
+        self._chunk_frames = self._chunk_batches = 0
         self.stats.chunks_written += 1
         self.stats.messages_written += n
         self._count_bytes()
@@ -431,14 +467,16 @@ class RecordingSink:
         end = len(buf)
         while pos < end:
             w = self._w
-            room = limit - len(w.chunk) if w is not None else limit
+            size = len(w.chunk) + self._pending_bytes() if w is not None else 0
+            room = limit - size
             seg_end = min(end, pos + max(room // 3, 1024))
             pos = self._feed_segment(lane, buf, pos, seg_end, end)
             w = self._w
-            if w is not None and w.chunk:
-                if self._chunk_t0 is None:
+            if w is not None:
+                size = len(w.chunk) + self._pending_bytes()
+                if size and self._chunk_t0 is None:
                     self._chunk_t0 = self._mono()
-                if len(w.chunk) >= limit:
+                if size >= limit:
                     self._finalize_chunk()
             if pos < seg_end:  # an incomplete record: wait for more bytes
                 break
@@ -452,12 +490,11 @@ class RecordingSink:
         frames = 0
         messages = 0
         lost = 0
-        seq = self._frame_seq
         unpack_frame = wire.FRAME_STRUCT.unpack_from
-        if w is not None:
-            chunk = w.chunk
-            idx = w.index[_FRAMES_CH]
-            append = idx.append
+        batcher = self._batcher
+        packs = batcher._structs
+        max_frames = batcher.max_frames
+        span = batcher.max_span_ns
         while pos < seg_end:
             kind = buf[pos]
             if kind == wire.FRAME:
@@ -472,31 +509,31 @@ class RecordingSink:
                     lost += 1
                     pos = stop
                     continue
-                key = (ci << 8) | n
-                entry = cache.get(key)
-                if entry is None:
-                    entry = self._frame_entry(lane, ci, n)
+                b = cache.get(ci)
+                if b is None:
+                    b = self._lane_batch(lane, ci)
                 sec = int(ts)
                 nsec = round((ts - sec) * 1e9)
-                if nsec >= _NS:
-                    sec += 1
-                    nsec -= _NS
                 log_ns = sec * _NS + nsec
-                try:
-                    rec = entry[0](
-                        5, entry[2], _FRAMES_CH, seq & 0xFFFFFFFF, log_ns, log_ns,
-                        b"\x00\x01\x00\x00", sec, nsec, len(entry[1]), entry[1],
-                        aid, rtr, ext, err, dlc, n, buf[pos + _FRAME_SIZE : stop],
-                        fd, brs, esi, tx,
-                    )  # fmt: skip
-                except struct.error:  # e.g. a time past 2038 (ROS Time.sec is int32)
+                if not 0 <= log_ns <= MAX_STAMP_NS:  # ROS Time.sec is int32: 1970..2038
                     self.stats.rejected += 1
                     pos = stop
                     continue
-                append(log_ns)
-                append(len(chunk))
-                chunk += rec
-                seq += 1
+                if b.count:
+                    off = log_ns - b.stamp_ns
+                    if b.count >= max_frames or not -span <= off <= span:
+                        self._emit_batch(b)
+                        b.stamp_ns = log_ns
+                        off = 0
+                else:
+                    b.stamp_ns = log_ns
+                    off = 0
+                p = packs.get(n) or batcher.packer(n)
+                b.entries += p(
+                    off, aid, rtr, ext, err, dlc, fd, brs, esi, tx, n,
+                    buf[pos + _FRAME_SIZE : stop],
+                )  # fmt: skip
+                b.count += 1
                 pos = stop
             elif kind == wire.MESSAGE:
                 if pos + _MSG_SIZE > end:
@@ -514,7 +551,6 @@ class RecordingSink:
                         tseq = self._topic_seq.get(tid, 0)
                         self._topic_seq[tid] = tseq + 1
                         w.add_message(cid, log_ns, buf[pos + _MSG_SIZE : stop], tseq)
-                        chunk = w.chunk
                 pos = stop
             elif kind == wire.CHANNEL:
                 if pos + wire.CHANNEL_STRUCT.size > end:
@@ -527,8 +563,7 @@ class RecordingSink:
                 while len(names) <= ci:
                     names.append("")
                 names[ci] = name
-                for k in [k for k in cache if k >> 8 == ci]:
-                    del cache[k]
+                cache.pop(ci, None)
                 pos = stop
             elif kind == wire.TOPIC:
                 if pos + wire.TOPIC_STRUCT.size > end:
@@ -541,9 +576,6 @@ class RecordingSink:
                 self._define_topic(tid, _Topic(d["topic"], d["schema"], d["msgdef"]))
                 pos = stop
                 w = self._w
-                if w is not None:
-                    chunk = w.chunk
-                    append = w.index[_FRAMES_CH].append
             elif kind == wire.DROPS:
                 if pos + wire.DROPS_STRUCT.size > end:
                     break
@@ -556,19 +588,18 @@ class RecordingSink:
                     self._write_status("drops")
             else:
                 raise RecordingError(f"lane {lane}: unknown wire record kind {kind} at {pos}")
-        self._frame_seq = seq
         s = self.stats
         s.frames_received += frames
         s.messages_received += messages
         s.lost_write_error += lost
         return pos
 
-    def _frame_entry(self, lane: int, ci: int, n: int) -> tuple[Callable[..., bytes], bytes, int]:
+    def _lane_batch(self, lane: int, ci: int) -> FrameBatch:
         names = self._lane_names[lane]
         name = names[ci] if ci < len(names) else ""
-        entry = self._frame_encoder.entry(name, n)
-        self._lane_cache[lane][(ci << 8) | n] = entry
-        return entry
+        b = self._batcher.batch(name)
+        self._lane_cache[lane][ci] = b
+        return b
 
     def _define_topic(self, tid: int, t: _Topic) -> None:
         old = self._topics.get(tid)
@@ -611,7 +642,14 @@ class RecordingSink:
             self.open()
         if self._w is not None:
             self._retention()
-        self.stats.open_chunk_messages = self._w.open_chunk_messages if self._w else 0
+        self.stats.open_chunk_messages = (
+            self._w.open_chunk_messages
+            - self._chunk_batches
+            + self._chunk_frames
+            + self._batcher.pending_frames
+            if self._w
+            else 0
+        )
 
     def close(self) -> None:
         """Finish the open file (summary, index, footer). Idempotent."""

@@ -165,3 +165,25 @@ def new_sink(
     """A sink on the fake clocks."""
     mono, wall = clocks
     return RecordingSink(settings, config, mono_ns=mono, wall_ns=wall, **kw)  # type: ignore[arg-type]
+
+
+def standard_frame_keys(path: Path) -> list[tuple[object, ...]]:
+    """:func:`frame_key` of every ``/can/frames`` frame as the *standard* readers see it
+    (``mcap`` indexed reader + ``mcap_ros2`` dynamic decoder), in log-time order."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    out: list[tuple[object, ...]] = []
+    with path.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _s, _c, _m, msg in reader.iter_decoded_messages(topics=["/can/frames"]):
+            base = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+            for e in msg.frames:
+                out.append(
+                    (
+                        base + e.offset_ns, e.id, e.is_extended, e.is_rtr, e.is_error, e.is_fd,
+                        e.bitrate_switch, e.error_state_indicator, e.dlc, bytes(e.data),
+                        msg.header.frame_id, e.direction,
+                    )
+                )  # fmt: skip
+    return out

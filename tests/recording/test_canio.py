@@ -17,7 +17,7 @@ from mcap_ros2.decoder import DecoderFactory
 
 from gateway.errors import RecordingError
 from gateway.recording.canio import McapReader, McapWriter
-from tests.recording.conftest import frame_key, make_frames
+from tests.recording.conftest import frame_key, make_frames, standard_frame_keys
 
 PY = sys.executable
 
@@ -46,9 +46,17 @@ def test_writer_reader_round_trip_and_standard_decoder(tmp_path: Path) -> None:
     assert [frame_key(m) for m in got] == sorted((frame_key(m) for m in frames), key=itemgetter(0))
     with can.LogReader(path, direction="tx") as r:
         assert all(not m.is_rx for m in r)
+    # the standard readers (mcap's indexed reader, mcap_ros2's decoder) see the same frames
+    std = standard_frame_keys(path)
+    assert sorted(std, key=itemgetter(0)) == sorted(
+        (frame_key(m) for m in frames), key=itemgetter(0)
+    )
     with path.open("rb") as f:
         n = sum(
-            1 for _ in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
+            len(msg.frames)
+            for *_, msg in make_reader(
+                f, decoder_factories=[DecoderFactory()]
+            ).iter_decoded_messages()
         )
     assert n == 3000
 

@@ -48,7 +48,7 @@ def test_log_info_text(
     assert main(["log", "info", str(path)]) == 0
     out = capsys.readouterr().out
     assert "status:    finished" in out
-    assert "/can/frames" in out and "1000 msgs" in out
+    assert "/can/frames" in out and "1000 frames in" in out
     assert "/gateway/control" in out and "20 msgs" in out
     assert "1 gaps > 1 s" in out and "gap 3.001 s" in out
     assert "queue_dropped=0" in out and "write_errors=0" in out

@@ -15,10 +15,17 @@ from mcap.reader import make_reader
 
 from gateway.errors import RecordingError
 from gateway.recording import Direction, Recorder, RecordingReader, RecordingSettings
-from gateway.recording.canframe import FRAMES_TOPIC
+from gateway.recording.canframe import FRAMES_TOPIC, decode_frame_batch
 from gateway.recording.reader import ChunkRecord, McapScanner, is_finished
 from gateway.recording.recover import recover, recover_directory
-from tests.recording.conftest import T0_S, FakeClock, LaneEncoder, make_frames, new_sink
+from tests.recording.conftest import (
+    T0_S,
+    FakeClock,
+    LaneEncoder,
+    make_frames,
+    new_sink,
+    standard_frame_keys,
+)
 
 
 def _numbered(i: int) -> can.Message:
@@ -101,7 +108,7 @@ def test_sigkill_writer_loses_at_most_the_open_chunk(tmp_path: Path) -> None:
         assert summary is not None
         stats = summary.statistics
         assert stats is not None and stats.chunk_count == chunks_done
-        assert sum(1 for _ in r.iter_messages(topics=[FRAMES_TOPIC])) == len(got)
+    assert len(standard_frame_keys(path)) == len(got)
 
 
 def test_sigkill_while_streaming_leaves_a_clean_prefix(tmp_path: Path) -> None:
@@ -164,7 +171,7 @@ def test_truncated_file_yields_every_complete_chunk_then_a_clear_error(
             if not isinstance(item, ChunkRecord):
                 continue
             n = sum(
-                1
+                len(decode_frame_batch(m.data))
                 for _, m in sc.chunk_messages(item)
                 if sc.channels[m.channel_id].topic == FRAMES_TOPIC
             )
@@ -187,7 +194,7 @@ def test_truncated_file_yields_every_complete_chunk_then_a_clear_error(
                 list(RecordingReader(p).frames(ordered=False))
             continue
         with pytest.raises(RecordingError) as err:
-            for m in RecordingReader(p).frames(ordered=False):
+            for m in RecordingReader(p).frames():
                 got.append(m)
         msg = str(err.value)
         assert "data ends early at byte" in msg and "log recover" in msg, msg

@@ -63,7 +63,7 @@ def _status_messages(path: Path) -> list[dict[str, object]]:
 def test_sink_enospc_degrades_counts_losses_and_resumes(
     settings: RecordingSettings, clocks: tuple[FakeClock, FakeClock]
 ) -> None:
-    opener = Opener([150_000])  # room for a couple of 64 KiB chunks, then ENOSPC
+    opener = Opener([70_000])  # room for a couple of 64 KiB chunks, then ENOSPC
     sink = new_sink(settings, clocks, {"x": 1}, opener=opener)
     assert sink.open()
     lane = LaneEncoder()

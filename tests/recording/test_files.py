@@ -69,7 +69,7 @@ def test_chunk_size_limit(settings: RecordingSettings, clocks: tuple[FakeClock, 
     sink = new_sink(s, clocks)
     sink.open()
     lane = LaneEncoder()
-    sink.feed(0, lane.frames(make_frames(5000, fd=False)))  # one big read
+    sink.feed(0, lane.frames(make_frames(10_000, fd=False)))  # one big read
     sink.close()
     with Path(sink.stats.files[0]).open("rb") as f:
         summary = make_reader(f).get_summary()
@@ -85,9 +85,9 @@ def test_rotation_by_size_and_duration_with_retention(
     mono, wall = clocks
     s = dataclasses.replace(
         settings,
-        rotate_size_mb=0.05,
+        rotate_size_mb=0.02,
         rotate_duration_s=10.0,
-        retention_total_mb=0.2,
+        retention_total_mb=0.08,
         chunk_size_bytes=16 * 1024,
     )
     sink = new_sink(s, clocks, {"cfg": True})
@@ -109,7 +109,7 @@ def test_rotation_by_size_and_duration_with_retention(
     sink.close()
     on_disk = list_recordings(s.directory)
     total = sum(f.size_bytes for f in on_disk)
-    assert total <= 0.2e6 + 0.05e6 * 1.5  # limit, give or take the active file
+    assert total <= 0.08e6 + 0.02e6 * 1.5  # limit, give or take the active file
     assert sink.stats.deleted  # the oldest went
     deleted = [Path(p).name for p in sink.stats.deleted]
     remaining = [f.path.name for f in on_disk]

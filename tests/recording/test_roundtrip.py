@@ -26,7 +26,14 @@ from gateway.recording.schemas import (
     register_standard_topics,
 )
 from gateway.recording.sink import STATUS_TOPIC
-from tests.recording.conftest import FakeClock, LaneEncoder, frame_key, make_frames, new_sink
+from tests.recording.conftest import (
+    FakeClock,
+    LaneEncoder,
+    frame_key,
+    make_frames,
+    new_sink,
+    standard_frame_keys,
+)
 
 CONFIG = {
     "plant": {"delay_s": 7.8, "arx": {"a1": -0.2592, "a0": 0.2166, "b0": 0.1429}},
@@ -114,8 +121,14 @@ def test_sink_round_trip_every_field_of_every_channel(
 
     # ours
     reader = RecordingReader(path)
-    got = [frame_key(m) for m in reader.frames(ordered=False)]
-    assert got == [frame_key(m) for m in frames]
+    got = [frame_key(m) for m in reader.frames()]
+    assert got == sorted((frame_key(m) for m in frames), key=lambda k: k[0])
+    # file order: each bus's frames in the order the writer got them (batched per bus)
+    unordered = [frame_key(m) for m in RecordingReader(path).frames(ordered=False)]
+    for bus in {k[10] for k in unordered}:
+        mine = [k for k in unordered if k[10] == bus]
+        sent = [frame_key(m) for m in frames if str(m.channel) == bus]
+        assert sorted(mine, key=lambda k: k[0]) == sorted(sent, key=lambda k: k[0])
     assert reader.scanner is not None and reader.scanner.finished and reader.scanner.problem is None
     decoded: dict[str, list[object]] = {}
     for ch, _m, value in RecordingReader(path).decoded([CONTROL_TOPIC, EVENTS_TOPIC]):
@@ -132,30 +145,18 @@ def test_sink_round_trip_every_field_of_every_channel(
             summary.channels[c].topic: n
             for c, n in summary.statistics.channel_message_counts.items()
         }
-        assert counts[FRAMES_TOPIC] == 3000 and counts[CONTROL_TOPIC] == 40
+        # /can/frames: one CanFrameBatch per bus and up to frames_per_message frames
+        assert counts[CONTROL_TOPIC] == 40
+        assert counts[FRAMES_TOPIC] <= 3000 // 64  # batched, not one message per frame
         assert counts[EVENTS_TOPIC] == 3 and counts[STATUS_TOPIC] >= 1
-        std_frames = []
-        times = []
-        for _s, _ch, m, d in r.iter_decoded_messages(topics=[FRAMES_TOPIC], log_time_order=True):
-            times.append(m.log_time)
-            std_frames.append(
-                (
-                    d.header.stamp.sec * 10**9 + d.header.stamp.nanosec,
-                    d.id,
-                    d.is_extended,
-                    d.is_rtr,
-                    d.is_error,
-                    d.is_fd,
-                    d.bitrate_switch,
-                    d.error_state_indicator,
-                    d.dlc,
-                    d.data,
-                    d.header.frame_id,
-                    Direction(d.direction),
-                )
-            )
+        times = [
+            m.log_time for _s, _ch, m in r.iter_messages(topics=[FRAMES_TOPIC], log_time_order=True)
+        ]
         assert times == sorted(times)
-        assert sorted(std_frames) == sorted(frame_key(m) for m in frames)
+    std_frames = standard_frame_keys(path)
+    assert sorted(std_frames) == sorted(frame_key(m) for m in frames)
+    with path.open("rb") as f:
+        r = make_reader(f, decoder_factories=[DecoderFactory()])
         std_ticks = [
             {k: getattr(d, k) for k in CONTROL_TICK_SCHEMA.field_names}
             for _s, _c, _m, d in r.iter_decoded_messages(topics=[CONTROL_TOPIC])
@@ -254,7 +255,9 @@ def test_monotonic_times_are_moved_to_the_unix_time_base(tmp_path: Path) -> None
     after = time.time_ns()
     rec.stop()
     (path,) = tmp_path.glob("*.mcap")
-    times = [m.log_time for _c, m in RecordingReader(path).messages([FRAMES_TOPIC, CONTROL_TOPIC])]
+    reader = RecordingReader(path)
+    times = [m.log_time for _c, m in reader.messages([CONTROL_TOPIC])]
+    times += [round(m.timestamp * 1e9) for m in RecordingReader(path).frames()]
     assert len(times) == 3
     for t in times:
         assert before - 5_000_000 <= t <= after + 5_000_000
