@@ -20,6 +20,7 @@ SUBCOMMANDS: dict[str, str] = {
     "replay": "gateway.cli.replay",
     "analyze": "gateway.cli.analyze",
     "experiment": "gateway.cli.experiment",
+    "fleet": "gateway.cli.fleet",
 }
 
 

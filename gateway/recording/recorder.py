@@ -237,6 +237,9 @@ class Recorder:
     ``settings``: :class:`RecordingSettings`; ``config``: the effective gateway config as a
     JSON-able mapping (written into every file). ``mono_ns`` / ``wall_ns`` / ``opener`` are
     used by a ``writer="thread"`` recorder's sink (tests); a process writer uses real ones.
+    ``wall_ns`` (UNIX ns) is also the clock the monotonic-to-UNIX offset is measured against
+    at :meth:`start`, so a thread writer's names, metadata and record times share one base
+    (e.g. a simulated recording dated on another day).
     """
 
     def __init__(
@@ -279,7 +282,7 @@ class Recorder:
         self._events: deque[RecorderEvent] = deque(maxlen=1000)
         self.recovered: list[RecoveryReport] = []
         self.last_reject = ""
-        self._mono_offset_ns = time.time_ns() - time.monotonic_ns()
+        self._mono_offset_ns = self._wall() - time.monotonic_ns()
         self._mono_offset_s = self._mono_offset_ns / 1e9
         self._next_refresh = 0
 
@@ -330,7 +333,7 @@ class Recorder:
         """
         if not self.settings.enabled or self._started:
             return
-        self._mono_offset_ns = time.time_ns() - time.monotonic_ns()
+        self._mono_offset_ns = self._wall() - time.monotonic_ns()
         self._mono_offset_s = self._mono_offset_ns / 1e9
         s = self.settings
         if s.recover_on_start:
@@ -808,10 +811,17 @@ def settings_from_config(cfg: GatewayConfig, **overrides: Any) -> RecordingSetti
     return RecordingSettings(**values)
 
 
-def open_recorder(cfg: GatewayConfig, *, start: bool = True, **overrides: Any) -> Recorder:
+def open_recorder(
+    cfg: GatewayConfig,
+    *,
+    start: bool = True,
+    wall_ns: Callable[[], int] | None = None,
+    **overrides: Any,
+) -> Recorder:
     """A started recorder for the daemon: settings and effective config from ``cfg``, the
     standard topics (``/gateway/control``, ``/gateway/events``, ``/devices/<name>``)
-    registered. ``overrides`` replace :class:`RecordingSettings` fields."""
+    registered. ``overrides`` replace :class:`RecordingSettings` fields; ``wall_ns`` (UNIX
+    ns, default the real clock) as in :class:`Recorder`."""
     from drivers.encoder import EncoderReading
     from drivers.heartbeat import Heartbeat
     from drivers.loadcell import LoadCellReading
@@ -819,7 +829,11 @@ def open_recorder(cfg: GatewayConfig, *, start: bool = True, **overrides: Any) -
     from drivers.valve import ValveStatus
     from gateway.recording.schemas import register_standard_topics
 
-    rec = Recorder(settings_from_config(cfg, **overrides), cfg.model_dump(mode="json"))
+    rec = Recorder(
+        settings_from_config(cfg, **overrides),
+        cfg.model_dump(mode="json"),
+        wall_ns=wall_ns or time.time_ns,
+    )
     register_standard_topics(
         rec,
         {
