@@ -11,6 +11,7 @@ Reads only recordings and configs.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -49,13 +50,21 @@ class FleetJob:
 
 
 def _delay_floors(rows: list[dict[str, Any]], options: FleetOptions) -> dict[str, float]:
-    """machine -> the delay error its controller was designed for (s), from its config."""
-    floor = (
+    """machine -> the delay error its controller was designed for (s): from its recordings'
+    configs (the latest that says), else from the job's config, else 0."""
+    default = (
         float(options.config.controller.design_delay_mismatch_s)
         if options.config is not None
         else 0.0
     )
-    return {r["machine"]: floor for r in rows if r.get("machine")}
+    out: dict[str, float] = {}
+    for r in sorted(rows, key=lambda r: r.get("start_ns", 0)):
+        m = r.get("machine")
+        if not m:
+            continue
+        v = r.get("design_delay_mismatch_s", math.nan)
+        out[m] = float(v) if isinstance(v, float) and math.isfinite(v) else out.get(m, default)
+    return out
 
 
 def fleet_job(

@@ -139,7 +139,7 @@ def run_fleet(
     todo = store.todo(files)
     run = FleetRun(len(files), len(files) - len(todo), 0, [])
     t0 = time.perf_counter()
-    tasks = [dask.delayed(process_file, pure=True)(p, s, m, opts) for p, s, m in todo]
+    tasks = [dask.delayed(process_file)(p, s, m, opts) for p, s, m in todo]
     progress = _Progress(len(tasks), err)
 
     def take(row: dict[str, Any]) -> None:

@@ -40,7 +40,7 @@ _B: Final = pa.bool_()
 ROW_SCHEMA: Final = pa.schema(
     [
         ("path", _S), ("size_bytes", _I), ("mtime_ns", _I), ("format", _S),
-        ("machine", _S), ("day", _S), ("config_hash", _S),
+        ("machine", _S), ("day", _S), ("config_hash", _S), ("design_delay_mismatch_s", _F),
         ("start_ns", _I), ("end_ns", _I), ("span_s", _F),
         ("frames", _I), ("messages", _I), ("gaps", _I), ("largest_gap_s", _F),
         ("drops", _I), ("sequence_missing", _I), ("finished", _B), ("recovered", _B),

@@ -5,7 +5,9 @@ file belongs to and how whole it is. For our MCAP:
 
 - ``machine``: the recorder's ``host`` metadata (``reclaimer_gateway.recording``), else the
   file's folder name; ``config_hash``: a short hash of the effective config in the file
-  (``reclaimer_gateway.config``), so a config change on a machine is visible;
+  (``reclaimer_gateway.config``), so a config change on a machine is visible, and
+  ``design_delay_mismatch_s``, the delay error its controller was designed for (s; NaN when
+  the file has no config);
 - ``start_ns`` / ``end_ns``: first and last ``/gateway/control`` tick (the loop's time base,
   what the identification uses; ns since the UNIX epoch), or of any record when the file has
   no ticks; ``day``: the UTC date of ``start_ns`` (``YYYY-MM-DD``);
@@ -28,6 +30,7 @@ import csv
 import hashlib
 import itertools
 import json
+import math
 import struct
 import time
 from pathlib import Path
@@ -118,6 +121,9 @@ def summarize_recording(path: Path, gap_s: float = 1.0) -> dict[str, Any]:
     row.update(
         machine=rec_meta.get("host") or path.parent.name,
         config_hash=_hash(cfg) if cfg else "",
+        design_delay_mismatch_s=_float(cfg.get("controller.design_delay_mismatch_s"))
+        if cfg
+        else math.nan,
         start_ns=int(start),
         end_ns=int(end),
         span_s=(end - start) / _NS,
@@ -133,6 +139,13 @@ def summarize_recording(path: Path, gap_s: float = 1.0) -> dict[str, Any]:
         problem=problem or "",
     )
     return row
+
+
+def _float(v: str | None) -> float:
+    try:
+        return float(v) if v is not None else math.nan
+    except ValueError:
+        return math.nan
 
 
 def _hash(cfg: dict[str, str]) -> str:
@@ -169,6 +182,7 @@ def _summarize_csv(path: Path) -> dict[str, Any]:
         "format": "csv",
         "machine": path.parent.name,
         "config_hash": "",
+        "design_delay_mismatch_s": math.nan,
         "start_ns": start_ns,
         "end_ns": start_ns + round((last - first) * _NS),
         "span_s": last - first,
