@@ -14,6 +14,7 @@ import can
 import cantools.database
 
 from drivers.common import Invalid, load_dbc
+from drivers.diag import Diag, GatewayDiagCodec
 from drivers.encoder import EncoderCodec, EncoderReading
 from drivers.heartbeat import Heartbeat, HeartbeatCodec
 from drivers.loadcell import LoadCellCodec, LoadCellReading
@@ -38,6 +39,7 @@ Reading = (
     | GatewayStatus
     | GatewayStatus2
     | Heartbeat
+    | Diag
 )
 """Every frozen reading a codec can produce."""
 
@@ -53,6 +55,7 @@ class Codecs:
     Attributes:
         encoder, loadcell, valve_command, valve_status, plc_command, gateway_status: the codecs.
         heartbeat: heartbeat codec per node name (gateway, encoder, loadcell, valve, plc).
+        gateway_diag: the gateway's diagnostic frame (GATEWAY_DIAG).
         routes: frame id -> (device name, codec); every id the gateway knows.
     """
 
@@ -64,6 +67,7 @@ class Codecs:
     plc_command: PlcCommandCodec
     gateway_status: GatewayStatusCodec
     heartbeat: dict[str, HeartbeatCodec]
+    gateway_diag: GatewayDiagCodec
     routes: dict[int, tuple[str, _Decoder]] = field(default_factory=dict)
 
     def decode(self, msg: can.Message) -> tuple[str, Reading | Invalid]:
@@ -103,6 +107,7 @@ def build_codecs_from_db(
         plc_command=PlcCommandCodec(db, nodes["plc"]),
         gateway_status=GatewayStatusCodec(db, nodes["gateway"]),
         heartbeat=heartbeat,
+        gateway_diag=GatewayDiagCodec(db, nodes["gateway"]),
     )
     routes: dict[int, tuple[str, _Decoder]] = {
         codecs.encoder.frame_id: ("encoder", codecs.encoder),
@@ -112,6 +117,7 @@ def build_codecs_from_db(
         codecs.plc_command.frame_id: ("plc", codecs.plc_command),
         codecs.gateway_status.frame_id: ("gateway_status", codecs.gateway_status),
         codecs.gateway_status.frame_id2: ("gateway_status", codecs.gateway_status),
+        codecs.gateway_diag.frame_id: ("gateway_diag", codecs.gateway_diag),
     }
     for name, hb in heartbeat.items():
         routes[hb.frame_id] = (f"heartbeat.{name}", hb)

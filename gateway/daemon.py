@@ -9,7 +9,8 @@
   :class:`~gateway.control.reclaim.ReclaimController` command the valve, every other state
   computes the safe command (zero current, then disable);
 - **write**: the valve command goes out once per tick, the status frames at 10 Hz and the
-  heartbeat at 5 Hz; a send failure (ENOBUFS, python-can #2004) is counted, never raised.
+  heartbeat at 5 Hz, the diagnostic frame (GATEWAY_DIAG) once a second; a send failure
+  (ENOBUFS, python-can #2004) is counted, never raised.
 
 Every exit path -- a normal stop, SIGTERM/SIGINT, an exception, ``finally`` -- puts the valve
 in its safe state first (:meth:`Gateway.safe_stop`), then sends a final status.
@@ -29,6 +30,7 @@ import can
 
 from drivers.codecs import Codecs, build_codecs
 from drivers.common import Invalid
+from drivers.diag import DiagCounters
 from drivers.heartbeat import Heartbeat, NmtState
 from drivers.plc import GatewayStatus, GatewayStatus2
 from drivers.valve import ValveCommand, safe_command
@@ -40,6 +42,7 @@ from gateway.control.reclaim import (
     ReclaimOutputs,
     ReclaimParams,
 )
+from gateway.diagnostics import DiagAccumulator
 from gateway.errors import GatewayError, SafetyError
 from gateway.inputs import HEARTBEAT_NODES, Snapshot
 from gateway.loop import Clock, Loop, MonotonicClock, Tick, TickCallbacks, TickStats
@@ -59,6 +62,7 @@ log = logging.getLogger(__name__)
 
 STATUS_RATE_HZ = 10.0
 HEARTBEAT_RATE_HZ = 5.0
+DIAG_RATE_HZ = 1.0
 
 ALARM_RECORDING_DEGRADED = 1 << 0
 ALARM_RECORDER_OVERFLOW = 1 << 1
@@ -168,6 +172,7 @@ class GatewayCounters:
     resets: int = 0
     unsafe_command_guard: int = 0
     recorder_alarms: int = 0
+    alarm_events: int = 0
     events: deque[SafetyEvent] = field(default_factory=lambda: deque(maxlen=1000))
 
 
@@ -220,6 +225,9 @@ class Gateway:
         rate = cfg.loop.rate_hz
         self._status_every = max(1, round(rate / STATUS_RATE_HZ))
         self._heartbeat_every = max(1, round(rate / HEARTBEAT_RATE_HZ))
+        # GATEWAY_DIAG: three pages on three consecutive ticks, once a second.
+        self._diag_every = max(3, round(rate / DIAG_RATE_HZ))
+        self.diag = DiagAccumulator()
         self._current_limit = cfg.controller.current_limit_ma
         self.snapshot = Snapshot(now_s=self._now_s())
         self.safety_out = SafetyOutput(State.INIT, False, False, self.safety.trip_code)
@@ -333,6 +341,9 @@ class Gateway:
                     Heartbeat(self.snapshot.now_s, self.cfg.nodes.gateway_id, self._nmt_state())
                 )
             )
+        page = tick.index % self._diag_every
+        if page < 3:
+            self._send_diag(page)
 
     # -- helpers ----------------------------------------------------------------------------
 
@@ -429,6 +440,29 @@ class Gateway:
             )
         )
 
+    def _send_diag(self, page: int) -> None:
+        """One page of GATEWAY_DIAG (0 timing, 1 histogram, 2 counters)."""
+        now = self.snapshot.now_s
+        if page == 0:
+            diag = self.codecs.gateway_diag.encode(self.diag.timing(now))
+        elif page == 1:
+            diag = self.codecs.gateway_diag.encode(self.diag.histogram(now))
+        else:
+            rec = self.recorder
+            health = self.snapshot.health
+            diag = self.codecs.gateway_diag.encode(
+                DiagCounters(
+                    timestamp_s=now,
+                    rx_drops=health.rx_overflows,
+                    recorder_drops=rec.dropped if rec is not None else 0,
+                    trips=self.counters.trips,
+                    alarm_events=self.counters.alarm_events,
+                    recorder_degraded=rec is not None and rec.failed,
+                    receive_failed=health.receiver_failure is not None,
+                )
+            )
+        self._send(diag)
+
     def _recorder_alarm(self, kind: str, message: str) -> None:
         """A recorder problem: logged, counted, recorded as an alarm event (never silent)."""
         self.counters.recorder_alarms += 1
@@ -447,6 +481,8 @@ class Gateway:
 
     def _handle_event(self, event: SafetyEvent) -> None:
         self.counters.events.append(event)
+        if event.kind == "alarm":
+            self.counters.alarm_events += 1
         if event.kind == "trip":
             self.counters.trips += 1
             log.warning("TRIP %s: %s", event.code.name, event.detail)
@@ -468,6 +504,7 @@ class Gateway:
 
     def _after_tick(self, stats: TickStats) -> None:
         self.counters.ticks += 1
+        self.diag.tick(stats.lateness_ns, stats.overrun)
         predicted, delayed = self._predicted()
         enc = self.snapshot.encoder.value
         report = TickReport(
