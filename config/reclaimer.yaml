@@ -166,3 +166,23 @@ sim:                          # the simulated reclaimer (the TRUE plant; may dif
     manual_current_ma: 0.0      # valve current requested in manual mode, in mA
     setpoint_schedule: []       # set-point steps (time s, set-point t/h) in order
     command_rate_hz: 10.0       # PLC command frame, Hz
+face:                           # plant-floor face: `reclaimer-gateway face` (OPC UA + Prometheus), read-only
+  enabled: false                # off unless configured; the gateway itself never listens on a network
+  bind_address: 127.0.0.1       # both listeners bind here; a plant-network address to serve SCADA
+  stale_after_s: 1.0            # older frame -> UncertainLastUsableValue / absent from /metrics, in s (min 3 DBC cycles)
+  no_communication_after_s: 5.0  # older (or none yet) -> BadNoCommunication, in s (min 5 DBC cycles)
+  update_interval_s: 0.1        # how often OPC UA values and status codes are refreshed, in s
+  opcua:                        # OPC UA server: SignAndEncrypt endpoints and user logins only
+    enabled: true               # serve OPC UA when face.enabled
+    port: 4840                  # TCP port (0 = any free port)
+    endpoint_path: /reclaimer-gateway  # opc.tcp://bind_address:port/reclaimer-gateway
+    application_uri: urn:reclaimer-gateway:face  # ApplicationUri (in the server certificate)
+    security_policies: [Aes256Sha256RsaPss, Basic256Sha256]  # SignAndEncrypt only
+    pki_directory: /var/lib/reclaimer-gateway-face/pki  # own/ (made on first start), trusted/, rejected/
+    certificate_validity_days: 3650  # validity of the generated server certificate, days
+    certificate_key_bits: 2048  # RSA key size of the server certificate, bits
+    users: []                   # [{name: scada, password_hash: "$scrypt$..."}] from `reclaimer-gateway face --hash-password`
+    users_file: null            # or a file of 'name:password_hash' lines (relative to this file)
+  prometheus:                   # /metrics for a monitoring stack (plain HTTP, read-only)
+    enabled: true               # serve /metrics when face.enabled
+    port: 9464                  # TCP port (0 = any free port)

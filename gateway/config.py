@@ -13,13 +13,22 @@ wrong types, out-of-range values and broken cross-field rules.
 
 from __future__ import annotations
 
+import ipaddress
 import math
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PrivateAttr,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from gateway.errors import ConfigError
 from gateway.sim.config import SimConfig
@@ -438,6 +447,176 @@ class RecordingConfig(_Section):
     )
 
 
+PASSWORD_HASH_PATTERN = (
+    r"^\$scrypt\$ln=[0-9]{1,2},r=[0-9]{1,3},p=[0-9]{1,3}"
+    r"\$[A-Za-z0-9+/=]{16,128}\$[A-Za-z0-9+/=]{32,256}$"
+)
+"""A password hash as ``reclaimer-gateway face --hash-password`` prints it (scrypt, PHC style)."""
+
+USER_NAME_PATTERN = r"^[A-Za-z0-9_.@-]{1,64}$"
+
+SecurityPolicyName = Literal["Basic256Sha256", "Aes128Sha256RsaOaep", "Aes256Sha256RsaPss"]
+"""OPC UA security policies the face may offer; each only in SignAndEncrypt mode."""
+
+DEFAULT_SECURITY_POLICIES: tuple[SecurityPolicyName, ...] = ("Aes256Sha256RsaPss", "Basic256Sha256")
+
+
+class FaceUserConfig(_Section):
+    """One OPC UA user: a name and a password hash (never the password)."""
+
+    name: str = Field(
+        ..., pattern=USER_NAME_PATTERN, description="user name (letters, digits, _ . @ -)"
+    )
+    password_hash: str = Field(
+        ...,
+        min_length=40,
+        max_length=512,
+        pattern=PASSWORD_HASH_PATTERN,
+        description="scrypt hash from `reclaimer-gateway face --hash-password` "
+        "($scrypt$ln=..,r=..,p=..$salt$hash)",
+    )
+
+
+class FaceOpcUaConfig(_Section):
+    """The OPC UA server of the face: signed-and-encrypted endpoints and user logins only."""
+
+    enabled: bool = Field(True, description="serve OPC UA (when face.enabled)")
+    port: int = Field(
+        4840, ge=0, le=65535, description="TCP port of the endpoint; 0 = any free port (tests)"
+    )
+    endpoint_path: str = Field(
+        "/reclaimer-gateway",
+        min_length=1,
+        max_length=128,
+        pattern=r"^/[A-Za-z0-9_./-]*$",
+        description="path of the endpoint URL opc.tcp://address:port<path>",
+    )
+    application_uri: str = Field(
+        "urn:reclaimer-gateway:face",
+        min_length=5,
+        max_length=256,
+        pattern=r"^urn:[A-Za-z0-9:._-]+$",
+        description="ApplicationUri of the server; also in its certificate",
+    )
+    security_policies: list[SecurityPolicyName] = Field(
+        default_factory=lambda: list(DEFAULT_SECURITY_POLICIES),
+        min_length=1,
+        max_length=3,
+        description="security policies offered, each SignAndEncrypt only: 'Basic256Sha256', "
+        "'Aes128Sha256RsaOaep', 'Aes256Sha256RsaPss'",
+    )
+    pki_directory: str = Field(
+        "/var/lib/reclaimer-gateway-face/pki",
+        min_length=1,
+        max_length=4096,
+        description="PKI directory (relative to the config file): own/ holds the server "
+        "certificate and key, generated on first start (0700 dirs, 0600 key); trusted/ the "
+        "client certificates allowed in; rejected/ those refused, for an engineer to review",
+    )
+    certificate_validity_days: int = Field(
+        3650, ge=1, le=36500, description="validity of the generated server certificate, days"
+    )
+    certificate_key_bits: int = Field(
+        2048, ge=2048, le=4096, multiple_of=1024, description="RSA key size of the server, bits"
+    )
+    users: list[FaceUserConfig] = Field(
+        default_factory=list, max_length=256, description="users allowed to log in"
+    )
+    users_file: str | None = Field(
+        None,
+        min_length=1,
+        max_length=4096,
+        description="file of more users, one 'name:password_hash' a line (relative to the "
+        "config file); null = none",
+    )
+
+    @field_validator("security_policies")
+    @classmethod
+    def _distinct(cls, v: list[str]) -> list[str]:
+        if len(set(v)) != len(v):
+            raise ValueError("face.opcua.security_policies: a policy is listed twice")
+        return v
+
+
+class FacePrometheusConfig(_Section):
+    """The Prometheus metrics endpoint of the face (plain HTTP, read-only)."""
+
+    enabled: bool = Field(True, description="serve /metrics (when face.enabled)")
+    port: int = Field(
+        9464, ge=0, le=65535, description="TCP port of /metrics; 0 = any free port (tests)"
+    )
+
+
+class FaceConfig(_Section):
+    """The plant-floor face: a separate read-only process serving OPC UA and Prometheus.
+
+    Off unless enabled; it listens on the CAN bus and never sends on it."""
+
+    enabled: bool = Field(False, description="run the face (`reclaimer-gateway face`)")
+    bind_address: str = Field(
+        "127.0.0.1",
+        min_length=2,
+        max_length=64,
+        description="IP address both listeners bind to; localhost by default, a plant-network "
+        "address to serve SCADA",
+    )
+    stale_after_s: float = Field(
+        1.0,
+        gt=0.0,
+        le=60.0,
+        description="a value whose frame is older than this is UncertainLastUsableValue in "
+        "OPC UA and absent from /metrics, in s",
+    )
+    no_communication_after_s: float = Field(
+        5.0,
+        gt=0.0,
+        le=600.0,
+        description="older than this (or never received), a value is BadNoCommunication, in s",
+    )
+    update_interval_s: float = Field(
+        0.1,
+        ge=0.01,
+        le=10.0,
+        description="how often the face refreshes OPC UA values and status codes, in s",
+    )
+    opcua: FaceOpcUaConfig = Field(default_factory=FaceOpcUaConfig, description="OPC UA server")
+    prometheus: FacePrometheusConfig = Field(
+        default_factory=FacePrometheusConfig, description="Prometheus metrics endpoint"
+    )
+
+    @field_validator("bind_address")
+    @classmethod
+    def _address(cls, v: str) -> str:
+        try:
+            ipaddress.ip_address(v)
+        except ValueError as e:
+            raise ValueError(f"face.bind_address: not an IP address: {v!r}") from e
+        return v
+
+    @model_validator(mode="after")
+    def _face(self) -> FaceConfig:
+        problems: list[str] = []
+        if self.no_communication_after_s <= self.stale_after_s:
+            problems.append("face.no_communication_after_s: must be > face.stale_after_s")
+        o, p = self.opcua, self.prometheus
+        if o.enabled and p.enabled and o.port == p.port and o.port != 0:
+            problems.append(f"face.prometheus.port: {p.port} is already face.opcua.port")
+        if self.enabled and not (o.enabled or p.enabled):
+            problems.append("face.enabled: neither face.opcua nor face.prometheus is enabled")
+        names = [u.name for u in o.users]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            problems.append(f"face.opcua.users: user(s) listed twice: {', '.join(dup)}")
+        if self.enabled and o.enabled and not o.users and o.users_file is None:
+            problems.append(
+                "face.opcua.users: OPC UA needs at least one user (or face.opcua.users_file); "
+                "anonymous access is never allowed"
+            )
+        if problems:
+            raise ValueError("\n".join(problems))
+        return self
+
+
 class GatewayConfig(_Section):
     """The whole configuration file."""
 
@@ -452,6 +631,9 @@ class GatewayConfig(_Section):
     safety: SafetyConfig = Field(default_factory=SafetyConfig, description="interlocks")
     recording: RecordingConfig = Field(default_factory=RecordingConfig, description="MCAP recorder")
     sim: SimConfig = Field(default_factory=SimConfig, description="simulated reclaimer")
+    face: FaceConfig = Field(
+        default_factory=FaceConfig, description="plant-floor face: OPC UA and Prometheus"
+    )
 
     _base_dir: Path = PrivateAttr(default_factory=lambda: DEFAULT_CONFIG_PATH.parent)
 
@@ -530,6 +712,17 @@ class GatewayConfig(_Section):
     def recording_dir(self) -> Path:
         """Absolute path of the recording directory."""
         return (self._base_dir / self.recording.directory).resolve()
+
+    @property
+    def face_pki_dir(self) -> Path:
+        """Absolute path of the face's PKI directory."""
+        return (self._base_dir / self.face.opcua.pki_directory).resolve()
+
+    @property
+    def face_users_file(self) -> Path | None:
+        """Absolute path of the face's users file, or None."""
+        f = self.face.opcua.users_file
+        return None if f is None else (self._base_dir / f).resolve()
 
     def with_base_dir(self, base_dir: Path) -> GatewayConfig:
         """The same config with relative paths resolving against ``base_dir``."""
@@ -685,6 +878,10 @@ __all__ = [
     "BusConfig",
     "ControllerConfig",
     "DbcConfig",
+    "FaceConfig",
+    "FaceOpcUaConfig",
+    "FacePrometheusConfig",
+    "FaceUserConfig",
     "GatewayConfig",
     "LoopConfig",
     "NodesConfig",

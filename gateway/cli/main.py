@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, str] = {
     "tune": "gateway.cli.tune",
     "log": "gateway.cli.log",
     "replay": "gateway.cli.replay",
+    "face": "gateway.cli.face",
 }
 
 
