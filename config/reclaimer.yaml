@@ -179,6 +179,7 @@ face:                           # plant-floor face: `reclaimer-gateway face` (OP
     application_uri: urn:reclaimer-gateway:face  # ApplicationUri (in the server certificate)
     security_policies: [Aes256Sha256RsaPss, Basic256Sha256]  # SignAndEncrypt only
     pki_directory: /var/lib/reclaimer-gateway-face/pki  # own/ (made on first start), trusted/, rejected/
+    address_space_cache: /var/lib/reclaimer-gateway-face/cache  # standard address space cache (private); null = none
     certificate_validity_days: 3650  # validity of the generated server certificate, days
     certificate_key_bits: 2048  # RSA key size of the server certificate, bits
     users: []                   # [{name: scada, password_hash: "$scrypt$..."}] from `reclaimer-gateway face --hash-password`

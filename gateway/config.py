@@ -513,6 +513,14 @@ class FaceOpcUaConfig(_Section):
         "certificate and key, generated on first start (0700 dirs, 0600 key); trusted/ the "
         "client certificates allowed in; rejected/ those refused, for an engineer to review",
     )
+    address_space_cache: str | None = Field(
+        "/var/lib/reclaimer-gateway-face/cache",
+        min_length=1,
+        max_length=4096,
+        description="directory (relative to the config file, made 0700) caching the OPC UA "
+        "standard address space, made on first start: later starts take about 1 s instead of "
+        "about 10 s; it holds a pickle, so it must stay private; null = rebuild every start",
+    )
     certificate_validity_days: int = Field(
         3650, ge=1, le=36500, description="validity of the generated server certificate, days"
     )
@@ -717,6 +725,12 @@ class GatewayConfig(_Section):
     def face_pki_dir(self) -> Path:
         """Absolute path of the face's PKI directory."""
         return (self._base_dir / self.face.opcua.pki_directory).resolve()
+
+    @property
+    def face_address_space_cache(self) -> Path | None:
+        """Absolute path of the face's address-space cache directory, or None."""
+        d = self.face.opcua.address_space_cache
+        return None if d is None else (self._base_dir / d).resolve()
 
     @property
     def face_users_file(self) -> Path | None:

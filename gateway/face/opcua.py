@@ -32,6 +32,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +48,7 @@ from drivers.heartbeat import NmtState
 from drivers.plc import PlcMode
 from gateway.face.auth import UserTable
 from gateway.face.model import DEVICES, FaceEvent, FaceState, Kind, Quality, VarSpec, View
-from gateway.face.pki import Pki, load_certificate, write_private
+from gateway.face.pki import Pki, load_certificate, private_dir, write_private
 from gateway.safety import State, TripCode
 
 log = logging.getLogger(__name__)
@@ -303,6 +304,7 @@ class OpcUaFace:
         policies: Sequence[str],
         pki: Pki,
         users: UserTable,
+        address_space_cache: Path | None = None,
     ) -> None:
         self.state = state
         self.specs = list(specs)
@@ -312,6 +314,7 @@ class OpcUaFace:
         self.pki = pki
         self.trust = TrustList(pki)
         self.users = users
+        self.address_space_cache = address_space_cache
         self.server: Server | None = None
         self._served: list[_Served] = []
         self._events: list[tuple[EventGenerator, EventGenerator]] = []
@@ -322,7 +325,7 @@ class OpcUaFace:
     async def start(self) -> None:
         """Build the address space and listen."""
         server = Server(user_manager=FaceUserManager(self.users, self.trust))
-        await server.init()
+        await server.init(self._shelf())
         server.set_endpoint(self.endpoint)
         server.set_server_name("reclaimer-gateway face")
         await server.set_application_uri(self.application_uri)
@@ -361,6 +364,14 @@ class OpcUaFace:
         # Values start as BadNoCommunication until their first frame.
         await self.refresh()
         log.info("OPC UA on %s (%s)", self.endpoint, ", ".join(p.name for p in self.policies))
+
+    def _shelf(self) -> Path | None:
+        """The address-space cache file (per asyncua version), its directory made 0700."""
+        d = self.address_space_cache
+        if d is None:
+            return None
+        private_dir(d)
+        return d / f"asyncua-{version('asyncua')}-standard-address-space"
 
     async def _add_variable(
         self, idx: int, spec: VarSpec, enum_types: dict[type[IntEnum], Node]

@@ -66,7 +66,8 @@ class Pki:
         return self.root / "rejected"
 
 
-def _private_dir(path: Path) -> None:
+def private_dir(path: Path) -> None:
+    """Make ``path`` (and parents) if needed and make sure only its owner can use it (0700)."""
     path.mkdir(mode=0o700, parents=True, exist_ok=True)
     mode = stat.S_IMODE(path.stat().st_mode)
     if mode & 0o077:
@@ -161,7 +162,7 @@ def ensure_pki(
     pki = Pki(root)
     try:
         for d in (pki.root, pki.own, pki.trusted, pki.rejected):
-            _private_dir(d)
+            private_dir(d)
         if pki.key.exists():
             mode = stat.S_IMODE(pki.key.stat().st_mode)
             if mode & 0o077:

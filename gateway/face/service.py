@@ -155,6 +155,7 @@ class Face:
                 policies=o.security_policies,
                 pki=pki,
                 users=users,
+                address_space_cache=self.cfg.face_address_space_cache,
             )
             await self.opcua.start()
             self.ports.opcua = port

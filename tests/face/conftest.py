@@ -56,15 +56,24 @@ def password_hash() -> str:
     return hash_password(PASSWORD)
 
 
+@pytest.fixture(scope="session")
+def address_space_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One OPC UA address-space cache for the session (as in production: made once)."""
+    return tmp_path_factory.mktemp("face-cache")
+
+
 @pytest.fixture
-def face_cfg(tmp_path: Path, password_hash: str) -> GatewayConfig:
+def face_cfg(tmp_path: Path, password_hash: str, address_space_cache: Path) -> GatewayConfig:
     """The shipped config with the face on: loopback, ephemeral ports, a PKI under tmp_path,
     the panel starting in STOP."""
-    return face_config(tmp_path, password_hash)
+    return face_config(tmp_path, password_hash, cache=address_space_cache)
 
 
 def face_config(
-    tmp_path: Path, password_hash: str, face: dict[str, Any] | None = None
+    tmp_path: Path,
+    password_hash: str,
+    face: dict[str, Any] | None = None,
+    cache: Path | None = None,
 ) -> GatewayConfig:
     """The face config of :func:`face_cfg` with ``face`` keys overridden."""
     shipped = load_config()
@@ -79,6 +88,7 @@ def face_config(
         "opcua": {
             "port": 0,
             "pki_directory": str(tmp_path / "pki"),
+            "address_space_cache": None if cache is None else str(cache),
             "users": [{"name": USER, "password_hash": password_hash}],
         },
         "prometheus": {"port": 0},
@@ -138,8 +148,9 @@ def paced_plant(
     """A running paced co-simulation on ``channel``; stopped and its buses closed on exit."""
     with cosim(cfg, channel=channel, faults=faults) as cs:
         paced = PacedCoSim(cs)
-        cs.clock.at(paced.sim_time_s() + 0.2, lambda: cs.panel.set_mode(_stop()))
-        cs.clock.at(paced.sim_time_s() + 0.5, lambda: cs.panel.set_mode(_auto()))
+        # STOP then AUTO once the gateway is out of INIT (it needs every device first).
+        cs.clock.at(paced.sim_time_s() + 1.0, lambda: cs.panel.set_mode(_stop()))
+        cs.clock.at(paced.sim_time_s() + 1.5, lambda: cs.panel.set_mode(_auto()))
         paced.thread.start()
         try:
             yield paced

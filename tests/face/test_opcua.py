@@ -16,7 +16,7 @@ from drivers.plc import GatewayStatus, GatewayStatus2
 from gateway.config import GatewayConfig
 from gateway.face.model import build_specs
 from gateway.safety import State, TripCode
-from gateway.sim.faults import FaultSchedule, SensorDropout
+from gateway.sim.faults import SensorDropout
 from tests.face.conftest import (
     PASSWORD,
     USER,
@@ -51,8 +51,6 @@ def test_browse_read_every_variable_and_receive_a_trip_event(
     face_cfg: GatewayConfig, client_cert: ClientCert
 ) -> None:
     chan = channel()
-    fault_at = 4.0  # s of simulated time after the start: the encoder goes silent
-    faults = FaultSchedule([SensorDropout("encoder", start_s=1.0 + fault_at)])
 
     async def scenario() -> None:
         async with running_face(face_cfg, chan) as (face, spy):
@@ -64,7 +62,7 @@ def test_browse_read_every_variable_and_receive_a_trip_event(
             trust(face_cfg, client_cert)
             sniffer = can.Bus(interface="virtual", channel=chan, ignore_config=True)
             try:
-                with paced_plant(face_cfg, chan, faults) as plant:
+                with paced_plant(face_cfg, chan) as plant:
                     client = make_client(face, client_cert)
                     await secure(client, face_cfg, client_cert)
                     async with client:
@@ -77,6 +75,8 @@ def test_browse_read_every_variable_and_receive_a_trip_event(
                             [f"{idx}:TripEventType"]
                         )
                         await sub.subscribe_events(gw, trip_type)
+                        # Inject a fault: the encoder goes silent (in the plant's own thread).
+                        plant.at_offset(0.1, lambda: _drop_encoder(plant))
                         await wait_for(lambda: _has_trip(handler), timeout_s=15.0)
                         ev = next(e for e in handler.events if e.TripCode != 0)
                         assert ev.TripCode == int(TripCode.ENCODER_STALE)
@@ -97,7 +97,11 @@ def test_browse_read_every_variable_and_receive_a_trip_event(
                     idx = await client.get_namespace_index(face_cfg.face.opcua.application_uri)
 
                     async def read(name: str) -> Any:
-                        return await client.get_node(ua.NodeId(name, idx)).read_value()
+                        # The bus is silent now: the last value, flagged uncertain (or bad
+                        # on a slow machine), never a different one.
+                        node = client.get_node(ua.NodeId(name, idx))
+                        dv = await node.read_data_value(raise_on_bad_status=False)
+                        return dv.Value.Value
 
                     assert await read("Gateway.State") == last1.state
                     assert await read("Gateway.TripCode") == last1.trip_code
@@ -111,6 +115,10 @@ def test_browse_read_every_variable_and_receive_a_trip_event(
             assert spy.calls == 0
 
     asyncio.run(scenario())
+
+
+def _drop_encoder(plant: Any) -> None:
+    plant.cs.faults.add(SensorDropout("encoder", start_s=plant.sim_time_s()))
 
 
 async def _has_trip(handler: Events) -> bool:
@@ -161,8 +169,11 @@ async def _browse_and_read(client: Client, cfg: GatewayConfig) -> None:
         return True
 
     await wait_for(all_good, timeout_s=10.0)
+    assert await variables["Gateway.State"].read_value() == int(State.AUTO)
     for key, var in variables.items():
-        dv = await var.read_data_value()
+        # Good above; a loaded machine may let a frame run late since: never Bad here.
+        dv = await var.read_data_value(raise_on_bad_status=False)
+        assert not dv.StatusCode.is_bad(), key
         assert dv.SourceTimestamp is not None, key
         assert (await var.read_description()).Text, key
         props = {(await p.read_browse_name()).Name: p for p in await var.get_properties()}
@@ -176,7 +187,6 @@ async def _browse_and_read(client: Client, cfg: GatewayConfig) -> None:
     state = variables["Gateway.State"]
     dtype = await state.read_data_type()
     assert (await client.get_node(dtype).read_browse_name()).Name == "GatewayState"
-    assert await state.read_value() == int(State.AUTO)
 
 
 async def _forced_unencrypted_login(face: Any) -> None:
