@@ -24,17 +24,26 @@ more than 0.5 ms late are dropped (a stall that makes the loop more than 0.75 ms
 the witnesses more than 0.5 ms late).
 The system under test is pluggable: ``--sut module:function`` names a :data:`SutBuilder`.
 
-Run: ``python -m bench.loop [--seconds 12] [--segment 1]`` (about 100 s).
+* Face on vs face off (``report["face"]``, target p99 <= 1.1x): the same gateway, its feeder
+  also forwarding our frames and the gateway's own over loopback UDP in both, with the
+  plant-floor face and an OPC UA client reading every variable at 10 Hz in a helper process
+  (:mod:`bench.face_helper`) that runs during the face-on segments and is SIGSTOP'd otherwise.
+  ``--no-face`` skips it.
+
+Run: ``python -m bench.loop [--seconds 12] [--segment 1]`` (about 2 min).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import logging
 import os
 import platform
+import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -69,6 +78,8 @@ RATE_HZ = 50.0
 FULL_BUS_FRAMES_S = 7_400.0  # 8-byte standard frames at 1 Mbit/s, worst-case bit stuffing
 FIX_SWITCH_INTERVAL_S = GatewayConfig().loop.switch_interval_s or 0.0005  # the shipped fix
 TARGET_P99_RATIO = 2.0
+TARGET_FACE_P99_RATIO = 1.1  # gateway loop p99 with the face + a 10 Hz client vs face off
+FACE_FRAME = struct.Struct("<IB8s")  # bench.face_helper.FRAME
 WITNESS_OFFSET_NS = 250_000  # the witnesses wake 0.25 ms after each loop deadline
 STALL_NS = 500_000  # a witness later than this marks a machine (or virtual CPU) stall
 
@@ -87,11 +98,13 @@ FOREIGN_IDS = tuple(range(0x300, 0x340))
 @dataclass(frozen=True)
 class BenchParams:
     """What a system under test is asked to do: loop period (ns), frame feed rate (frames/s),
-    and whether to add a CPU-bound Python thread."""
+    whether to add a CPU-bound Python thread, and a UDP port on 127.0.0.1 to forward our
+    frames to (the face benchmark: the kernel's fan-out to a second CAN socket)."""
 
     period_ns: int
     frame_rate_hz: float
     cpu_hog: bool
+    forward_port: int | None = None
 
 
 class SystemUnderTest(Protocol):
@@ -332,8 +345,22 @@ class GatewaySut:
                 out.append(hb.encode(Heartbeat(t_s, hb.node_id, NmtState.OPERATIONAL)))
         return out
 
+    def _forward(self, sock: socket.socket | None, msgs: Sequence[can.Message]) -> None:
+        if sock is None:
+            return
+        for msg in msgs:
+            data = bytes(msg.data)
+            # nobody listening (yet) is fine: as a CAN socket nobody reads
+            with contextlib.suppress(OSError):
+                sock.send(FACE_FRAME.pack(msg.arbitration_id, len(data), data))
+
     def _feed(self, bus: can.BusABC) -> None:
-        """Every millisecond: the device frames due, then foreign frames up to the full rate."""
+        """Every millisecond: the device frames due, then foreign frames up to the full rate.
+        With ``forward_port``, our frames and the gateway's own also go to that UDP port."""
+        sock: socket.socket | None = None
+        if self.params.forward_port is not None:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.connect(("127.0.0.1", self.params.forward_port))
         per_ms = self.params.frame_rate_hz / 1000.0
         payload = bytes(range(8))
         t0 = time.monotonic_ns()
@@ -348,14 +375,22 @@ class GatewaySut:
                 n_foreign = max(0, total_due - sent - len(frames))
                 for msg in frames:
                     bus.send(msg)
+                self._forward(sock, frames)
                 for _ in range(n_foreign):
                     arb = FOREIGN_IDS[foreign % len(FOREIGN_IDS)]
                     bus.send(can.Message(arbitration_id=arb, data=payload, is_extended_id=False))
                     foreign += 1
                 sent += len(frames) + n_foreign
                 k += 1
+            if sock is not None:  # the gateway's own frames (status, diagnostics, commands)
+                own: list[can.Message] = []
+                while (m := bus.recv(timeout=0.0)) is not None:
+                    own.append(m)
+                self._forward(sock, own)
             time.sleep(0.001)
         self._sent = sent
+        if sock is not None:
+            sock.close()
 
     def stop(self) -> dict[str, float]:
         self._stop.set()
@@ -398,6 +433,7 @@ class Config:
     sleep_method: SleepMethod = "sleep"
     switch_interval_s: float | None = None
     cpu_hog: bool = False
+    face: bool | None = None  # None: not a face comparison; else the face helper runs or not
     stats: LoopStatistics = field(default_factory=LoopStatistics)
     samples: list[tuple[int, int]] = field(default_factory=list)
     extras: dict[str, list[float]] = field(default_factory=dict)
@@ -432,8 +468,62 @@ def bare_loop(clock: MonotonicClock, start_ns: int, period_ns: int, ticks: int) 
     return lateness
 
 
+class FaceHelper:
+    """The face and its 10 Hz client in another process (:mod:`bench.face_helper`), running
+    only during the face-on segments: SIGSTOP'd otherwise, so it costs the others nothing."""
+
+    def __init__(self, directory: Path) -> None:
+        directory.mkdir(parents=True, exist_ok=True)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "bench.face_helper", str(directory)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline().split()
+        if len(line) != 2 or line[0] != "READY":
+            self.proc.kill()
+            raise RuntimeError(f"face helper did not start: {line!r}")
+        self.port = int(line[1])
+        self.proc.send_signal(signal.SIGSTOP)  # until the first face-on segment
+        self.running = False
+        self.on_wall_ns = 0
+        self._since = time.monotonic_ns()
+
+    def set_running(self, running: bool) -> None:
+        """Continue (SIGCONT) or stop (SIGSTOP) the helper process."""
+        now = time.monotonic_ns()
+        if self.running:
+            self.on_wall_ns += now - self._since
+        self._since = now
+        if running != self.running:
+            self.proc.send_signal(signal.SIGCONT if running else signal.SIGSTOP)
+            self.running = running
+
+    def close(self) -> dict[str, float]:
+        """End the helper; its counters (reads, errors, frames)."""
+        self.set_running(True)
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.close()
+        try:
+            out = self.proc.stdout.read()
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return {}
+        lines = [ln for ln in out.splitlines() if ln.startswith("{")]
+        stats: dict[str, float] = json.loads(lines[-1]) if lines else {}
+        return stats
+
+
+_FACE: FaceHelper | None = None
+
+
 def run_segment(cfg: Config, builder: SutBuilder, grid: Grid, ticks: int) -> None:
     """Run one segment of ``cfg`` on the grid and fold its statistics and samples in."""
+    if _FACE is not None:
+        _FACE.set_running(cfg.face is True)
     t0 = time.monotonic_ns()
     clock = MonotonicClock(cfg.sleep_method)
     if cfg.kind == "sleep_ab":
@@ -455,7 +545,8 @@ def run_segment(cfg: Config, builder: SutBuilder, grid: Grid, ticks: int) -> Non
             cfg.samples.append((k0 + i, late))
         cfg.stats.ticks += ticks
     else:
-        sut = builder(BenchParams(grid.period_ns, FULL_BUS_FRAMES_S, cfg.cpu_hog))
+        forward = None if cfg.face is None or _FACE is None else _FACE.port
+        sut = builder(BenchParams(grid.period_ns, FULL_BUS_FRAMES_S, cfg.cpu_hog, forward))
         handler = sut.start()
         samples = cfg.samples
 
@@ -600,6 +691,20 @@ def default_configs() -> list[Config]:
     return configs
 
 
+def face_configs() -> list[Config]:
+    """The gateway (fixed switch interval, our frames forwarded for the face) with the face and
+    a client reading every variable at 10 Hz running, and with the face stopped."""
+    return [
+        Config(
+            f"sut_can_rx_face_{'on' if on else 'off'}",
+            "sut",
+            switch_interval_s=FIX_SWITCH_INTERVAL_S,
+            face=on,
+        )
+        for on in (False, True)
+    ]
+
+
 def _config_entry(
     cfg: Config, witness: dict[int, int], base: Config, base_clean: LatencyHistogram
 ) -> dict[str, object]:
@@ -661,8 +766,17 @@ def run_benchmark(
     out.parent.mkdir(parents=True, exist_ok=True)
     # Timer slack 1 ns for the loop thread in every configuration, baselines included.
     common = apply_realtime(RealtimeOptions(timer_slack_ns=1))
+    global _FACE
+    face_error: str | None = None
+    if any(c.face is not None for c in cfgs):
+        try:
+            _FACE = FaceHelper(out.parent / "face-helper")
+        except (RuntimeError, OSError) as e:
+            face_error = str(e)
+            cfgs = [c for c in cfgs if c.face is None]
     witnesses = start_witnesses(grid, out.parent)
     t0 = time.monotonic()
+    face_stats: dict[str, float] = {}
     try:
         for r in range(rounds):
             order = cfgs[r % len(cfgs) :] + cfgs[: r % len(cfgs)]
@@ -672,6 +786,11 @@ def run_benchmark(
     finally:
         witness = stop_witnesses(witnesses)
         common.restore()
+        if _FACE is not None:
+            face_on_s = _FACE.on_wall_ns / 1e9
+            face_stats = _FACE.close()
+            face_stats["face_on_wall_s"] = face_on_s
+            _FACE = None
 
     base = cfgs[0]
     base_clean = _hist([lt for k, lt in base.samples if witness.get(k, STALL_NS + 1) <= STALL_NS])
@@ -752,8 +871,44 @@ def run_benchmark(
         },
         "configs": results,
     }
+    if face_error is not None or any(c.face is not None for c in cfgs):
+        report["face"] = _face_report(results, face_stats, face_error)
     out.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     return report
+
+
+def _face_report(
+    results: dict[str, dict[str, object]], helper: dict[str, float], error: str | None
+) -> dict[str, object]:
+    """Face on vs face off, same run: gateway loop p99 lateness ratio against the target."""
+    target = (
+        "gateway loop p99 lateness with the face + a 10 Hz client <= "
+        f"{TARGET_FACE_P99_RATIO}x face off"
+    )
+    if error is not None:
+        return {"target": target, "met": False, "reason": f"face helper failed: {error}"}
+    off, on = results["sut_can_rx_face_off"], results["sut_can_rx_face_on"]
+    out: dict[str, object] = {"target": target}
+    for label, key in (("all_ticks", "lateness"), ("stall_free", "lateness_stall_free")):
+        p_off = off[key]["p99_ms"]  # type: ignore[index]
+        p_on = on[key]["p99_ms"]  # type: ignore[index]
+        ratio = _ratio(p_on, p_off)
+        out[f"p99_face_off_ms_{label}"] = p_off
+        out[f"p99_face_on_ms_{label}"] = p_on
+        out[f"p99_ratio_{label}"] = ratio
+        out[f"met_{label}"] = ratio is not None and ratio <= TARGET_FACE_P99_RATIO
+    out["met"] = bool(out["met_stall_free"]) and bool(out["met_all_ticks"])
+    reads = helper.get("client_reads")
+    on_s = helper.get("face_on_wall_s")
+    out["client_reads_per_s_while_on"] = reads / on_s if reads and on_s else None
+    out["helper"] = helper
+    out["setup"] = (
+        "face and client in one helper process (OPC UA Aes256Sha256RsaPss SignAndEncrypt, "
+        "one Read of every variable per 0.1 s, /metrics served); our frames and the "
+        "gateway's reach it by UDP from the feeder thread in both configurations; the helper "
+        "is SIGSTOP'd outside the face-on segments"
+    )
+    return out
 
 
 def _diff(a: float | None, b: float | None) -> float | None:
@@ -776,6 +931,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--sut", default=None, help="module:function building the SUT")
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument(
+        "--no-face", action="store_true", help="skip the face-on / face-off comparison"
+    )
+    parser.add_argument(
         "--witness", nargs=5, metavar=("OUT", "ORIGIN", "PERIOD", "OFFSET", "CPU"), help="internal"
     )
     args = parser.parse_args(argv)
@@ -784,7 +942,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         witness_main(Path(path), int(origin), int(period), int(offset), int(cpu))
         return
     builder = build_gateway if args.sut is None else _load_builder(args.sut)
-    report = run_benchmark(builder, args.seconds, args.segment, args.out)
+    chosen = default_configs() + ([] if args.no_face else face_configs())
+    report = run_benchmark(builder, args.seconds, args.segment, args.out, chosen)
     configs = report["configs"]
     assert isinstance(configs, dict)
     header = f"{'(lateness, ms)':34s} {'p50':>7s} {'p90':>7s} {'p99':>7s} {'max':>8s} {'p99x':>6s}"
@@ -802,6 +961,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     for name, t in targets.items():
         met = f"stall-free {t['met_stall_free']}, all ticks {t['met_all_ticks']}"
         print(f"target p99 <= {TARGET_P99_RATIO}x baseline, {name}: {met}")
+    face = report.get("face")
+    if isinstance(face, dict):
+        print(
+            f"face: {face.get('target')}: ratio all ticks {face.get('p99_ratio_all_ticks')}, "
+            f"stall-free {face.get('p99_ratio_stall_free')}, met {face.get('met')}"
+            + (f" ({face['reason']})" if "reason" in face else "")
+        )
     print(f"-> {args.out}")
 
 

@@ -1,0 +1,151 @@
+"""The face and a SCADA-like client, in one helper process of the loop benchmark.
+
+``python -m bench.face_helper DIR``: a UDP relay on 127.0.0.1 (the benchmark's feeder forwards
+our frames to it, standing for the kernel's fan-out of a real CAN interface to every socket)
+puts them on a virtual channel; the face (``gateway.face.service.Face``, OPC UA + Prometheus
+on loopback, ephemeral ports) listens there; an asyncua client logged in over
+Aes256Sha256RsaPss/SignAndEncrypt reads every variable at 10 Hz in one Read request.
+
+Protocol with the benchmark: prints ``READY <udp port>`` once the client reads, then runs
+until stdin closes, then prints one JSON line of counters.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import socket
+import struct
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+
+FRAME = struct.Struct("<IB8s")
+"""One relayed frame: arbitration id, DLC, data."""
+
+READ_RATE_HZ = 10.0
+
+
+def relay(sock: socket.socket, bus: can.BusABC, stop: threading.Event, count: list[int]) -> None:
+    """UDP datagrams -> frames on the virtual bus."""
+    sock.settimeout(0.2)
+    while not stop.is_set():
+        try:
+            data = sock.recv(64)
+        except TimeoutError:
+            continue
+        except OSError:
+            return
+        arb, dlc, payload = FRAME.unpack(data)
+        bus.send(can.Message(arbitration_id=arb, data=payload[:dlc], is_extended_id=False))
+        count[0] += 1
+
+
+async def main(directory: Path) -> dict[str, float]:
+    from asyncua import Client, ua
+    from asyncua.crypto.security_policies import SecurityPolicyAes256Sha256RsaPss
+
+    from gateway.config import load_config, parse_config
+    from gateway.face.auth import hash_password
+    from gateway.face.opcua import OBJECT_NAMES
+    from gateway.face.pki import make_certificate, write_private
+    from gateway.face.service import Face
+
+    logging.basicConfig(level=logging.ERROR)
+    shipped = load_config()
+    data = shipped.model_dump(mode="json")
+    password = "bench-password"
+    data["face"] = {
+        "enabled": True,
+        "bind_address": "127.0.0.1",
+        "opcua": {
+            "port": 0,
+            "pki_directory": str(directory / "pki"),
+            "address_space_cache": str(directory / "cache"),
+            "users": [{"name": "bench", "password_hash": hash_password(password)}],
+        },
+        "prometheus": {"port": 0},
+    }
+    data["bus"]["channel"] = "bench-face"
+    cfg = parse_config(data, base_dir=shipped.base_dir)
+    der, key = make_certificate("bench client", "urn:bench:client", server=False, days=2)
+    (directory / "client").mkdir(parents=True, exist_ok=True)
+    (directory / "client" / "c.der").write_bytes(der)
+    write_private(directory / "client" / "c.pem", key)
+
+    relay_bus = can.Bus(interface="virtual", channel="bench-face", ignore_config=True)
+    face_bus = can.Bus(interface="virtual", channel="bench-face", ignore_config=True)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    stop_relay = threading.Event()
+    relayed = [0]
+    t = threading.Thread(target=relay, args=(sock, relay_bus, stop_relay, relayed), daemon=True)
+    t.start()
+    face = Face(cfg, face_bus)
+    stop = asyncio.Event()
+    reads = errors = 0
+    try:
+        await face.start()
+        (cfg.face_pki_dir / "trusted" / "c.der").write_bytes(der)
+        runner = asyncio.create_task(face.run(stop))
+        assert face.endpoint_url is not None
+        client = Client(face.endpoint_url, timeout=10)
+        client.application_uri = "urn:bench:client"
+        client.set_user("bench")
+        client.set_password(password)
+        await client.set_security(
+            SecurityPolicyAes256Sha256RsaPss,
+            str(directory / "client" / "c.der"),
+            str(directory / "client" / "c.pem"),
+            server_certificate=str(cfg.face_pki_dir / "own" / "cert.der"),
+            mode=ua.MessageSecurityMode.SignAndEncrypt,
+        )
+        async with client:
+            idx = await client.get_namespace_index(cfg.face.opcua.application_uri)
+            nodes = [
+                client.get_node(ua.NodeId(f"{OBJECT_NAMES[s.device]}.{s.browse}", idx))
+                for s in face.specs
+            ]
+            print(f"READY {sock.getsockname()[1]}", flush=True)
+            eof = asyncio.get_running_loop().run_in_executor(None, sys.stdin.read)
+            period = 1.0 / READ_RATE_HZ
+            next_t = time.monotonic()
+            t0 = next_t
+            while not eof.done():
+                try:
+                    await client.read_attributes(nodes)
+                    reads += 1
+                except Exception:
+                    errors += 1
+                next_t += period
+                now = time.monotonic()
+                if now - next_t > period:
+                    next_t = now  # stopped (SIGSTOP between segments): no catch-up burst
+                await asyncio.sleep(max(0.0, next_t - now))
+            elapsed = time.monotonic() - t0
+        stop.set()
+        await runner
+    finally:
+        await face.stop()
+        stop_relay.set()
+        sock.close()
+        t.join(timeout=2.0)
+        relay_bus.shutdown()
+        face_bus.shutdown()
+    return {
+        "variables_read_per_request": float(len(face.specs)),
+        "client_reads": float(reads),
+        "client_run_s": elapsed,
+        "client_read_errors": float(errors),
+        "frames_relayed": float(relayed[0]),
+        "face_frames": float(face.state.frames),
+    }
+
+
+if __name__ == "__main__":
+    out = asyncio.run(main(Path(sys.argv[1])))
+    print(json.dumps(out), flush=True)
