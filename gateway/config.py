@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import ipaddress
 import math
+import re
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -471,10 +472,20 @@ class FaceUserConfig(_Section):
         ...,
         min_length=40,
         max_length=512,
-        pattern=PASSWORD_HASH_PATTERN,
         description="scrypt hash from `reclaimer-gateway face --hash-password` "
         "($scrypt$ln=..,r=..,p=..$salt$hash)",
     )
+
+    @field_validator("password_hash", mode="before")
+    @classmethod
+    def _hash(cls, v: Any) -> Any:
+        # Never echo the value: it may be a password pasted in by mistake.
+        if not isinstance(v, str) or re.match(PASSWORD_HASH_PATTERN, v) is None:
+            raise ValueError(
+                "not a password hash (make one with `reclaimer-gateway face --hash-password`; "
+                "the value is not shown)"
+            )
+        return v
 
 
 class FaceOpcUaConfig(_Section):

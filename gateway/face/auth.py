@@ -58,6 +58,8 @@ def verify_password(password: str, encoded: str) -> bool:
     try:
         salt = base64.b64decode(m.group(4), validate=True)
         want = base64.b64decode(m.group(5), validate=True)
+        if len(want) != _DK_LEN or len(salt) < 16:
+            return False  # a truncated hash must not match on its prefix
         got = hashlib.scrypt(
             password.encode("utf-8"),
             salt=salt,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import itertools
+import logging
 import stat
 from pathlib import Path
 from typing import Any
@@ -227,8 +228,16 @@ async def _forced_unencrypted_login(face: Any) -> None:
         client.disconnect_socket()
 
 
-def test_refusals(face_cfg: GatewayConfig, client_cert: ClientCert, tmp_path: Path) -> None:
-    """Anonymous, a wrong password, an untrusted certificate and no encryption: all refused."""
+def test_refusals(
+    face_cfg: GatewayConfig,
+    client_cert: ClientCert,
+    tmp_path: Path,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """Anonymous, a wrong password, an untrusted certificate and no encryption: all refused,
+    and no password ever reaches a log."""
+    caplog.set_level(logging.DEBUG, logger="gateway")
+    caplog.set_level(logging.INFO, logger="asyncua")
     stranger = make_client_cert(tmp_path / "stranger", "stranger")
 
     async def scenario() -> None:
@@ -292,3 +301,5 @@ def test_refusals(face_cfg: GatewayConfig, client_cert: ClientCert, tmp_path: Pa
             assert USER  # the configured user is the one that got in
 
     asyncio.run(scenario())
+    assert "refused login 'scada': wrong user name or password" in caplog.text
+    assert PASSWORD not in caplog.text and (PASSWORD + "x") not in caplog.text
