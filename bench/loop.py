@@ -27,7 +27,7 @@ The system under test is pluggable: ``--sut module:function`` names a :data:`Sut
 * Face on vs face off (``report["face"]``, target p99 <= 1.1x): the same gateway, its feeder
   also forwarding our frames and the gateway's own over loopback UDP in both, with the
   plant-floor face and an OPC UA client reading every variable at 10 Hz in a helper process
-  (:mod:`bench.face_helper`) that runs during the face-on segments and is SIGSTOP'd otherwise.
+  (:mod:`bench._face_helper`) that runs during the face-on segments and is SIGSTOP'd otherwise.
   ``--no-face`` skips it.
 
 Run: ``python -m bench.loop [--seconds 12] [--segment 1]`` (about 2 min).
@@ -79,7 +79,7 @@ FULL_BUS_FRAMES_S = 7_400.0  # 8-byte standard frames at 1 Mbit/s, worst-case bi
 FIX_SWITCH_INTERVAL_S = GatewayConfig().loop.switch_interval_s or 0.0005  # the shipped fix
 TARGET_P99_RATIO = 2.0
 TARGET_FACE_P99_RATIO = 1.1  # gateway loop p99 with the face + a 10 Hz client vs face off
-FACE_FRAME = struct.Struct("<IB8s")  # bench.face_helper.FRAME
+FACE_FRAME = struct.Struct("<IB8s")  # bench._face_helper.FRAME
 WITNESS_OFFSET_NS = 250_000  # the witnesses wake 0.25 ms after each loop deadline
 STALL_NS = 500_000  # a witness later than this marks a machine (or virtual CPU) stall
 
@@ -469,13 +469,13 @@ def bare_loop(clock: MonotonicClock, start_ns: int, period_ns: int, ticks: int) 
 
 
 class FaceHelper:
-    """The face and its 10 Hz client in another process (:mod:`bench.face_helper`), running
+    """The face and its 10 Hz client in another process (:mod:`bench._face_helper`), running
     only during the face-on segments: SIGSTOP'd otherwise, so it costs the others nothing."""
 
     def __init__(self, directory: Path) -> None:
         directory.mkdir(parents=True, exist_ok=True)
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "bench.face_helper", str(directory)],
+            [sys.executable, "-m", "bench._face_helper", str(directory)],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,

@@ -583,14 +583,15 @@ class FaceConfig(_Section):
         1.0,
         gt=0.0,
         le=60.0,
-        description="a value whose frame is older than this is UncertainLastUsableValue in "
-        "OPC UA and absent from /metrics, in s",
+        description="a value whose frame is older than this (or than three of its DBC cycle "
+        "times, if longer) is UncertainLastUsableValue in OPC UA and absent from /metrics, in s",
     )
     no_communication_after_s: float = Field(
         5.0,
         gt=0.0,
         le=600.0,
-        description="older than this (or never received), a value is BadNoCommunication, in s",
+        description="older than this (or than five of its DBC cycle times, if longer) or never "
+        "received, a value is BadNoCommunication in OPC UA, in s",
     )
     update_interval_s: float = Field(
         0.1,

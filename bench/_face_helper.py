@@ -1,6 +1,6 @@
 """The face and a SCADA-like client, in one helper process of the loop benchmark.
 
-``python -m bench.face_helper DIR``: a UDP relay on 127.0.0.1 (the benchmark's feeder forwards
+``python -m bench._face_helper DIR``: a UDP relay on 127.0.0.1 (the benchmark's feeder forwards
 our frames to it, standing for the kernel's fan-out of a real CAN interface to every socket)
 puts them on a virtual channel; the face (``gateway.face.service.Face``, OPC UA + Prometheus
 on loopback, ephemeral ports) listens there; an asyncua client logged in over
