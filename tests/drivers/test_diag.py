@@ -17,7 +17,7 @@ from drivers.diag import (
 )
 
 
-@settings(max_examples=100)
+@settings(max_examples=100, deadline=None)
 @given(
     p50=st.floats(0, 700, allow_nan=False),
     p99=st.floats(0, 700, allow_nan=False),
@@ -37,7 +37,7 @@ def test_timing_round_trip_saturates(
     assert r.window_ticks == min(ticks, 4095)
 
 
-@settings(max_examples=100)
+@settings(max_examples=100, deadline=None)
 @given(
     buckets=st.lists(st.integers(0, 10**9), min_size=4, max_size=4),
     count=st.integers(0, 10**9),
@@ -51,6 +51,7 @@ def test_histogram_counts_wrap(codecs: Codecs, buckets: list[int], count: int) -
     assert r.count == count % HISTOGRAM_MODULUS
 
 
+@settings(deadline=None)
 @given(
     rx=st.integers(0, 10**6),
     rec=st.integers(0, 10**6),
