@@ -16,6 +16,7 @@ import cantools.database
 
 from drivers.common import Invalid, load_dbc
 from drivers.contracts import Device, Node
+from drivers.diag import Diag, GatewayDiagCodec
 from drivers.encoder import EncoderCodec, EncoderReading
 from drivers.heartbeat import Heartbeat, HeartbeatCodec
 from drivers.loadcell import LoadCellCodec, LoadCellReading
@@ -37,6 +38,7 @@ Reading = (
     | GatewayStatus
     | GatewayStatus2
     | Heartbeat
+    | Diag
 )
 """Every frozen reading a codec can produce."""
 
@@ -52,6 +54,7 @@ class Codecs:
     Attributes:
         encoder, loadcell, valve_command, valve_status, plc_command, gateway_status: the codecs.
         heartbeat: heartbeat codec per node name (gateway, encoder, loadcell, valve, plc).
+        gateway_diag: the gateway's diagnostic frame (GATEWAY_DIAG).
         routes: frame id -> (device, codec); every id the gateway knows.
     """
 
@@ -63,6 +66,7 @@ class Codecs:
     plc_command: PlcCommandCodec
     gateway_status: GatewayStatusCodec
     heartbeat: dict[str, HeartbeatCodec]
+    gateway_diag: GatewayDiagCodec
     routes: dict[int, tuple[Device, _Decoder]] = field(default_factory=dict)
 
     def decode(self, msg: can.Message) -> tuple[Device, Reading | Invalid]:
@@ -102,6 +106,7 @@ def build_codecs_from_db(
         plc_command=PlcCommandCodec(db, nodes["plc"]),
         gateway_status=GatewayStatusCodec(db, nodes["gateway"]),
         heartbeat=heartbeat,
+        gateway_diag=GatewayDiagCodec(db, nodes["gateway"]),
     )
     routes: dict[int, tuple[Device, _Decoder]] = {
         codecs.encoder.frame_id: (Device.ENCODER, codecs.encoder),
@@ -111,6 +116,7 @@ def build_codecs_from_db(
         codecs.plc_command.frame_id: (Device.PLC, codecs.plc_command),
         codecs.gateway_status.frame_id: (Device.GATEWAY_STATUS, codecs.gateway_status),
         codecs.gateway_status.frame_id2: (Device.GATEWAY_STATUS, codecs.gateway_status),
+        codecs.gateway_diag.frame_id: (Device.GATEWAY_DIAG, codecs.gateway_diag),
     }
     for name, hb in heartbeat.items():
         routes[hb.frame_id] = (Device.heartbeat(Node(name)), hb)

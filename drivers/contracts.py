@@ -32,6 +32,8 @@ class Device(StrEnum):
     """The gateway's own valve command id: received, it is another master's frame."""
     PLC = "plc"
     GATEWAY_STATUS = "gateway_status"
+    GATEWAY_DIAG = "gateway_diag"
+    """The gateway's 1 Hz diagnostic frame (GATEWAY_DIAG)."""
     HEARTBEAT_GATEWAY = "heartbeat.gateway"
     HEARTBEAT_ENCODER = "heartbeat.encoder"
     HEARTBEAT_LOADCELL = "heartbeat.loadcell"

@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, str] = {
     "analyze": "gateway.cli.analyze",
     "experiment": "gateway.cli.experiment",
     "fleet": "gateway.cli.fleet",
+    "face": "gateway.cli.face",
 }
 
 
