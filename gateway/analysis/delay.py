@@ -136,6 +136,7 @@ def estimate_delay(
     min_s: float = 0.5,
     max_s: float = 30.0,
     window_s: float = 600.0,
+    refine_max_s: float = 1200.0,
 ) -> DelayEstimate:
     """Delay and lag from the nominal wheel rate ``x`` (t/h) to the measured rate ``q`` (t/h)
     on the uniform grid ``t`` (s).
@@ -179,8 +180,21 @@ def estimate_delay(
     keep &= shifted
     if keep.sum() < 30 * rate:
         raise NotIdentifiableError("too little usable data after the delay for the lag fit")
+    # The continuous fit needs no more than refine_max_s of data (its cost is linear in the
+    # length); the windows below cover the whole recording.
+    idx_keep = np.nonzero(keep)[0]
+    fit_mask = keep.copy()
+    if idx_keep.size * h > refine_max_s:
+        fit_mask[idx_keep[round(refine_max_s * rate) :]] = False
 
     def fit_window(mask: BoolArray, x0: FloatArray, taus: tuple[float, float] | None) -> Any:
+        # Only the span of the mask plus a history margin (the delay and the lags) is
+        # simulated.
+        sel = np.nonzero(mask)[0]
+        lo_i = max(0, int(sel[0]) - round((max_s + 10.0) * rate))
+        hi_i = int(sel[-1]) + 1
+        xw, tw, mw, qw = x[lo_i:hi_i], t[lo_i:hi_i], mask[lo_i:hi_i], q[lo_i:hi_i]
+
         def resid(p: FloatArray) -> FloatArray:
             if taus is None:
                 dl, l1, l2, k, c = p
@@ -188,8 +202,8 @@ def estimate_delay(
             else:
                 dl, k, c = p
                 t1, t2 = taus
-            y = model_output(x, t, dl, t1, t2, h)
-            return np.asarray((k * y + c - q)[mask], dtype=float)
+            y = model_output(xw, tw, dl, t1, t2, h)
+            return np.asarray((k * y + c - qw)[mw], dtype=float)
 
         if taus is None:
             lo_b = [min_s, math.log(1e-3), math.log(1e-3), -np.inf, -np.inf]
@@ -202,11 +216,11 @@ def estimate_delay(
         )
 
     t0 = d_best * h
-    qs = q[keep]
-    xs0 = model_output(x, t, t0, 0.3, 0.3, h)[keep]
+    qs = q[fit_mask]
+    xs0 = model_output(x, t, t0, 0.3, 0.3, h)[fit_mask]
     k0, c0 = np.linalg.lstsq(np.column_stack([xs0, np.ones(xs0.size)]), qs, rcond=None)[0]
     try:
-        sol = fit_window(keep, np.array([t0, math.log(0.3), math.log(0.1), k0, c0]), None)
+        sol = fit_window(fit_mask, np.array([t0, math.log(0.3), math.log(0.1), k0, c0]), None)
     except (ValueError, OverflowError, np.linalg.LinAlgError) as e:
         raise NotIdentifiableError(f"the delay/lag fit failed ({e})") from e
     if not sol.success or not abs(sol.x[3]) > 1e-3:
@@ -225,7 +239,8 @@ def estimate_delay(
         se = math.nan
         notes.append("delay standard error not available (singular Jacobian)")
     yhat = k_ratio * model_output(x, t, dl, tau1, tau2, h) + off
-    fit = 100.0 * (1.0 - np.linalg.norm((yhat - q)[keep]) / np.linalg.norm(qs - qs.mean()))
+    qk = q[keep]
+    fit = 100.0 * (1.0 - np.linalg.norm((yhat - q)[keep]) / np.linalg.norm(qk - qk.mean()))
     # Windows: the delay on each window with the lags fixed.
     wins: list[float] = []
     nwin = int(keep.sum() * h // window_s)

@@ -17,6 +17,10 @@ from gateway.config import load_config
 
 DURATION_S = 200.0
 
+# The module fixture (a 200 s co-simulation, ~1-4 min of wall time depending on the machine's
+# load) runs inside the first test's timeout.
+pytestmark = pytest.mark.timeout(1500)
+
 
 @pytest.fixture(scope="module")
 def experiment(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict[str, Any]]:
