@@ -130,19 +130,19 @@ def make_recording(duration_s: float, path: Path) -> float:
     """Write the simulated recording (see the module doc); returns the wall time, s."""
     from drivers.encoder import EncoderReading
     from drivers.loadcell import LoadCellReading
-    from gateway.config import load_config, parse_config
     from gateway.experiment import EXPERIMENT_SCHEMA, EXPERIMENT_TOPIC, Excitation
     from gateway.recording.recorder import open_recorder
+    from gateway.sim.composed import load_sim_config, parse_sim_config
     from gateway.sim.plant import SimulatedReclaimer
 
     t_start = time.perf_counter()
-    base = load_config()
+    base = load_sim_config()
     tmp = Path(tempfile.mkdtemp(prefix="bench-analysis-"))
     data = base.model_dump(mode="json")
     data["recording"]["directory"] = str(tmp)
     data["recording"]["rotate_duration_s"] = 2 * duration_s + 60
     data["recording"]["rotate_size_mb"] = 4096.0
-    cfg = parse_config(data, base_dir=base.base_dir)
+    cfg = parse_sim_config(data, base_dir=base.base_dir)
     rec = open_recorder(cfg, start=False)
     rec.register(EXPERIMENT_TOPIC, EXPERIMENT_SCHEMA)
     rec.start()
@@ -223,8 +223,8 @@ def make_recording(duration_s: float, path: Path) -> float:
 
 def bench_end_to_end(duration_s: float) -> dict[str, Any]:
     from gateway.analysis.run import run
-    from gateway.config import load_config
     from gateway.recording.reader import RecordingReader
+    from gateway.sim.composed import load_sim_config
 
     path = CACHE / f"analysis-sim-{round(duration_s)}s.mcap"
     generated_s = None
@@ -233,7 +233,7 @@ def bench_end_to_end(duration_s: float) -> dict[str, Any]:
     out = Path(tempfile.mkdtemp(prefix="bench-analysis-out-"))
     try:
         t0 = time.perf_counter()
-        outcome = run([path], load_config(), out, report=True, stream=sys.stderr)
+        outcome = run([path], load_sim_config(), out, report=True, stream=sys.stderr)
         total = time.perf_counter() - t0
         row = outcome.rows[0]
         t0 = time.perf_counter()

@@ -99,7 +99,6 @@ from gateway.control.model import DelaySpec, DiscreteBoomModel, NominalModel
 from gateway.control.pid import PidGains, PidParams
 from gateway.control.reclaim import ReclaimController, ReclaimParams
 from gateway.control.smith import SmithParams
-from gateway.sim.composed import SimGatewayConfig, load_sim_config, parse_sim_config
 from gateway.sim.closedloop import (
     ClosedLoopTrace,
     Eq32Plant,
@@ -112,6 +111,7 @@ from gateway.sim.closedloop import (
     with_params,
     without_predictor,
 )
+from gateway.sim.composed import SimGatewayConfig, load_sim_config, parse_sim_config
 from gateway.sim.config import SimConfig
 from gateway.sim.faults import DensityStep, FaultSchedule
 from gateway.sim.plant import SimulatedReclaimer

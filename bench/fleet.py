@@ -37,9 +37,9 @@ from typing import Any
 import can
 
 from gateway.analysis.fleet import FleetOptions, FleetStore, fleet_job
-from gateway.config import load_config
 from gateway.recording import RecordingReader
 from gateway.recording.canio import McapWriter
+from gateway.sim.composed import load_sim_config
 from gateway.sim.fleet import cached_fleet
 
 OUT = Path("logs/bench/fleet.json")
@@ -92,7 +92,7 @@ def _run(files: list[Path], workers: int) -> tuple[dict[str, Any], list[Any]]:
         out,
         scheduler="local",
         workers=workers,
-        options=FleetOptions(config=load_config()),
+        options=FleetOptions(config=load_sim_config()),
         stream=io.StringIO(),
     )
     wall = time.perf_counter() - t0
@@ -138,7 +138,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     t0 = time.monotonic()
     _root, recs = cached_fleet(
-        load_config(), FLEET_MACHINES, FLEET_DAYS, CACHE_ROOT, excitation_s=FLEET_EXCITATION_S
+        load_sim_config(), FLEET_MACHINES, FLEET_DAYS, CACHE_ROOT, excitation_s=FLEET_EXCITATION_S
     )
     n = 4 if args.quick else (args.files or len(recs))
     # spread the sample over machines and days

@@ -39,19 +39,19 @@ import can
 from drivers.encoder import EncoderReading
 from drivers.plc import PlcCommand, PlcMode
 from drivers.valve import ValveCommand
-from gateway.config import GatewayConfig, load_config, parse_config
 from gateway.cosim import CoSim, cosim
 from gateway.daemon import TickReport
 from gateway.safety import SafetyEvent, State
+from gateway.sim.composed import SimGatewayConfig, load_sim_config, parse_sim_config
 from gateway.sim.faults import FaultSchedule, StuckValue
 
 OUT = Path("logs/bench/reliability.json")
-SHIPPED = load_config()
+SHIPPED = load_sim_config()
 T_STOP, T_AUTO, T_ATTACK = 1.0, 2.0, 14.0
 SAFE = {State.TRIPPED, State.ESTOP}
 
 
-def make_cfg(changes: dict[str, Any] | None = None) -> GatewayConfig:
+def make_cfg(changes: dict[str, Any] | None = None) -> SimGatewayConfig:
     """The shipped config (panel starting in STOP, no recording) plus dotted-path changes."""
     data = copy.deepcopy(SHIPPED.model_dump(mode="json"))
     data["sim"]["panel"]["mode"] = "stop"
@@ -64,7 +64,7 @@ def make_cfg(changes: dict[str, Any] | None = None) -> GatewayConfig:
         for p in parents:
             node = node[p]
         node[leaf] = value
-    return parse_config(data, base_dir=SHIPPED.base_dir)
+    return parse_sim_config(data, base_dir=SHIPPED.base_dir)
 
 
 Setup = Callable[[CoSim], None]
@@ -155,7 +155,7 @@ def replace_encoder(start_s: float, kind: str) -> Setup:
 
 
 def run_attack(
-    cfg: GatewayConfig,
+    cfg: SimGatewayConfig,
     *,
     attack_s: float,
     end_s: float,

@@ -31,8 +31,8 @@ import can
 from drivers.codecs import Codecs, build_codecs
 from drivers.common import Invalid
 from drivers.contracts import Device, Direction, EventKind
-from drivers.e2e import next_counter
 from drivers.diag import DiagCounters
+from drivers.e2e import next_counter
 from drivers.heartbeat import Heartbeat, NmtState
 from drivers.plc import GatewayStatus, GatewayStatus2
 from drivers.valve import ValveCommand, safe_command

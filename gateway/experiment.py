@@ -35,9 +35,9 @@ from typing import Any
 
 import numpy as np
 
-from gateway.config import GatewayConfig, parse_config
 from gateway.control.reclaim import Mode, ReclaimController, ReclaimInputs, ReclaimOutputs
 from gateway.recording.schema import Field, MessageSchema
+from gateway.sim.composed import SimGatewayConfig, parse_sim_config
 
 EXPERIMENT_TOPIC = "/gateway/experiment"
 EXPERIMENT_SCHEMA = MessageSchema(
@@ -218,8 +218,8 @@ class ExperimentResult:
 
 
 def sim_config(
-    base: GatewayConfig, out_dir: Path, base_ma: float, *, seed: int | None = None
-) -> GatewayConfig:
+    base: SimGatewayConfig, out_dir: Path, base_ma: float, *, seed: int | None = None
+) -> SimGatewayConfig:
     """``base`` with the simulated panel in STOP (the run requests MANUAL), the operator's
     base current, and recording into ``out_dir``."""
     data = base.model_dump(mode="json")
@@ -229,11 +229,11 @@ def sim_config(
         data["sim"]["seed"] = seed
     data["recording"]["enabled"] = True
     data["recording"]["directory"] = str(out_dir.resolve())
-    return parse_config(data, base_dir=base.base_dir)
+    return parse_sim_config(data, base_dir=base.base_dir)
 
 
 def run_sim(
-    cfg: GatewayConfig,
+    cfg: SimGatewayConfig,
     excitation: Excitation,
     duration_s: float,
     out_dir: Path,
@@ -306,7 +306,7 @@ def run_sim(
 
 
 def run_bus(
-    cfg: GatewayConfig,
+    cfg: SimGatewayConfig,
     excitation: Excitation,
     duration_s: float,
     *,

@@ -400,6 +400,10 @@ def _parse_config_text(text: str, base_dir: Path) -> GatewayConfig:
         data = yaml.load(text, Loader=loader)  # a safe loader (C if built)
     except yaml.YAMLError as e:
         raise ConfigError([f"config.yaml attachment: not YAML ({e})"]) from e
+    if isinstance(data, dict):
+        # A simulated run records its ``sim:`` section too: the plant's truth is not what the
+        # analysis may know, and the production schema rejects it.
+        data.pop("sim", None)
     return parse_config(data, base_dir=base_dir)
 
 

@@ -117,7 +117,7 @@ def write_proposal(
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     try:
-        load_config(tmp)
+        load_config(tmp, schema=type(cfg))
     except ConfigError:
         tmp.unlink()
         raise

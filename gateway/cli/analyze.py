@@ -51,9 +51,9 @@ def run(args: argparse.Namespace) -> int:
         if cfg is None:
             return EXIT_BAD_INPUT
     else:
-        from gateway.config import load_config
+        from gateway.sim.composed import load_sim_config
 
-        cfg = load_config()
+        cfg = load_sim_config()
     if not (1 <= args.p <= 20 and 2 <= args.m <= 500):
         print("analyze: need 1 <= p <= 20 and 2 <= m <= 500", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -49,12 +49,12 @@ def run(args: argparse.Namespace) -> int:
     from gateway.analysis.fleet import FleetOptions, fleet_job
     from gateway.analysis.fleet.engine import FleetError
     from gateway.cli.common import load_or_report
-    from gateway.config import load_config
+    from gateway.sim.composed import load_sim_config
 
     if args.workers is not None and args.workers < 1:
         print("fleet: --workers must be >= 1", file=sys.stderr)
         return EXIT_BAD_INPUT
-    cfg = load_or_report(args.config) if args.config is not None else load_config()
+    cfg = load_or_report(args.config) if args.config is not None else load_sim_config()
     if cfg is None:
         return EXIT_BAD_INPUT
     opts = FleetOptions(config=cfg, identify=not args.no_identify)

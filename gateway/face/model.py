@@ -702,7 +702,8 @@ class FaceState:
         """One frame from the bus. Never raises on its content."""
         now = self.clock()
         wall = self.wall_clock()
-        name, reading = self.codecs.decode(msg)
+        device, reading = self.codecs.decode(msg)
+        name: str = device.value
         if name == "gateway_status" and isinstance(reading, GatewayStatus2):
             name = "gateway_status2"
         elif name == "gateway_diag":

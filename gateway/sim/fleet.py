@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 from unittest import mock
 
-from gateway.config import GatewayConfig, parse_config
+from gateway.sim.composed import SimGatewayConfig, parse_sim_config
 
 __all__ = ["FleetRecording", "MachineSpec", "cached_fleet", "make_fleet"]
 
@@ -64,7 +64,7 @@ class FleetRecording:
     damping_factor: float
 
 
-def machine_config(base: GatewayConfig, spec: MachineSpec, day: int) -> GatewayConfig:
+def machine_config(base: SimGatewayConfig, spec: MachineSpec, day: int) -> SimGatewayConfig:
     """``base`` with ``spec``'s simulated plant on ``day`` (gateway-side config unchanged)."""
     data = base.model_dump(mode="json")
     sim = data["sim"]
@@ -72,7 +72,7 @@ def machine_config(base: GatewayConfig, spec: MachineSpec, day: int) -> GatewayC
     sim["belt"]["delay_s"] = sim["belt"]["delay_s"] + spec.delay_drift_s_per_day * day
     sim["belt"]["max_delay_s"] = max(sim["belt"]["max_delay_s"], sim["belt"]["delay_s"] + 1.0)
     sim["hydraulics"]["viscous_friction_n_m_s_rad"] *= 1.0 + spec.damping_drift_per_day * day
-    return parse_config(data, base_dir=base.base_dir)
+    return parse_sim_config(data, base_dir=base.base_dir)
 
 
 @contextmanager
@@ -83,7 +83,7 @@ def _dated_recorder(host: str, wall_ns: Callable[[], int]) -> Iterator[None]:
 
     real = recmod.open_recorder
 
-    def dated(cfg: GatewayConfig, **kw: Any) -> recmod.Recorder:
+    def dated(cfg: SimGatewayConfig, **kw: Any) -> recmod.Recorder:
         kw.setdefault("host", host)
         kw.setdefault("writer", "thread")
         kw.setdefault("fsync", False)
@@ -94,7 +94,7 @@ def _dated_recorder(host: str, wall_ns: Callable[[], int]) -> Iterator[None]:
 
 
 def make_fleet(
-    base: GatewayConfig,
+    base: SimGatewayConfig,
     machines: list[MachineSpec],
     days: int,
     out_root: Path,
@@ -159,7 +159,7 @@ def _source_key(parts: list[str]) -> str:
 
 
 def cached_fleet(
-    base: GatewayConfig,
+    base: SimGatewayConfig,
     machines: list[MachineSpec],
     days: int,
     cache_root: Path,

@@ -21,7 +21,7 @@ import pytest
 from gateway.analysis.fleet import FleetJob, FleetOptions, FleetStore, compute_trends, fleet_job
 from gateway.analysis.fleet.engine import FleetError, discover, run_fleet
 from gateway.cli.main import main
-from gateway.config import load_config
+from gateway.sim.composed import load_sim_config
 from gateway.sim.fleet import FleetRecording, cached_fleet
 from tests.analysis.fleet_spec import CACHE_ROOT, FLEET_DAYS, FLEET_EXCITATION_S, FLEET_MACHINES
 
@@ -32,7 +32,7 @@ CLEAN, HYDRAULIC, BELT = (m.name for m in FLEET_MACHINES)
 def fleet() -> tuple[Path, list[FleetRecording]]:
     """The simulated fleet's recordings (generated on first use, then cached)."""
     return cached_fleet(
-        load_config(), FLEET_MACHINES, FLEET_DAYS, CACHE_ROOT, excitation_s=FLEET_EXCITATION_S
+        load_sim_config(), FLEET_MACHINES, FLEET_DAYS, CACHE_ROOT, excitation_s=FLEET_EXCITATION_S
     )
 
 
@@ -47,7 +47,7 @@ def job(
         out,
         scheduler="local",
         workers=2,
-        options=FleetOptions(config=load_config()),
+        options=FleetOptions(config=load_sim_config()),
         stream=io.StringIO(),
     )
 
@@ -118,7 +118,9 @@ def test_local_cluster_and_synchronous_scheduler_give_identical_tables(
     for r in subset:
         os.link(r.path, tmp_path / r.path.name)
     out = tmp_path / "out"
-    run = run_fleet([tmp_path], out, scheduler="sync", options=FleetOptions(config=load_config()))
+    run = run_fleet(
+        [tmp_path], out, scheduler="sync", options=FleetOptions(config=load_sim_config())
+    )
     assert run.processed == 3 and run.workers == 1
     sync_rows = FleetStore(out).table().to_pylist()
     names = {r.path.name for r in subset}
@@ -143,7 +145,7 @@ def test_incremental_rerun_processes_only_added_files_and_reports_bad_ones(
     small_fleet: Path, fleet: tuple[Path, list[FleetRecording]], tmp_path: Path
 ) -> None:
     out = tmp_path / "out"
-    opts = FleetOptions(config=load_config(), identify=False)
+    opts = FleetOptions(config=load_sim_config(), identify=False)
     first = run_fleet([small_fleet.parent], out, scheduler="sync", options=opts)
     assert (first.found, first.processed, first.skipped) == (2, 2, 0)
     # add a new recording, a truncated one, a file that is not a recording, and a bad CSV
@@ -187,7 +189,7 @@ def test_truncated_recording_is_analysed_with_its_problem_reported(
         [str(tmp_path / "in")],
         out,
         scheduler="sync",
-        options=FleetOptions(config=load_config()),
+        options=FleetOptions(config=load_sim_config()),
         stream=io.StringIO(),
     )
     (row,) = job.rows

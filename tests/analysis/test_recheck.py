@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from gateway.analysis import recheck
-from gateway.config import load_config
 from gateway.control.model import NominalModel
 from gateway.control.pid import PidParams
+from gateway.sim.composed import load_sim_config
 
 
 def test_sup_over_the_whole_delay_interval() -> None:
@@ -28,7 +28,7 @@ def test_smith_step_matches_delayed_nominal_loop() -> None:
     """With a perfect model the Smith predictor's response is the delay-free loop's, delayed."""
     from gateway.control import design
 
-    cfg = load_config()
+    cfg = load_sim_config()
     params = PidParams.from_config(cfg)
     model = NominalModel.from_config(cfg)
     s = recheck.smith_step(params, model, model.output_gain(45.0), (), model.delay_s, model, 0.0)

@@ -13,7 +13,7 @@ import pytest
 from gateway.analysis import arx, inputs
 from gateway.analysis.pipeline import identification_mask
 from gateway.cli.main import main
-from gateway.config import load_config
+from gateway.sim.composed import load_sim_config
 
 DURATION_S = 200.0
 
@@ -65,7 +65,7 @@ def test_delay_lag_and_gain_match_the_simulator(
     _, _, result = experiment
     (row,) = result["files"]
     assert row["status"] == "ok"
-    sim = load_config().sim
+    sim = load_sim_config().sim
     d = row["delay"]
     assert d["delay_s"] == pytest.approx(sim.belt.delay_s, abs=0.1)
     lo, hi = d["delay_interval_s"]
@@ -132,7 +132,7 @@ def test_outputs_are_complete(experiment: tuple[Path, Path, dict[str, Any]]) -> 
     rc = row["recheck"]
     assert "worst_t_delta" in rc["old"]["eq18"]
     assert rc["new"]["status"] == "ok"
-    assert rc["new"]["eq18"]["worst_t_delta"] <= load_config().controller.design_margin * 1.02
+    assert rc["new"]["eq18"]["worst_t_delta"] <= load_sim_config().controller.design_margin * 1.02
     for which in (rc["old"], rc["new"]):
         assert which["step_on_identified"]["bounded"]
     # proposed.yaml passes check-config and was not written over anything
@@ -199,7 +199,7 @@ def test_analyze_file_is_pure_and_picklable(
 
     mcap, _, result = experiment
     opts = AnalysisOptions(retune=False)
-    fn, cfg, o = pickle.loads(pickle.dumps((analyze_file, load_config(), opts)))
+    fn, cfg, o = pickle.loads(pickle.dumps((analyze_file, load_sim_config(), opts)))
     row = pickle.loads(pickle.dumps(fn(mcap, cfg, o)))
     assert row["status"] == "ok"
     assert json_ready(row)["arx"]["a1"] == pytest.approx(result["files"][0]["arx"]["a1"])
