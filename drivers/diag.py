@@ -21,7 +21,7 @@ import can
 import cantools.database
 
 from drivers.common import FrameCodec, Invalid
-from gateway.errors import DriverError
+from drivers.errors import DriverError
 
 MESSAGE = "GATEWAY_DIAG"
 

@@ -96,12 +96,6 @@ def test_production_schema_does_not_know_the_simulator() -> None:
     assert sorted(n for n in names if _under(n, "gateway.sim")) == []
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 9 section 6: gateway/control/closedloop.py imports gateway.sim; helper 12 "
-    "moves it out of control/. Remove this marker when that lands (strict: an unexpected pass "
-    "fails, so the marker cannot outlive the fix).",
-)
 def test_control_does_not_import_the_simulator() -> None:
     offenders = {
         str(f.relative_to(ROOT)): sorted(n for n in imports_of(f) if _under(n, "gateway.sim"))
