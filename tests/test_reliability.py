@@ -745,7 +745,9 @@ def test_final_command_is_safe_on_exception() -> None:
             cs.run_for(30.0)
     sent = [c for _, c in timed]
     assert any(c.enable and c.current_ma != 0.0 for c in sent)
-    assert sent[-1] == ValveCommand(sent[-1].timestamp_s, False, False, 0.0)
+    last = sent[-1]
+    assert (last.enable, last.fault_reset, last.current_ma) == (False, False, 0.0)
+    assert last.counter == (sent[-2].counter + 1) % 16  # the E2E sequence holds to the end
 
 
 def test_bad_config_at_start_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
