@@ -473,6 +473,7 @@ class FaceHelper:
     only during the face-on segments: SIGSTOP'd otherwise, so it costs the others nothing."""
 
     def __init__(self, directory: Path) -> None:
+        directory = directory.resolve()  # config paths resolve against config/ otherwise
         directory.mkdir(parents=True, exist_ok=True)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "bench._face_helper", str(directory)],
