@@ -35,7 +35,13 @@ from typing import Any
 
 import numpy as np
 
-from gateway.control.reclaim import Mode, ReclaimController, ReclaimInputs, ReclaimOutputs
+from gateway.control.reclaim import (
+    Mode,
+    ReclaimController,
+    ReclaimInputs,
+    ReclaimOutputs,
+    ReclaimParams,
+)
 from gateway.recording.schema import Field, MessageSchema
 from gateway.sim.composed import SimGatewayConfig, parse_sim_config
 
@@ -142,6 +148,11 @@ class ExcitingController:
         self.active_since: float | None = None
         self.last_s: float | None = None
         self._prbs = list(excitation.sequence()) if excitation.signal == "prbs" else None
+
+    @property
+    def params(self) -> ReclaimParams:
+        """The wrapped controller's parameters (the supervisor reads its adaptation ranges)."""
+        return self.inner.params
 
     @property
     def done(self) -> bool:
