@@ -41,7 +41,8 @@ that a step is a step, the pass uses the shipped settings, limiter included)
 
 Controllers
     ``pid`` (the same-run baseline): the best-tuned PID *without* a predictor, tuned here on
-    the linear nominal model with the delay (``k(45 deg) G_o(z) z^-390`` at 50 Hz) for minimum
+    the linear nominal model with the delay and the predictor's 0.7 s measurement lag
+    (``k(45 deg) G_o(z) z^-390 L(z)`` at 50 Hz) for minimum
     ITAE with <= 10 % overshoot (differential evolution over kp, ki, kd, Tf plus a Nelder-Mead
     polish; responses by ``lfilter``); it runs as the daemon's controller with a null
     prediction model (:func:`~gateway.sim.closedloop.without_predictor`: same limits,
@@ -198,6 +199,21 @@ def delayed_plant(
     return np.asarray(out, dtype=float), den
 
 
+def with_lag(
+    num: FloatArray, den: FloatArray, lag_s: float, rate_hz: float
+) -> tuple[FloatArray, FloatArray]:
+    """``num/den`` (in ``q = z^-1``) times a unit-gain first-order lag ``lag_s`` (s, ZOH at
+    ``rate_hz``); unchanged for ``lag_s = 0``."""
+    if not lag_s > 0.0:
+        return num, den
+    a = math.exp(-1.0 / (rate_hz * lag_s))
+    P = np.polynomial.polynomial
+    return (
+        np.asarray(P.polymul(num, [0.0, 1.0 - a]), dtype=float),
+        np.asarray(P.polymul(den, [1.0, -a]), dtype=float),
+    )
+
+
 def boom_polynomials(boom: DiscreteBoomModel, gain: float) -> tuple[FloatArray, FloatArray]:
     """``gain * G(z)`` of a discrete boom model in ``q = z^-1`` (ascending)."""
     num, den = boom.transfer_function()
@@ -264,15 +280,17 @@ class PidTuning:
 
 
 def tune_pid_without_predictor(
-    model: NominalModel, template: PidParams, theta_op_deg: float
+    model: NominalModel, template: PidParams, theta_op_deg: float, *, lag_s: float = 0.0
 ) -> PidTuning:
     """Min ITAE of a ``PID_TUNE_STEP_T_H`` step on the nominal delayed loop subject to
-    overshoot <= ``PID_MAX_OVERSHOOT``, peak current <= the limit, settling in the horizon."""
+    overshoot <= ``PID_MAX_OVERSHOOT``, peak current <= the limit, settling in the horizon.
+    ``lag_s`` (s): the nominal measurement lag after the delay (first order, ZOH), so that the
+    PID is tuned on the same model the predictor uses (0 = none)."""
     import scipy.optimize
 
     t_wall = time.perf_counter()
     rate = 1.0 / template.period_s
-    num, den = delayed_plant(model, rate, theta_op_deg, model.delay_s)
+    num, den = with_lag(*delayed_plant(model, rate, theta_op_deg, model.delay_s), lag_s, rate)
     k_static = float(np.sum(num) / np.sum(den))
     tau = model.delay_s
     lo_kp, lo_kd = math.log10(1e-3 / k_static), math.log10(1e-3 * tau / k_static)
@@ -883,9 +901,11 @@ def build_specs(
         boom=truth.boom,
         delay=DelaySpec.from_seconds(truth.delay_s, h),
         measurement_lag_s=0.0,  # the exact lags go on the delayed branch (LaggedPredictionAdapter)
+        belt_length_m=0.0,  # the true delay, time-based (the belt speed is constant here)
     )
     print("tuning the PID without predictor ...", flush=True)
-    pid = tune_pid_without_predictor(nominal, ship.pid, THETA_OP_DEG)
+    # Same plant knowledge as the predictor: the nominal model *with* the measurement lag.
+    pid = tune_pid_without_predictor(nominal, ship.pid, THETA_OP_DEG, lag_s=ship.measurement_lag_s)
     print(
         f"  {_pid_info(pid.params)}: nominal settling {pid.step.settling_s:.2f} s, "
         f"overshoot {pid.step.overshoot:.3f} ({pid.wall_s:.1f} s wall)",
@@ -894,14 +914,18 @@ def build_specs(
     k_op = nominal.output_gain(THETA_OP_DEG)
     nom_num, nom_den = boom_polynomials(nominal.discretise(rate_hz), k_op)
     truth_num, truth_den = boom_polynomials(truth.boom, truth.k_t_h_per_deg_s)
-    pid_num, pid_den = delayed_plant(nominal, rate_hz, THETA_OP_DEG, nominal.delay_s)
+    pid_num, pid_den = with_lag(
+        *delayed_plant(nominal, rate_hz, THETA_OP_DEG, nominal.delay_s),
+        ship.measurement_lag_s,
+        rate_hz,
+    )
     g_o_s = nominal.continuous()
     ship_lags = (ship.measurement_lag_s,) if ship.measurement_lag_s > 0 else ()
     specs = {
         "pid": ControllerSpec(
             name="pid",
             description="best-tuned PID without predictor (this benchmark's ITAE tuning with "
-            "<= 10 % overshoot on the nominal delayed model at 45 deg)",
+            "<= 10 % overshoot on the nominal delayed model with the measurement lag at 45 deg)",
             smith=without_predictor(replace(ship, pid=pid.params)),
             lags=(),
             model_boom_s=g_o_s,
@@ -956,7 +980,11 @@ def build_specs(
         name="robust_sp_true_delay",
         description="diagnostic: the shipped predictor with the true delay instead of the "
         "nominal one (everything else shipped)",
-        smith=replace(ship, delay=DelaySpec.from_seconds(truth.delay_s, h)),
+        smith=replace(
+            ship,
+            delay=DelaySpec.from_seconds(truth.delay_s, h),
+            belt_length_m=truth.delay_s * ship.nominal_belt_speed_m_s,
+        ),
         model_delay_s=truth.delay_s,
     )
     specs["robust_sp_truth_boom"] = replace(
