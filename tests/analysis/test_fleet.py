@@ -26,6 +26,10 @@ from gateway.sim.fleet import FleetRecording, cached_fleet
 from tests.analysis.fleet_spec import CACHE_ROOT, FLEET_DAYS, FLEET_EXCITATION_S, FLEET_MACHINES
 
 CLEAN, HYDRAULIC, BELT = (m.name for m in FLEET_MACHINES)
+# the first use generates the fleet (24 short co-simulations, a few minutes on an idle
+# 2-core machine; cached after) and analyses it: more than the suite's default 300 s
+# timeout allows on a loaded machine
+pytestmark = pytest.mark.timeout(2400)
 
 
 @pytest.fixture(scope="session")
