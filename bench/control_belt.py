@@ -55,11 +55,11 @@ from bench.control import (
     _variant,
     tune_pid_without_predictor,
 )
-from gateway.config import GatewayConfig, load_config
 from gateway.control.model import DelaySpec, NominalModel, delay_line_init, delay_line_step
 from gateway.control.reclaim import ReclaimController, ReclaimParams
 from gateway.control.smith import SmithParams
 from gateway.sim.closedloop import ClosedLoopTrace, ReclaimAdapter, run_closed_loop, with_params
+from gateway.sim.composed import SimGatewayConfig, load_sim_config
 from gateway.sim.plant import SimulatedReclaimer
 
 OUT_JSON = Path("logs/bench/control_belt.json")
@@ -78,7 +78,7 @@ DRIFT_PERIOD_S = 60.0
 CONTROLLERS = ("distance_sp", "time_sp", "pid")
 
 
-def scenario_config(cfg: GatewayConfig, name: str) -> GatewayConfig:
+def scenario_config(cfg: SimGatewayConfig, name: str) -> SimGatewayConfig:
     """The bench's config for scenario ``name``: true belt 5 % long, the speed schedule."""
 
     def edit(d: dict[str, Any]) -> None:
@@ -96,7 +96,7 @@ def scenario_config(cfg: GatewayConfig, name: str) -> GatewayConfig:
     return _variant(cfg, edit)
 
 
-def controllers(cfg: GatewayConfig) -> tuple[dict[str, SmithParams], dict[str, Any]]:
+def controllers(cfg: SimGatewayConfig) -> tuple[dict[str, SmithParams], dict[str, Any]]:
     """The three controllers' parameters and the PID tuning record."""
     shipped = SmithParams.from_config(cfg)
     time_based = replace(shipped, belt_length_m=0.0)
@@ -153,7 +153,7 @@ def metrics(tr: ClosedLoopTrace, rate_hz: float) -> dict[str, Any]:
 
 
 def run(
-    cfg: GatewayConfig, smith: SmithParams, scenario: str
+    cfg: SimGatewayConfig, smith: SmithParams, scenario: str
 ) -> tuple[ClosedLoopTrace, dict[str, Any]]:
     """One closed-loop run."""
     scfg = scenario_config(cfg, scenario)
@@ -239,7 +239,7 @@ def plot(traces: dict[tuple[str, str], ClosedLoopTrace], path: Path) -> None:
 def main() -> None:
     """Run the benchmark and write the JSON and the figure."""
     t_wall = time.perf_counter()
-    cfg = load_config(Path("config/reclaimer.yaml"))
+    cfg = load_sim_config(Path("config/reclaimer.yaml"))
     specs, pid_info = controllers(cfg)
     results: dict[str, dict[str, Any]] = {}
     traces: dict[tuple[str, str], ClosedLoopTrace] = {}

@@ -235,9 +235,10 @@ def test_lag_mismatch_cases_and_bound(model: NominalModel) -> None:
 
 
 def test_shipped_gains_hold_the_margin_over_the_interval_and_lags(model: NominalModel) -> None:
-    from gateway.config import DEFAULT_CONFIG_PATH, load_config
+    from gateway.config import DEFAULT_CONFIG_PATH
+    from gateway.sim.composed import load_sim_config
 
-    cfg = load_config(DEFAULT_CONFIG_PATH)
+    cfg = load_sim_config(DEFAULT_CONFIG_PATH)
     check = robust_check_pid(
         PidParams.from_config(cfg),
         NominalModel.from_config(cfg),
