@@ -24,11 +24,11 @@ import pytest
 from drivers.codecs import Codecs, build_codecs
 from drivers.plc import GatewayStatus, GatewayStatus2
 from drivers.valve import ValveCommand
-from gateway.config import GatewayConfig, load_config
 from gateway.recording.canframe import FRAMES_TOPIC, Direction, decode_frame
 from gateway.recording.reader import RecordingReader, is_finished
 from gateway.recording.schemas import EVENTS_TOPIC, SAFETY_EVENT_SCHEMA
 from gateway.safety import COMMANDING, State, TripCode
+from gateway.sim.composed import SimGatewayConfig, load_sim_config
 from tests.hil.conftest import (
     HIL_CONFIG,
     ROOT,
@@ -141,7 +141,7 @@ class Monitor:
 
 @dataclass
 class Rig:
-    cfg: GatewayConfig
+    cfg: SimGatewayConfig
     codecs: Codecs
     procs: Procs
     monitor: Monitor
@@ -176,7 +176,7 @@ def rig(vcan: str) -> Iterator[Rig]:
             "RECLAIMER_HIL_PROCESSES=1: in a TCG guest on a loaded 2-core host its gateway "
             "overran 116 of 120 ticks and stayed in INIT, so it is not yet in CI's 15 min"
         )
-    cfg = load_config(HIL_CONFIG)
+    cfg = load_sim_config(HIL_CONFIG)
     codecs = build_codecs(cfg)
     procs = Procs(hil_logdir("rig"))
     if RECORDINGS.exists():

@@ -23,23 +23,28 @@ from drivers.heartbeat import Heartbeat, NmtState
 from drivers.loadcell import LoadCellReading
 from drivers.plc import PlcCommand, PlcMode
 from drivers.valve import ValveStatus
-from gateway.config import GatewayConfig, load_config
 from gateway.daemon import Gateway
 from gateway.inputs import HEARTBEAT_NODES
 from gateway.receiver import Receiver, ReceiveThread
 from gateway.safety import SafetyEvent, State, TripCode
+from gateway.sim.composed import SimGatewayConfig, load_sim_config
 from tests.hil.conftest import HIL_CONFIG, wait_until
 
 
-def _cfg(channel: str) -> GatewayConfig:
-    cfg = load_config(HIL_CONFIG)
+def _cfg(channel: str) -> SimGatewayConfig:
+    cfg = load_sim_config(HIL_CONFIG)
     return cfg.model_copy(update={"bus": cfg.bus.model_copy(update={"channel": channel})})
 
 
-def _device_frames(codecs: Codecs, cfg: GatewayConfig) -> dict[str, tuple[can.Message, float]]:
-    """Every device's frame (a machine at rest, PLC in STOP) and its period in s."""
+def _device_frames(
+    codecs: Codecs, cfg: SimGatewayConfig
+) -> dict[str, tuple[can.Message | list[can.Message], float]]:
+    """Every device's frame (a machine at rest, PLC in STOP) and its period in s.
+
+    The PLC command is a cycle of 16 frames, its E2E alive counter 0..15, which the kernel's
+    periodic sender (can_bcm) sends in turn, as a real PLC would."""
     rates = cfg.sim.devices
-    frames: dict[str, tuple[can.Message, float]] = {
+    frames: dict[str, tuple[can.Message | list[can.Message], float]] = {
         "encoder": (
             codecs.encoder.encode(EncoderReading(0.0, 1.0, 0.0)),
             1.0 / rates.encoder_rate_hz,
@@ -53,7 +58,10 @@ def _device_frames(codecs: Codecs, cfg: GatewayConfig) -> dict[str, tuple[can.Me
             1.0 / rates.valve_status_rate_hz,
         ),
         "plc": (
-            codecs.plc_command.encode(PlcCommand(0.0, PlcMode.STOP, 2000.0)),
+            [
+                codecs.plc_command.encode(PlcCommand(0.0, PlcMode.STOP, 2000.0, counter=c))
+                for c in range(16)
+            ],
             1.0 / cfg.sim.panel.command_rate_hz,
         ),
     }
@@ -69,7 +77,7 @@ def _device_frames(codecs: Codecs, cfg: GatewayConfig) -> dict[str, tuple[can.Me
 class Devices:
     """The devices as kernel periodic tasks (can_bcm) on their own socket."""
 
-    def __init__(self, channel: str, codecs: Codecs, cfg: GatewayConfig) -> None:
+    def __init__(self, channel: str, codecs: Codecs, cfg: SimGatewayConfig) -> None:
         self.bus = can.Bus(interface="socketcan", channel=channel, ignore_config=True)
         self.frames = _device_frames(codecs, cfg)
         self.tasks: dict[str, can.broadcastmanager.CyclicSendTaskABC] = {}
