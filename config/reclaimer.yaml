@@ -102,6 +102,16 @@ safety:                       # interlocks; every trip latches until a reset onc
   motion_following_rel: 0.3     # part of |model speed| added to the tolerance
   motion_following_s: 2.0       # motion-following error this long trips MOTION_FOLLOWING, s
 
+supervisor:                   # control-performance supervisor: alarm bits + events (alarms, not trips)
+  tracking_error_t_h: 400.0     # |ramped set-point - measured rate| above this is tracking error, t/h
+  tracking_error_s: 60.0        # tracking error this long raises TRACKING_ERROR, s
+  oscillation_amplitude_t_h: 250.0  # a half-cycle of the error counts when its peak exceeds this, t/h
+  oscillation_half_cycles: 6    # half-cycles within the window that raise OSCILLATION
+  oscillation_window_s: 150.0   # window of the half-cycle count, s
+  pinned_s: 30.0                # an adaptation estimate at its range limit this long: ADAPTATION_PINNED, s
+  pinned_fraction: 0.02         # within this part of its range from a limit counts as at the limit
+  trip: false                   # true: any supervisor alarm trips CONTROL_PERFORMANCE
+
 recording:                    # MCAP flight recorder
   enabled: true               # record every frame and tick
   directory: ../logs          # recordings, relative to this file

@@ -18,11 +18,11 @@ from drivers.heartbeat import Heartbeat, NmtState
 from drivers.loadcell import LoadCellReading
 from drivers.plc import PlcCommand, PlcMode
 from drivers.valve import ValveStatus
-from gateway.config import load_config
 from gateway.inputs import HEARTBEAT_NODES
 from gateway.receiver import Receiver
 from gateway.safety import Limits, SafetyInputs, SafetyState, State, TripCode
 from gateway.safety import step as safety_step
+from gateway.sim.composed import load_sim_config
 
 WALL0 = 1_765_000_000.0  # wall clock (CLOCK_REALTIME), s
 MONO0 = 100.0  # loop clock (monotonic), s: a different epoch on purpose
@@ -43,7 +43,7 @@ class Clocks:
 
 @pytest.fixture
 def codecs() -> Codecs:
-    return build_codecs(load_config(None))
+    return build_codecs(load_sim_config(None))
 
 
 def _stamped(msg: can.Message, wall_s: float) -> can.Message:
@@ -66,7 +66,7 @@ def _all_devices(codecs: Codecs, wall_s: float) -> list[can.Message]:
 
 
 def _limits() -> Limits:
-    return Limits.from_config(load_config(None))
+    return Limits.from_config(load_sim_config(None))
 
 
 def test_kernel_stamp_times_a_reading_read_late(codecs: Codecs) -> None:
@@ -214,7 +214,7 @@ def test_kernel_drops_are_logged_and_recorded(caplog: pytest.LogCaptureFixture) 
     from gateway.daemon import ALARM_RX_OVERFLOW, Gateway
     from gateway.loop import SimClock
 
-    cfg = load_config(None)
+    cfg = load_sim_config(None)
     bus = can.Bus(interface="virtual", channel="drops", ignore_config=True)
     sink = SinkSpy()
     try:

@@ -16,7 +16,7 @@ from drivers.codecs import build_codecs
 from drivers.heartbeat import Heartbeat
 from drivers.plc import PlcCommand, PlcMode
 from gateway.cli import panel as panel_cli
-from gateway.config import load_config
+from gateway.sim.composed import load_sim_config
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -91,7 +91,7 @@ def _run_panel(words: list[str], duration_s: float, channel: str) -> list[can.Me
 
 
 def test_panel_sends_the_plc_command_at_its_rate_through_the_codec() -> None:
-    cfg = load_config(None)
+    cfg = load_sim_config(None)
     codecs = build_codecs(cfg)
     frames = _run_panel(["setpoint", "2500"], 1.0, "panel-rate")
     decoded = [codecs.decode(m) for m in frames]
@@ -105,7 +105,7 @@ def test_panel_sends_the_plc_command_at_its_rate_through_the_codec() -> None:
 
 
 def test_panel_reset_holds_fault_reset_then_releases_it() -> None:
-    codecs = build_codecs(load_config(None))
+    codecs = build_codecs(load_sim_config(None))
     frames = _run_panel(["reset"], 1.0, "panel-reset")
     cmds = [r for n, r in map(codecs.decode, frames) if isinstance(r, PlcCommand)]
     bits = [c.fault_reset for c in cmds]

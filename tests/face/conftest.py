@@ -19,11 +19,11 @@ import pytest
 from asyncua import Client, ua
 from asyncua.crypto.security_policies import SecurityPolicyAes256Sha256RsaPss
 
-from gateway.config import GatewayConfig, load_config, parse_config
 from gateway.cosim import CoSim, cosim
 from gateway.face.auth import hash_password
 from gateway.face.pki import make_certificate, write_private
 from gateway.face.service import Face
+from gateway.sim.composed import SimGatewayConfig, load_sim_config, parse_sim_config
 from gateway.sim.faults import FaultSchedule
 
 USER = "scada"
@@ -63,7 +63,7 @@ def address_space_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture
-def face_cfg(tmp_path: Path, password_hash: str, address_space_cache: Path) -> GatewayConfig:
+def face_cfg(tmp_path: Path, password_hash: str, address_space_cache: Path) -> SimGatewayConfig:
     """The shipped config with the face on: loopback, ephemeral ports, a PKI under tmp_path,
     the panel starting in STOP."""
     return face_config(tmp_path, password_hash, cache=address_space_cache)
@@ -74,9 +74,9 @@ def face_config(
     password_hash: str,
     face: dict[str, Any] | None = None,
     cache: Path | None = None,
-) -> GatewayConfig:
+) -> SimGatewayConfig:
     """The face config of :func:`face_cfg` with ``face`` keys overridden."""
-    shipped = load_config()
+    shipped = load_sim_config()
     data = copy.deepcopy(shipped.model_dump(mode="json"))
     data["sim"]["panel"]["mode"] = "stop"
     data["recording"]["enabled"] = False
@@ -94,7 +94,7 @@ def face_config(
         "prometheus": {"port": 0},
         **(face or {}),
     }
-    return parse_config(data, base_dir=shipped.base_dir)
+    return parse_sim_config(data, base_dir=shipped.base_dir)
 
 
 @pytest.fixture
@@ -103,7 +103,7 @@ def client_cert(tmp_path: Path) -> ClientCert:
     return make_client_cert(tmp_path / "client", "scada-client")
 
 
-def trust(cfg: GatewayConfig, cert: ClientCert) -> None:
+def trust(cfg: SimGatewayConfig, cert: ClientCert) -> None:
     """Put a client certificate in the face's trust list, as an engineer would."""
     (cfg.face_pki_dir / "trusted" / cert.cert.name).write_bytes(cert.der)
 
@@ -143,7 +143,7 @@ class PacedCoSim:
 
 @contextmanager
 def paced_plant(
-    cfg: GatewayConfig, channel: str, faults: FaultSchedule | None = None
+    cfg: SimGatewayConfig, channel: str, faults: FaultSchedule | None = None
 ) -> Iterator[PacedCoSim]:
     """A running paced co-simulation on ``channel``; stopped and its buses closed on exit."""
     with cosim(cfg, channel=channel, faults=faults) as cs:
@@ -186,7 +186,7 @@ class SendSpy:
 
 
 @asynccontextmanager
-async def running_face(cfg: GatewayConfig, channel: str) -> AsyncIterator[tuple[Face, SendSpy]]:
+async def running_face(cfg: SimGatewayConfig, channel: str) -> AsyncIterator[tuple[Face, SendSpy]]:
     """The face on its own virtual bus on ``channel``, refreshing until the block ends."""
     bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     spy = SendSpy(bus)
@@ -220,7 +220,7 @@ def make_client(
     return client
 
 
-async def secure(client: Client, cfg: GatewayConfig, cert: ClientCert) -> None:
+async def secure(client: Client, cfg: SimGatewayConfig, cert: ClientCert) -> None:
     """Sign-and-encrypt with the client certificate, pinning the face's server certificate."""
     await client.set_security(
         SecurityPolicyAes256Sha256RsaPss,

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import pytest
 
-from gateway.config import load_config, parse_config
 from gateway.errors import ConfigError
 from gateway.face.auth import (
     UserTable,
@@ -22,24 +21,25 @@ from gateway.face.auth import (
 )
 from gateway.face.model import Unwrapper
 from gateway.face.pki import PkiError, ensure_pki
+from gateway.sim.composed import load_sim_config, parse_sim_config
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _with_face(face: dict[str, object]) -> dict[str, object]:
-    data = load_config().model_dump(mode="json")
+    data = load_sim_config().model_dump(mode="json")
     data["face"] = face
     return data
 
 
 def problems(face: dict[str, object]) -> list[str]:
     with pytest.raises(ConfigError) as e:
-        parse_config(_with_face(face))
+        parse_sim_config(_with_face(face))
     return e.value.problems
 
 
 def test_face_is_off_by_default_and_bound_to_localhost() -> None:
-    f = load_config().face
+    f = load_sim_config().face
     assert not f.enabled and f.bind_address == "127.0.0.1"
     assert set(f.opcua.security_policies) <= {"Basic256Sha256", "Aes256Sha256RsaPss"}
 
@@ -64,7 +64,7 @@ def test_face_config_errors_name_their_path(password_hash: str) -> None:
         for p in problems({"stale_after_s": 5.0, "no_communication_after_s": 1.0})
     )
     assert any(p.startswith("face.opcua.unknown") for p in problems({"opcua": {"unknown": 1}}))
-    ok = parse_config(_with_face({"enabled": True, "opcua": {"users": [user]}}))
+    ok = parse_sim_config(_with_face({"enabled": True, "opcua": {"users": [user]}}))
     assert ok.face.enabled
 
 

@@ -14,9 +14,9 @@ import pytest
 from asyncua import Client, ua
 
 from drivers.plc import GatewayStatus, GatewayStatus2
-from gateway.config import GatewayConfig
 from gateway.face.model import build_specs
 from gateway.safety import State, TripCode
+from gateway.sim.composed import SimGatewayConfig
 from gateway.sim.faults import SensorDropout
 from tests.face.conftest import (
     PASSWORD,
@@ -49,7 +49,7 @@ class Events:
 
 
 def test_browse_read_every_variable_and_receive_a_trip_event(
-    face_cfg: GatewayConfig, client_cert: ClientCert
+    face_cfg: SimGatewayConfig, client_cert: ClientCert
 ) -> None:
     chan = channel()
 
@@ -128,9 +128,9 @@ async def _has_trip(handler: Events) -> bool:
 
 def _last_status(bus: can.BusABC) -> tuple[GatewayStatus, GatewayStatus2]:
     from drivers.codecs import build_codecs
-    from gateway.config import load_config
+    from gateway.sim.composed import load_sim_config
 
-    codecs = build_codecs(load_config())
+    codecs = build_codecs(load_sim_config())
     s1: GatewayStatus | None = None
     s2: GatewayStatus2 | None = None
     while (msg := bus.recv(timeout=0.0)) is not None:
@@ -143,7 +143,7 @@ def _last_status(bus: can.BusABC) -> tuple[GatewayStatus, GatewayStatus2]:
     return s1, s2
 
 
-async def _browse_and_read(client: Client, cfg: GatewayConfig) -> None:
+async def _browse_and_read(client: Client, cfg: SimGatewayConfig) -> None:
     """Browse Objects/Reclaimer: one object per device, every variable Good once frames flow,
     analog values with EngineeringUnits and EURange, enumerations typed."""
     idx = await client.get_namespace_index(cfg.face.opcua.application_uri)
@@ -229,7 +229,7 @@ async def _forced_unencrypted_login(face: Any) -> None:
 
 
 def test_refusals(
-    face_cfg: GatewayConfig,
+    face_cfg: SimGatewayConfig,
     client_cert: ClientCert,
     tmp_path: Path,
     caplog: pytest.LogCaptureFixture,

@@ -207,7 +207,7 @@ def test_recorder_process_round_trip(tmp_path: Path) -> None:
 
     threads = [
         threading.Thread(target=produce, args=(rx, Direction.RX)),
-        threading.Thread(target=produce, args=(tx, "tx")),
+        threading.Thread(target=produce, args=(tx, Direction.TX)),
     ]
     for t in threads:
         t.start()

@@ -103,7 +103,11 @@ def cosimulate(
             gw_bus.send(
                 codecs.valve_command.encode(
                     ValveCommand(
-                        timestamp_s=t, enable=True, fault_reset=False, current_ma=current_ma
+                        timestamp_s=t,
+                        enable=True,
+                        fault_reset=False,
+                        current_ma=current_ma,
+                        counter=k % 16,  # the E2E alive counter, as the gateway sends it
                     )
                 )
             )
@@ -156,32 +160,37 @@ def test_bus_faults(codecs: Codecs, bus_pair: Buses) -> None:
     assert len(foreign) == 25
     cmd = codecs.valve_command.decode(foreign[0])
     assert isinstance(cmd, ValveCommand) and cmd.enable and cmd.current_ma == pytest.approx(4.0)
-    # the amplifier obeyed the foreign master, then its watchdog dropped it
+    # the foreign master's frames repeat their alive counter: the amplifier's E2E check
+    # refuses them and, past its tolerance, latches its fault (null current until FaultReset)
     assert dev.counters.injected == 25
-    assert dev.plant.amp.watchdog_trips == 1
-    assert dev.plant.state.theta_deg > 0.0
+    # (the first one follows the idle amplifier's counter and is obeyed, once)
+    assert dev.counters.commands == 1 and dev.counters.e2e_errors == 24
+    assert dev.counters.e2e_faults >= 1 and dev.plant.amp.state.value == "fault"
+    assert dev.plant.amp.watchdog_trips == 0
 
 
-def test_duplicate_command_frames_replay_the_gateways_last(codecs: Codecs, bus_pair: Buses) -> None:
+def test_duplicate_command_frames_are_refused_by_the_e2e_check(
+    codecs: Codecs, bus_pair: Buses
+) -> None:
     sim_bus, gw_bus = bus_pair
     faults = FaultSchedule(
         [CommandInjection(start_s=1.0, end_s=1.2, kind="duplicate", rate_hz=100.0)]
     )
     dev = make(codecs, faults)
     cosimulate(dev, sim_bus, gw_bus, codecs, 0.96, 1.5)
-    sent = codecs.valve_command.encode(
-        ValveCommand(timestamp_s=0.0, enable=True, fault_reset=False, current_ma=1.5)
-    )
-    # without the replay the watchdog would drop the amplifier 0.1 s after the gateway's last
-    # frame (sent at 0.96 s); the replayed frames keep it alive until they stop (a real hazard)
-    dev.run_until(sim_bus, 1.15)
-    assert dev.plant.amp.state.value == "enabled" and dev.plant.amp.watchdog_trips == 0
+    obeyed = dev.counters.commands
+    # Before the E2E check, the replayed frames kept the amplifier alive after the gateway's
+    # last frame (0.96 s) until they stopped (a real hazard). Now each replay repeats the alive
+    # counter: none is obeyed, and past the tolerance the amplifier latches its fault.
     dev.run_until(sim_bus, 1.3)
-    assert dev.plant.amp.watchdog_trips == 1
-    assert dev.plant.amp.last_command_s == pytest.approx(1.19)
+    assert dev.counters.commands == obeyed + 1  # the gateway's last frame, still unpolled
+    assert dev.counters.e2e_errors == dev.counters.injected == 20
+    assert dev.counters.e2e_faults >= 1
+    assert dev.plant.amp.state.value == "fault"
     frames = [m for m in drain(gw_bus) if m.arbitration_id == codecs.valve_command.frame_id]
-    assert len(frames) == 20
-    assert all(bytes(m.data) == bytes(sent.data) for m in frames)
+    last = dev.last_gateway_command
+    assert last is not None and len(frames) == 20
+    assert all(bytes(m.data) == bytes(last.data) for m in frames)
 
 
 def test_sensor_faults_show_in_the_frames(codecs: Codecs, bus_pair: Buses) -> None:
