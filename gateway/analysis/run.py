@@ -90,13 +90,17 @@ def write_proposal(
     """Write ``proposed.yaml`` (validated like ``check-config``) and ``proposed.diff``.
 
     Relative paths of the config in use are made absolute so the proposal resolves them the
-    same wherever it is. Never overwrites: an existing name gets a ``.N`` suffix.
+    same wherever it is. The proposal is checked as ``check-config`` checks it (the schema,
+    then the DBC file and the recording directory against this machine), so a written
+    proposal is one ``run`` starts with. Never overwrites: an existing name gets a ``.N``
+    suffix.
 
     Raises:
         ControlError: nothing to propose; ConfigError: the proposal does not validate.
     """
     from gateway.analysis.recheck import config_diff, proposed_config
     from gateway.config import load_config
+    from gateway.preflight import dbc_problems, recording_problems
 
     old = cfg.model_dump(mode="json")
     new = proposed_config(cfg, row)
@@ -117,7 +121,10 @@ def write_proposal(
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     try:
-        load_config(tmp, schema=type(cfg))
+        checked = load_config(tmp, schema=type(cfg))
+        problems = dbc_problems(checked)[0] + recording_problems(checked)
+        if problems:
+            raise ConfigError(problems)
     except ConfigError:
         tmp.unlink()
         raise
@@ -166,6 +173,11 @@ def run(
     if ok and (options is None or options.retune):
         row = ok[0]
         cfg = row.get("_arrays", {}).get("config")
+        if cfg is not None and config is not None and row.get("config_source") == "recording":
+            # A recording carries its config's text, not the folder it was in: its relative
+            # paths (the DBC, the recording directory) resolve against the folder of the config
+            # given to the analysis (--config, else the shipped one), not the recording's.
+            cfg = cfg.with_base_dir(config.base_dir)
         if cfg is not None:
             try:
                 p, dp, diff = write_proposal(cfg, row, out_dir)

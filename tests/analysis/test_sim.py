@@ -9,11 +9,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+import yaml
 
 from gateway.analysis import arx, inputs
 from gateway.analysis.pipeline import identification_mask
 from gateway.cli.main import main
-from gateway.sim.composed import load_sim_config
+from gateway.sim.composed import load_sim_config, parse_sim_config
 
 DURATION_S = 200.0
 
@@ -92,7 +93,10 @@ def test_arx_matches_the_procedure_on_the_plant_itself(
     assert rec.config is not None
     ident = inputs.uniform(rec, 15.0)
     mask = identification_mask(rec, ident.time_s, ident.usable)
-    plant = SimulatedReclaimer(rec.config.sim)
+    # The simulator's truth is the recorded config's ``sim:`` section (the analysis strips it
+    # from rec.config; the composed schema reads it back).
+    assert rec.config_yaml is not None
+    plant = SimulatedReclaimer(parse_sim_config(yaml.safe_load(rec.config_yaml)).sim)
     t0 = plant.t_s + 1.0
     plant.advance_to(t0)
     ct, cv = rec.current_ma.time_s, rec.current_ma.value
