@@ -13,6 +13,7 @@ import pytest
 
 from drivers.bus import set_receive_buffer
 from drivers.codecs import Codecs, build_codecs
+from drivers.e2e import COUNTER_MODULO
 from drivers.encoder import EncoderReading
 from drivers.heartbeat import Heartbeat, NmtState
 from drivers.loadcell import LoadCellReading
@@ -51,13 +52,17 @@ def _stamped(msg: can.Message, wall_s: float) -> can.Message:
     return msg
 
 
-def _all_devices(codecs: Codecs, wall_s: float) -> list[can.Message]:
-    """One valid frame of every supervised device, kernel-stamped at ``wall_s``."""
+def _all_devices(codecs: Codecs, wall_s: float, counter: int = 0) -> list[can.Message]:
+    """One valid frame of every supervised device, kernel-stamped at ``wall_s``; the PLC
+    command carries the E2E alive counter ``counter`` (a real PLC increments it per frame,
+    and a repeated counter is an E2E error whose content is not used)."""
     frames = [
         codecs.encoder.encode(EncoderReading(0.0, 1.0, 0.0)),
         codecs.loadcell.encode(LoadCellReading(0.0, 1000.0, 10.0)),
         codecs.valve_status.encode(ValveStatus(0.0, True, True, False, 0.0)),
-        codecs.plc_command.encode(PlcCommand(0.0, PlcMode.STOP, 2000.0)),
+        codecs.plc_command.encode(
+            PlcCommand(0.0, PlcMode.STOP, 2000.0, counter=counter % COUNTER_MODULO)
+        ),
     ]
     for node in HEARTBEAT_NODES:
         hb = codecs.heartbeat[node]
@@ -113,9 +118,9 @@ def test_a_gap_read_within_one_tick_still_trips(codecs: Codecs) -> None:
     rx = Receiver(codecs, c.mono, wall_s=c.wall)
     c.dt = 30.0
     gap = lim.cfg.encoder_stale_s * 3 + 0.05
-    for m in _all_devices(codecs, c.wall() - gap):
+    for m in _all_devices(codecs, c.wall() - gap, counter=0):
         rx.ingest(m, kernel_stamped=True)
-    for m in _all_devices(codecs, c.wall()):
+    for m in _all_devices(codecs, c.wall(), counter=1):
         rx.ingest(m, kernel_stamped=True)
     snap = rx.snapshot()
     assert snap.encoder.age_s(snap.now_s) == pytest.approx(0.0, abs=1e-9)
@@ -135,7 +140,7 @@ def test_startup_backlog_is_drained_counted_recorded_not_acted_on(
     c = Clocks()
     seen: list[str] = []
     rx = Receiver(codecs, c.mono, lambda m, n, r: seen.append(n), wall_s=c.wall)
-    queued = [m for t in range(3) for m in _all_devices(codecs, c.wall() + t)]
+    queued = [m for t in range(3) for m in _all_devices(codecs, c.wall() + t, counter=t)]
     c.dt = 80.0
     rx.mark_start()
     caplog.set_level(logging.WARNING, logger="gateway.receiver")
@@ -163,19 +168,19 @@ def test_frames_older_than_their_limit_never_count_as_presence(codecs: Codecs) -
     rx = Receiver(codecs, c.mono, wall_s=c.wall, late_after_s=late_after)
     rx.mark_start()
     c.dt = 90.0
-    for m in _all_devices(codecs, c.wall() - 80.0):
+    for m in _all_devices(codecs, c.wall() - 80.0, counter=0):
         rx.ingest(m, kernel_stamped=True)
     snap = rx.snapshot()
     assert snap.health.late == 2 and snap.health.backlog == 0
     _, out = safety_step(SafetyState(), SafetyInputs(snapshot=snap), lim)
     assert out.state == State.INIT
     # fresh frames: the 80 s gap they end is still absence in this tick; then all present
-    for m in _all_devices(codecs, c.wall()):
+    for m in _all_devices(codecs, c.wall(), counter=1):
         rx.ingest(m, kernel_stamped=True)
     _, out = safety_step(SafetyState(), SafetyInputs(snapshot=rx.snapshot()), lim)
     assert out.state == State.INIT
     c.dt += 0.01
-    for m in _all_devices(codecs, c.wall()):
+    for m in _all_devices(codecs, c.wall(), counter=2):
         rx.ingest(m, kernel_stamped=True)
     _, out = safety_step(SafetyState(), SafetyInputs(snapshot=rx.snapshot()), lim)
     assert out.state == State.STANDBY

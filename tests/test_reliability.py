@@ -383,6 +383,22 @@ def _recorder_fails(cs: CoSim, injector: can.BusABC) -> None:
 
 s = SHIPPED.safety
 ENC, LC, VALVE = 0.01, 0.05, 0.02  # frame periods, s
+
+# The control-performance case. The threshold lies above the start-up lag of the measured rate
+# behind the ramped set-point (ramp x (delay + measurement lag)), so the start-up never trips.
+# The measured rate reaches the set-point only about delay + lag after the ramp ends, i.e. about
+# T_FAULT, and still overshoots then (by how much depends on the tuned gains). A bias that reads
+# *high* makes that overshoot add to the error (|error| = bias + overshoot) instead of eating
+# the margin, as a low reading would (and a low reading cannot have a larger margin: it would
+# fall below safety.loadcell_min_t_h). The error then holds until the controller's correction
+# reaches the load cell, a plant delay after the onset: longer than the supervisor's window.
+CP_TRACKING_S = 2.0
+_RAMP_T_H_S = make_cfg().controller.setpoint_ramp_t_h_s
+CP_TRACKING_T_H = _RAMP_T_H_S * (SHIPPED.plant.delay_s + SHIPPED.plant.measurement_lag_s) + 100.0
+CP_BIAS_T_H = CP_TRACKING_T_H + 250.0
+assert SHIPPED.plant.delay_s > CP_TRACKING_S + LC  # detected before the correction shows
+# even with a 50 % overshoot the biased reading stays in range (no LOADCELL_INVALID instead)
+assert s.loadcell_max_t_h > 1.5 * SHIPPED.controller.setpoint_t_h + CP_BIAS_T_H
 CASES: dict[str, Case] = {
     "encoder_stale": Case(
         TripCode.ENCODER_STALE,
@@ -552,15 +568,15 @@ CASES: dict[str, Case] = {
             (T_CLEAR, lambda cs, b: cs.panel.set_emergency_stop(False)),
         ),
     ),
-    "control_performance": Case(  # supervisor configured to trip; the load cell reads ~0
+    "control_performance": Case(  # supervisor configured to trip; the load cell reads high
         TripCode.CONTROL_PERFORMANCE,
-        2.0 + LC,  # tracking_error_s below, from the first biased load-cell frame
+        CP_TRACKING_S + LC,  # from the first biased load-cell frame
         changes={
             "supervisor.trip": True,
-            "supervisor.tracking_error_s": 2.0,
-            "supervisor.tracking_error_t_h": 1800.0,  # above the start-up ramp's lag
+            "supervisor.tracking_error_s": CP_TRACKING_S,
+            "supervisor.tracking_error_t_h": CP_TRACKING_T_H,
         },
-        faults=(BiasFault("loadcell", -2050.0, T_FAULT, T_CLEAR),),
+        faults=(BiasFault("loadcell", CP_BIAS_T_H, T_FAULT, T_CLEAR),),
     ),
     "emergency_stop_hidden": Case(  # a forged frame after every real one says AUTO, no e-stop
         TripCode.EMERGENCY_STOP,
