@@ -262,7 +262,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "gateway_status2",
             lambda r: r.alarms,
             "alarm bits: 0 recording degraded, 1 recorder overflow, 2 receive overflow, "
-            "3 loop overrun, 4 send failure",
+            "3 loop overrun, 4 send failure, 5 PLC lost, 6 set-point clamped, 7 tracking error, "
+            "8 oscillation, 9 adaptation pinned, 10 belt-speed fallback",
         ),
         u(
             "gateway",
