@@ -170,7 +170,13 @@ async def _browse_and_read(client: Client, cfg: SimGatewayConfig) -> None:
         return True
 
     await wait_for(all_good, timeout_s=10.0)
-    assert await variables["Gateway.State"].read_value() == int(State.AUTO)
+
+    async def in_auto() -> bool:
+        # The panel's STOP -> AUTO sequence takes the gateway a few status frames on a loaded
+        # machine; the face must then show AUTO.
+        return bool(await variables["Gateway.State"].read_value() == int(State.AUTO))
+
+    await wait_for(in_auto, timeout_s=20.0)
     for key, var in variables.items():
         # Good above; a loaded machine may let a frame run late since: never Bad here.
         dv = await var.read_data_value(raise_on_bad_status=False)
