@@ -167,7 +167,9 @@ BATCH_STD = generate_dynamic(CAN_FRAME_BATCH_SCHEMA_NAME, CAN_FRAME_BATCH_MSGDEF
 batch_frames = st.lists(
     st.fixed_dictionaries(
         {
-            "dt": st.integers(-200_000_000, 200_000_000),  # ns around the batch's first frame
+            # ns around t0: any two frames lie within 250 ms of each other (the batch span below),
+            # so every frame goes into the one batch whatever order the lanes deliver them in
+            "dt": st.integers(-125_000_000, 125_000_000),
             "aid": st.integers(0, 2**29 - 1),
             "flags": st.lists(st.booleans(), min_size=6, max_size=6),
             "dir": st.sampled_from([Direction.RX, Direction.TX]),
