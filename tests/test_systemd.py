@@ -304,13 +304,16 @@ def test_unit_file_has_the_required_keys() -> None:
     assert one(unit["Install"], "WantedBy") == "multi-user.target"
 
 
-def test_unit_file_passes_systemd_analyze_verify(tmp_path: Path) -> None:
+def systemd_verify(unit_path: Path, tmp_path: Path) -> None:
+    """Run ``systemd-analyze verify`` on ``unit_path`` in a scratch root; fail on any output.
+
+    verify checks that ExecStart is executable: the root holds the unit and a stand-in for it.
+    Skips the calling test when systemd-analyze is not installed.
+    """
     tool = shutil.which("systemd-analyze")
     if tool is None:
         pytest.skip("systemd-analyze not installed (apt-get install systemd)")
-    unit = parse_unit(UNIT)
-    exe = one(unit["Service"], "ExecStart").split()[0]
-    # verify checks that ExecStart is executable: build a root holding the unit and a stand-in.
+    exe = one(parse_unit(unit_path)["Service"], "ExecStart").split()[0]
     root = tmp_path / "root"
     fake = root / exe.lstrip("/")
     fake.parent.mkdir(parents=True)
@@ -318,9 +321,9 @@ def test_unit_file_passes_systemd_analyze_verify(tmp_path: Path) -> None:
     fake.chmod(0o755)
     units = root / "etc" / "systemd" / "system"
     units.mkdir(parents=True)
-    shutil.copy(UNIT, units / UNIT.name)
+    shutil.copy(unit_path, units / unit_path.name)
     proc = subprocess.run(
-        [tool, "verify", f"--root={root}", "--recursive-errors=no", "--man=no", UNIT.name],
+        [tool, "verify", f"--root={root}", "--recursive-errors=no", "--man=no", unit_path.name],
         capture_output=True,
         text=True,
         timeout=120,
@@ -329,3 +332,7 @@ def test_unit_file_passes_systemd_analyze_verify(tmp_path: Path) -> None:
     output = (proc.stdout + proc.stderr).strip()
     assert proc.returncode == 0, output
     assert output == "", f"systemd-analyze warnings: {output}"
+
+
+def test_unit_file_passes_systemd_analyze_verify(tmp_path: Path) -> None:
+    systemd_verify(UNIT, tmp_path)

@@ -2,14 +2,10 @@
 
 from __future__ import annotations
 
-import shutil
-import subprocess
 from pathlib import Path
 
-import pytest
-
 from tests.test_systemd import UNIT as GATEWAY_UNIT
-from tests.test_systemd import one, parse_unit, words
+from tests.test_systemd import one, parse_unit, systemd_verify, words
 
 UNIT = GATEWAY_UNIT.parent / "reclaimer-gateway-face.service"
 
@@ -53,25 +49,4 @@ def test_face_unit_is_separate_and_hardened() -> None:
 
 
 def test_face_unit_passes_systemd_analyze_verify(tmp_path: Path) -> None:
-    tool = shutil.which("systemd-analyze")
-    if tool is None:
-        pytest.skip("systemd-analyze not installed (apt-get install systemd)")
-    exe = one(parse_unit(UNIT)["Service"], "ExecStart").split()[0]
-    root = tmp_path / "root"
-    fake = root / exe.lstrip("/")
-    fake.parent.mkdir(parents=True)
-    fake.write_text("#!/bin/sh\nexit 0\n", encoding="utf-8")
-    fake.chmod(0o755)
-    units = root / "etc" / "systemd" / "system"
-    units.mkdir(parents=True)
-    shutil.copy(UNIT, units / UNIT.name)
-    proc = subprocess.run(
-        [tool, "verify", f"--root={root}", "--recursive-errors=no", "--man=no", UNIT.name],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
-    output = (proc.stdout + proc.stderr).strip()
-    assert proc.returncode == 0, output
-    assert output == "", f"systemd-analyze warnings: {output}"
+    systemd_verify(UNIT, tmp_path)
