@@ -38,8 +38,7 @@ import can
 
 from drivers.encoder import EncoderReading
 from drivers.plc import PlcCommand, PlcMode
-from drivers.valve import ValveCommand
-from gateway.cosim import CoSim, cosim
+from gateway.cosim import CoSim, cosim, spy_valve_commands
 from gateway.daemon import TickReport
 from gateway.safety import SafetyEvent, State
 from gateway.sim.composed import SimGatewayConfig, load_sim_config, parse_sim_config
@@ -167,19 +166,8 @@ def run_attack(
     after it, and the trip codes."""
     reports: list[TickReport] = []
     events: list[SafetyEvent] = []
-    sent: list[tuple[float, ValveCommand]] = []
     with cosim(cfg, faults=faults, on_tick=reports.append, on_event=events.append) as cs:
-        gw = cs.gateway
-        original = gw.bus.send
-
-        def spy(msg: can.Message, timeout: float | None = None) -> None:
-            original(msg, timeout)
-            if msg.arbitration_id == gw.codecs.valve_command.frame_id:
-                d = gw.codecs.valve_command.decode(msg)
-                assert isinstance(d, ValveCommand)
-                sent.append((gw.snapshot.now_s, d))
-
-        gw.bus.send = spy  # type: ignore[method-assign]
+        sent = spy_valve_commands(cs.gateway)
         cs.clock.at(T_STOP, lambda: cs.panel.set_mode(PlcMode.STOP))
         cs.clock.at(T_AUTO, lambda: cs.panel.set_mode(PlcMode.AUTO))
         for t, act in actions:

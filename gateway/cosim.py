@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import can
 
 from drivers.codecs import build_codecs
+from drivers.valve import ValveCommand
 from gateway.daemon import FrameSink, Gateway, TickReport
 from gateway.safety import SafetyEvent
 from gateway.sim.composed import SimGatewayConfig
@@ -145,3 +146,20 @@ def cosim(
             plant_bus.shutdown()
     finally:
         gw_bus.shutdown()
+
+
+def spy_valve_commands(gw: Gateway) -> list[tuple[float, ValveCommand]]:
+    """Wrap ``gw``'s bus send: returns the list that receives every valve command the gateway
+    actually sent, each with the simulated time of the tick that sent it (s)."""
+    sent: list[tuple[float, ValveCommand]] = []
+    original_send = gw.bus.send
+
+    def spy(msg: can.Message, timeout: float | None = None) -> None:
+        original_send(msg, timeout)
+        if msg.arbitration_id == gw.codecs.valve_command.frame_id:
+            decoded = gw.codecs.valve_command.decode(msg)
+            assert isinstance(decoded, ValveCommand)
+            sent.append((gw.snapshot.now_s, decoded))
+
+    gw.bus.send = spy  # type: ignore[method-assign]
+    return sent

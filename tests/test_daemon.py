@@ -15,10 +15,10 @@ import can
 import pytest
 
 from drivers.plc import GatewayStatus, GatewayStatus2, PlcMode
-from gateway.cosim import cosim
+from gateway.cosim import cosim, spy_valve_commands
 from gateway.daemon import TickReport
 from gateway.safety import State
-from tests.test_reliability import make_cfg, spy_valve_commands
+from tests.test_reliability import make_cfg
 
 ROOT = Path(__file__).resolve().parents[1]
 

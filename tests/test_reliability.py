@@ -34,8 +34,8 @@ from drivers.loadcell import LoadCellReading
 from drivers.plc import PlcCommand, PlcMode
 from drivers.valve import ValveCommand
 from gateway.cli.main import main
-from gateway.cosim import CoSim, cosim
-from gateway.daemon import Gateway, TickReport
+from gateway.cosim import CoSim, cosim, spy_valve_commands
+from gateway.daemon import TickReport
 from gateway.loop import TickCallbacks
 from gateway.safety import Alarm, SafetyEvent, State, TripCode
 from gateway.sim.composed import SimGatewayConfig, load_sim_config, parse_sim_config
@@ -94,23 +94,6 @@ class Run:
 
 
 Action = Callable[[CoSim, can.BusABC], None]
-
-
-def spy_valve_commands(gw: Gateway) -> list[tuple[float, ValveCommand]]:
-    """Wrap the gateway bus's send: every valve command it actually sent, with the time of
-    the tick that sent it (s)."""
-    sent: list[tuple[float, ValveCommand]] = []
-    original_send = gw.bus.send
-
-    def spy(msg: can.Message, timeout: float | None = None) -> None:
-        original_send(msg, timeout)
-        if msg.arbitration_id == gw.codecs.valve_command.frame_id:
-            decoded = gw.codecs.valve_command.decode(msg)
-            assert isinstance(decoded, ValveCommand)
-            sent.append((gw.snapshot.now_s, decoded))
-
-    gw.bus.send = spy  # type: ignore[method-assign]
-    return sent
 
 
 @contextmanager
