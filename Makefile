@@ -19,15 +19,19 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m gateway demo $(DEMO_ARGS)
 
+# The non-hil suite runs on every core (pytest-xdist), one test file per worker so that a
+# file's module and session fixtures (the simulated fleet, the face's gateway) are built once.
+XDIST ?= -n auto --dist loadfile
+
 # Everything: the unit/integration suite, then the hil suite on a real kernel vcan bus
 # (natively, or in a QEMU guest, or skipped; the last line says which and why).
 test: $(STAMP)
-	$(PY) -m pytest -q -m "not hil" $(PYTEST_ARGS)
+	$(PY) -m pytest -q -m "not hil" $(XDIST) $(PYTEST_ARGS)
 	PY=$(PY) tests/hil/run-hil
 
 # Everything but hil (for development).
 test-quick: $(STAMP)
-	$(PY) -m pytest -q -m "not hil" $(PYTEST_ARGS)
+	$(PY) -m pytest -q -m "not hil" $(XDIST) $(PYTEST_ARGS)
 
 test-hil: $(STAMP)
 	PY=$(PY) tests/hil/run-hil
