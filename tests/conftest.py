@@ -1,4 +1,5 @@
-"""Suite-wide fixtures: every test must shut down every python-can bus it opens."""
+"""Suite-wide fixtures: every test must shut down every python-can bus it opens; the
+hypothesis profile of the suite."""
 
 from __future__ import annotations
 
@@ -7,6 +8,12 @@ from collections.abc import Iterator
 
 import can
 import pytest
+from hypothesis import settings
+
+# Property tests check behaviour, not speed (speed targets live in bench/): no per-example
+# deadline, which a loaded CI machine would turn into a flaky failure.
+settings.register_profile("suite", deadline=None)
+settings.load_profile("suite")
 
 _open_buses: set[int] = set()
 _orig_init = can.BusABC.__init__
