@@ -11,10 +11,10 @@ kept. The controls (odd but valid
 files) must give ``check-config`` exit 0; a refused control counts as mishandled too.
 
 Baseline, measured in the same run on the same files: the config loader this change replaced
-(``gateway/config.py`` at the merge base with ``main``, loaded from git: PyYAML ``safe_load``
-and lax pydantic validation, no DBC/interface/recording checks), which is what ``check-config``
-ran. A case counts as mishandled by the baseline when it is accepted, raises anything but its
-ConfigError, or takes longer than the timeout.
+(``gateway/config.py`` from just before the strict loader's commit, loaded from git: PyYAML
+``safe_load`` and lax pydantic validation, no DBC/interface/recording checks), which is what
+``check-config`` ran. A case counts as mishandled by the baseline when it is accepted, raises
+anything but its ConfigError, or takes longer than the timeout.
 
 Writes ``logs/bench/reliability_configs.json``. Target: 0 mishandled of >= 70 tried.
 """
@@ -143,27 +143,28 @@ def _run(case: Case, command: str, argv: list[str], timeout_s: float, control: b
     )
 
 
+def _git(*args: str) -> str:
+    return subprocess.run(
+        ["git", *args], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout
+
+
 def _baseline_source() -> tuple[Path | None, str]:
-    """The pre-change gateway/config.py from git, written to a temp file, and its commit."""
+    """The gateway/config.py from just before the strict loader, written to a temp file, and
+    its commit: the first parent of the oldest commit (in HEAD's history) whose config.py no
+    longer loads with plain ``yaml.safe_load``. ``(None, "")`` without git or such a commit."""
     try:
-        base = subprocess.run(
-            ["git", "merge-base", "HEAD", "main"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
-        text = subprocess.run(
-            ["git", "show", f"{base}:gateway/config.py"],
-            cwd=ROOT,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout
+        commits = _git("rev-list", "--reverse", "--topo-order", "HEAD", "--", "gateway/config.py")
+        base, text = "", ""
+        for commit in commits.split():
+            if "yaml.safe_load" not in _git("show", f"{commit}:gateway/config.py"):
+                base = _git("rev-parse", f"{commit}^").strip()
+                text = _git("show", f"{base}:gateway/config.py")
+                break
     except (OSError, subprocess.CalledProcessError):
         return None, ""
     if "yaml.safe_load" not in text:
-        return None, base  # main already has the strict loader: no older baseline in git
+        return None, base  # no pre-change loader in this history
     fd, name = tempfile.mkstemp(prefix="baseline_config_", suffix=".py")
     with os.fdopen(fd, "w", encoding="utf-8") as f:
         f.write(text)
