@@ -297,6 +297,63 @@ def without_predictor(smith: SmithParams) -> SmithParams:
     )
 
 
+def gain_schedule_factor(nominal: NominalModel, theta_op_deg: float, angle_deg: float) -> float:
+    """``k(theta_op) / k(theta)`` (dimensionless) with k the predictor's output-gain schedule
+    (:meth:`NominalModel.output_gain`, t/h per deg/s): the factor that maps a rate cut at
+    ``angle_deg`` (deg) to the rate the same slew speed cuts at ``theta_op_deg`` (deg).
+
+    Raises:
+        ControlError: k is not positive at either angle.
+    """
+    k_op = nominal.output_gain(theta_op_deg)
+    k = nominal.output_gain(angle_deg)
+    if not (k_op > 0.0 and k > 0.0 and math.isfinite(k_op) and math.isfinite(k)):
+        raise ControlError(
+            f"output gain must be > 0 (k({theta_op_deg:g}) = {k_op!r}, k({angle_deg:g}) = {k!r})"
+        )
+    return k_op / k
+
+
+@dataclass(frozen=True, eq=False)
+class GainScheduledPidAdapter:
+    """A plain PID (a :class:`ReclaimAdapter` around :func:`without_predictor` parameters)
+    gain-scheduled on the measured angle with the predictor's k(theta) schedule.
+
+    Each tick the set-point and the measured rate it sees are multiplied by
+    ``f = k(theta_op) / k(theta_meas)`` (:func:`gain_schedule_factor`): the loop from current
+    to the scaled rate then has the design gain ``k(theta_op) G`` at every angle. For the
+    parallel PID this is ``kp, ki, kd`` scaled by ``f`` (up to the derivative of ``f``, which
+    is slow: k changes about 1.3x over a 26 deg sweep), with the PID's limits, anti-windup and
+    bumpless transfer unchanged (they act on the applied current). The state is the wrapped
+    adapter's.
+    """
+
+    adapter: ReclaimAdapter
+    nominal: NominalModel
+    theta_op_deg: float
+
+    def __post_init__(self) -> None:
+        boom = self.adapter.controller.params.smith.boom
+        if any(c != 0.0 for c in boom.C) or boom.D != 0.0:
+            raise ControlError(
+                "the wrapped controller must be a plain PID (without_predictor): scaling the "
+                "measurement of a Smith predictor would corrupt its prediction error"
+            )
+        gain_schedule_factor(self.nominal, self.theta_op_deg, self.theta_op_deg)
+
+    def initial_state(self, angle_deg: float) -> ReclaimState:
+        """At rest at ``angle_deg`` (deg)."""
+        return self.adapter.initial_state(angle_deg)
+
+    def step(self, state: ReclaimState, s: Sample) -> tuple[ReclaimState, float]:
+        """One tick; returns the signed current in mA."""
+        f = gain_schedule_factor(self.nominal, self.theta_op_deg, s.angle_deg)
+        scaled = replace(
+            s, setpoint_t_h=f * s.setpoint_t_h, measured_rate_t_h=f * s.measured_rate_t_h
+        )
+        return self.adapter.step(state, scaled)
+
+
 def with_params(controller: ReclaimController, smith: SmithParams) -> ReclaimController:
     """``controller`` with other Smith-predictor parameters (same sequencer)."""
     return ReclaimController(ReclaimParams(smith=smith, sequencer=controller.params.sequencer))
@@ -605,11 +662,13 @@ __all__ = [
     "ControllerStep",
     "DiscreteFilter",
     "Eq32Plant",
+    "GainScheduledPidAdapter",
     "LaggedPredictionAdapter",
     "ReclaimAdapter",
     "Sample",
     "eq32_plant",
     "first_order_lags",
+    "gain_schedule_factor",
     "run_closed_loop",
     "with_params",
     "without_predictor",

@@ -19,11 +19,13 @@ from gateway.control.smith import SmithInputs, SmithPredictor
 from gateway.errors import ControlError
 from gateway.sim.closedloop import (
     DiscreteFilter,
+    GainScheduledPidAdapter,
     LaggedPredictionAdapter,
     ReclaimAdapter,
     Sample,
     eq32_plant,
     first_order_lags,
+    gain_schedule_factor,
     run_closed_loop,
     with_params,
     without_predictor,
@@ -265,3 +267,67 @@ def test_shipped_controller_reaches_the_setpoint_on_the_simulator(cfg: SimGatewa
     assert tr.final.stop_hits == 0
     with pytest.raises(ControlError):  # 1/300 s is not a whole number of physics steps
         run_closed_loop(sim, _constant(0.0), None, rate_hz=300.0, duration_s=1.0, setpoint=_zero)
+
+
+def test_gain_schedule_factor_maps_the_cut_at_any_angle_to_the_design_angle(
+    cfg: SimGatewayConfig,
+) -> None:
+    nominal = NominalModel.from_config(cfg)
+    assert gain_schedule_factor(nominal, 45.0, 45.0) == 1.0
+    for angle in (-55.0, -20.0, 0.0, 16.0, 42.0, 60.0):
+        f = gain_schedule_factor(nominal, 45.0, angle)
+        # f k(theta) = k(45): the same slew speed cuts k(45) |omega| at the design angle.
+        assert f * nominal.rate_t_h(angle, 0.3) == pytest.approx(nominal.rate_t_h(45.0, 0.3))
+    # The cut is widest at the centre (delta(0) = d1) and narrows with |theta|: towards the
+    # centre the plant's gain rises, so the schedule lowers the controller's gain there.
+    assert gain_schedule_factor(nominal, 45.0, 0.0) < gain_schedule_factor(nominal, 45.0, 16.0)
+    assert gain_schedule_factor(nominal, 45.0, 16.0) < 1.0 < gain_schedule_factor(nominal, 45, 55)
+    assert gain_schedule_factor(nominal, 45.0, -30.0) == pytest.approx(
+        gain_schedule_factor(nominal, 45.0, 30.0)
+    )
+    with pytest.raises(ControlError):
+        gain_schedule_factor(nominal, 45.0, math.nan)
+
+
+def test_gain_scheduled_pid_is_the_pid_with_its_gains_scaled_by_the_factor(
+    cfg: SimGatewayConfig,
+) -> None:
+    """Defining property: at a fixed angle the scheduled PID commands exactly what the plain PID
+    with kp, ki, kd times ``k(45)/k(theta)`` commands, through the current limit (anti-windup)
+    and the slew limit; at the design angle it is the plain PID."""
+    base = ReclaimController(ReclaimParams.from_config(cfg))
+    smith = without_predictor(base.params.smith)
+    smith = replace(smith, pid=replace(smith.pid, setpoint_ramp_t_h_s=math.inf))
+    nominal = base.params.smith.nominal
+    h = smith.pid.period_s
+
+    def currents(angle: float, scheduled: bool, gain_factor: float) -> np.ndarray:
+        g = smith.pid.gains
+        gains = replace(
+            g,
+            kp_ma_per_t_h=gain_factor * g.kp_ma_per_t_h,
+            ki_ma_per_t_h_s=gain_factor * g.ki_ma_per_t_h_s,
+            kd_ma_s_per_t_h=gain_factor * g.kd_ma_s_per_t_h,
+        )
+        adapter = ReclaimAdapter(with_params(base, replace(smith, pid=smith.pid.with_gains(gains))))
+        ctl = GainScheduledPidAdapter(adapter, nominal, 45.0) if scheduled else adapter
+        state = ctl.initial_state(angle)
+        rng = np.random.default_rng(7)
+        out = []
+        for k in range(round(60.0 / h)):
+            # Large swings of the measurement drive the current into its limit and back.
+            y = 1500.0 + 900.0 * math.sin(0.02 * k) + float(rng.normal(0.0, 30.0))
+            state, u = ctl.step(state, Sample(k * h, 2000.0, y, angle, -0.4))
+            out.append(u)
+        return np.array(out)
+
+    for angle in (20.0, 55.0):
+        f = gain_schedule_factor(nominal, 45.0, angle)
+        assert abs(f - 1.0) > 0.05
+        sched = currents(angle, True, 1.0)
+        assert np.max(np.abs(sched)) >= 0.99 * smith.pid.current_limit_ma  # saturated
+        assert np.allclose(sched, currents(angle, False, f), rtol=1e-9, atol=1e-9)
+        assert not np.allclose(sched, currents(angle, False, 1.0), atol=1e-3)
+    assert np.array_equal(currents(45.0, True, 1.0), currents(45.0, False, 1.0))
+    with pytest.raises(ControlError):  # a Smith predictor must not be scaled
+        GainScheduledPidAdapter(ReclaimAdapter(base), nominal, 45.0)
