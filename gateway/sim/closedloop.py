@@ -319,13 +319,17 @@ class GainScheduledPidAdapter:
     """A plain PID (a :class:`ReclaimAdapter` around :func:`without_predictor` parameters)
     gain-scheduled on the measured angle with the predictor's k(theta) schedule.
 
-    Each tick the set-point and the measured rate it sees are multiplied by
-    ``f = k(theta_op) / k(theta_meas)`` (:func:`gain_schedule_factor`): the loop from current
-    to the scaled rate then has the design gain ``k(theta_op) G`` at every angle. For the
-    parallel PID this is ``kp, ki, kd`` scaled by ``f`` (up to the derivative of ``f``, which
-    is slow: k changes about 1.3x over a 26 deg sweep), with the PID's limits, anti-windup and
-    bumpless transfer unchanged (they act on the applied current). The state is the wrapped
-    adapter's.
+    Each tick the PID's current is multiplied by ``f = k(theta_op) / k(theta_meas)``
+    (:func:`gain_schedule_factor`), the inverse of the static output-gain nonlinearity at the
+    actuator: the loop from the PID's current to the rate then has the design gain
+    ``k(theta_op) G`` at every angle. Unlike scaling the PID's error, this also scales its
+    integral state, so a constant PID output holds a constant rate while k(theta) drifts
+    along the slew (a PI loop would otherwise meet that drift as a ramp disturbance and lag
+    it by a constant error). In MANUAL the wrapped controller is given ``manual_current / f``,
+    so the valve gets the manual current and the MANUAL -> AUTO transfer stays bumpless. The
+    scaled current is clipped to the PID's current limit (the wrapped PID's anti-windup acts
+    on its own, unscaled current: within ``1/f`` of the limit it does not see the clip). The
+    state is the wrapped adapter's.
     """
 
     adapter: ReclaimAdapter
@@ -336,8 +340,8 @@ class GainScheduledPidAdapter:
         boom = self.adapter.controller.params.smith.boom
         if any(c != 0.0 for c in boom.C) or boom.D != 0.0:
             raise ControlError(
-                "the wrapped controller must be a plain PID (without_predictor): scaling the "
-                "measurement of a Smith predictor would corrupt its prediction error"
+                "the wrapped controller must be a plain PID (without_predictor): a Smith "
+                "predictor's model carries k(theta) already"
             )
         gain_schedule_factor(self.nominal, self.theta_op_deg, self.theta_op_deg)
 
@@ -348,10 +352,10 @@ class GainScheduledPidAdapter:
     def step(self, state: ReclaimState, s: Sample) -> tuple[ReclaimState, float]:
         """One tick; returns the signed current in mA."""
         f = gain_schedule_factor(self.nominal, self.theta_op_deg, s.angle_deg)
-        scaled = replace(
-            s, setpoint_t_h=f * s.setpoint_t_h, measured_rate_t_h=f * s.measured_rate_t_h
-        )
-        return self.adapter.step(state, scaled)
+        inner = replace(self.adapter, manual_current_ma=self.adapter.manual_current_ma / f)
+        state, current = inner.step(state, s)
+        limit = self.adapter.controller.params.smith.pid.current_limit_ma
+        return state, min(max(f * current, -limit), limit)
 
 
 def with_params(controller: ReclaimController, smith: SmithParams) -> ReclaimController:

@@ -289,45 +289,51 @@ def test_gain_schedule_factor_maps_the_cut_at_any_angle_to_the_design_angle(
         gain_schedule_factor(nominal, 45.0, math.nan)
 
 
-def test_gain_scheduled_pid_is_the_pid_with_its_gains_scaled_by_the_factor(
-    cfg: SimGatewayConfig,
-) -> None:
-    """Defining property: at a fixed angle the scheduled PID commands exactly what the plain PID
-    with kp, ki, kd times ``k(45)/k(theta)`` commands, through the current limit (anti-windup)
-    and the slew limit; at the design angle it is the plain PID."""
+def test_gain_scheduled_pid_inverts_k_theta_at_the_valve(cfg: SimGatewayConfig) -> None:
+    """Defining property: the scheduled PID commands ``f = k(45)/k(theta)`` times what the
+    plain PID commands on the same inputs, so the rate ``k(theta) |G i|`` the PID's output
+    makes is ``k(45) |G i|`` at every angle; MANUAL passes the manual current through and the
+    transfer to AUTO is bumpless; the valve limit holds; a Smith predictor is refused."""
     base = ReclaimController(ReclaimParams.from_config(cfg))
     smith = without_predictor(base.params.smith)
     smith = replace(smith, pid=replace(smith.pid, setpoint_ramp_t_h_s=math.inf))
     nominal = base.params.smith.nominal
     h = smith.pid.period_s
+    limit = smith.pid.current_limit_ma
+    manual = -1.6
 
-    def currents(angle: float, scheduled: bool, gain_factor: float) -> np.ndarray:
-        g = smith.pid.gains
-        gains = replace(
-            g,
-            kp_ma_per_t_h=gain_factor * g.kp_ma_per_t_h,
-            ki_ma_per_t_h_s=gain_factor * g.ki_ma_per_t_h_s,
-            kd_ma_s_per_t_h=gain_factor * g.kd_ma_s_per_t_h,
+    def run(
+        scheduled: bool, angle_of: Callable[[int], float], swing_t_h: float, auto_s: float = 0.0
+    ) -> np.ndarray:
+        adapter = ReclaimAdapter(
+            with_params(base, smith), auto_from_s=auto_s, manual_current_ma=manual
         )
-        adapter = ReclaimAdapter(with_params(base, replace(smith, pid=smith.pid.with_gains(gains))))
         ctl = GainScheduledPidAdapter(adapter, nominal, 45.0) if scheduled else adapter
-        state = ctl.initial_state(angle)
+        state = ctl.initial_state(angle_of(0))
         rng = np.random.default_rng(7)
         out = []
-        for k in range(round(60.0 / h)):
-            # Large swings of the measurement drive the current into its limit and back.
-            y = 1500.0 + 900.0 * math.sin(0.02 * k) + float(rng.normal(0.0, 30.0))
-            state, u = ctl.step(state, Sample(k * h, 2000.0, y, angle, -0.4))
+        for k in range(round(40.0 / h)):
+            y = 2000.0 + swing_t_h * math.sin(0.02 * k) + float(rng.normal(0.0, 30.0))
+            state, u = ctl.step(state, Sample(k * h, 2000.0, y, angle_of(k), -0.4))
             out.append(u)
         return np.array(out)
 
-    for angle in (20.0, 55.0):
-        f = gain_schedule_factor(nominal, 45.0, angle)
-        assert abs(f - 1.0) > 0.05
-        sched = currents(angle, True, 1.0)
-        assert np.max(np.abs(sched)) >= 0.99 * smith.pid.current_limit_ma  # saturated
-        assert np.allclose(sched, currents(angle, False, f), rtol=1e-9, atol=1e-9)
-        assert not np.allclose(sched, currents(angle, False, 1.0), atol=1e-3)
-    assert np.array_equal(currents(45.0, True, 1.0), currents(45.0, False, 1.0))
-    with pytest.raises(ControlError):  # a Smith predictor must not be scaled
+    def drifting(k: int) -> float:
+        return 50.0 - 30.0 * k * h / 40.0  # 50 -> 20 deg over the run
+
+    f = np.array([gain_schedule_factor(nominal, 45.0, drifting(k)) for k in range(2000)])
+    assert f.min() < 0.95 and f.max() > 1.0  # the schedule moves both ways
+    sched, plain = run(True, drifting, 300.0), run(False, drifting, 300.0)
+    assert np.max(np.abs(plain)) < limit / f.max()  # the clip does not act here
+    assert np.allclose(sched, f * plain, rtol=1e-12, atol=1e-12)
+    manual_ticks = round(2.0 / h)
+    with_manual = run(True, drifting, 300.0, auto_s=2.0)
+    # MANUAL: the manual current itself (after the slew limit's ramp from 0)
+    assert np.allclose(with_manual[manual_ticks // 2 : manual_ticks], manual)
+    assert abs(with_manual[manual_ticks] - manual) < 0.05  # bumpless into AUTO
+    assert np.max(np.abs(sched - plain)) > 0.05  # the schedule changed the command
+    assert np.array_equal(run(True, lambda k: 45.0, 300.0), run(False, lambda k: 45.0, 300.0))
+    # Driven hard into the limit the scaled current is still within it.
+    assert np.max(np.abs(run(True, lambda k: 60.0, 5000.0))) <= limit
+    with pytest.raises(ControlError):  # a Smith predictor carries k(theta) already
         GainScheduledPidAdapter(ReclaimAdapter(base), nominal, 45.0)
