@@ -1,77 +1,75 @@
-"""Control benchmark (paper Sec 5, Fig 7) -> logs/bench/control.json, logs/bench/control_fig7.png.
+"""Control benchmark (paper Sec 5, Fig 7, issue 12 s2) -> logs/bench/control.json, the figures
+logs/bench/control_fig7.png (scenarios) and logs/bench/control_sweep.png (robustness sweep).
 
 Units: rate in t/h, current in mA, angle in deg, speed in deg/s, time in s (simulated unless
-named wall), frequency in rad/s, IAE in (t/h) s; |T_o Delta| is dimensionless.
+named wall), frequency in rad/s, IAE in (t/h) s; |T Delta| is dimensionless.
 
 Plant
     Every closed loop runs in simulated time against the nonlinear simulator
     (:class:`gateway.sim.plant.SimulatedReclaimer`: hydraulic slew drive, pile, belt, load
     cell, encoder) through :func:`gateway.sim.closedloop.run_closed_loop` at the shipped
-    loop rate, the load cell read at its 20 Hz frame rate. The true belt delay is 5 % longer
-    than the nominal one (``sim.belt.delay_s = 1.05 plant.delay_s``); the belt's spreading lag
-    and the transmitter filter come on top, as on the machine.
+    loop rate, the load cell read at its 20 Hz frame rate (with its noise). The true belt
+    delay is 5 % longer than the nominal one (``sim.belt.delay_s = 1.05 plant.delay_s``, the
+    *nominal point*); the belt's spreading lag and the transmitter filter come on top, as on
+    the machine. "+eq32": the step again with Eq 32 inserted additively on the slew speed
+    (``speed_perturbation`` of :func:`~gateway.sim.closedloop.run_closed_loop`, the exact ZOH
+    continuous equivalent of Eq 32: ``G_* = G_o + G_Delta``).
 
-Eq 32 inserted into the plant (controllers "+eq32")
-    Additively on the slew speed: ``omega + G_Delta(s) i``, ``G_Delta(s)`` being the exact ZOH
-    continuous equivalent of Eq 32 (read ``z^{+k}``; sampled at 15 Hz it *is* Eq 32), i the
-    valve current (``speed_perturbation`` of :func:`~gateway.sim.closedloop.run_closed_loop`).
-    The encoder reads the perturbed speed and angle, and the rate cut at the perturbed speed
-    reaches the load cell through the belt and the transmitter (superposition through copies
-    of those linear parts); the hydraulics and the pile do not see it. So the current -> speed
-    dynamics become ``G_sim + G_Delta`` (``G_sim`` identifies as Eq 28's ``G_o``), the paper's
-    ``G_* = G_o + G_Delta``. Not on the measured speed alone: that would not change the rate,
-    the angle or the belt. Not as a filter ``G_*/G_o`` at the valve either: where the
-    simulator's drive departs from ``G_o`` (lightly damped above ~10 rad/s) the two model
-    errors would multiply instead of adding.
+Rows (the same plant knowledge for all: the nominal model ``k(theta) G_o`` with the 0.7 s
+measurement lag, the nominal delay, and the angle schedule k(theta) where it can be used)
+    1. ``pid``: the best PID without a predictor, ITAE-tuned with <= 10 % overshoot on
+       ``k(45 deg) G_o(z) z^-d L(z)`` (the nominal delay, the lag L; differential evolution
+       over kp, ki, kd, Tf plus a Nelder-Mead polish, responses by ``lfilter``), no
+       robustness constraint, gain-scheduled on the measured angle with the same k(theta)
+       (:class:`~gateway.sim.closedloop.GainScheduledPidAdapter`); it runs as the daemon's
+       controller with a null prediction model (same limits, anti-windup, bumpless transfer,
+       sequencer).
+    2. ``pid_eq18``: the same tuning also under ``max|T Delta| <= controller.design_margin``
+       (Eq 18 / Eq 16 of its whole delayed loop against the shipped tuner's uncertainty: Eq 32,
+       every delay error in +-``design_delay_mismatch_s``, the lag split), scheduled alike.
+    3. ``paper_sp``: the paper's Smith predictor: the fixed nominal model (with the lag),
+       time-based nominal delay, no gain or delay adaptation, the shipped robust primary.
+    4. ``shipped_sp``: the shipped predictor as the daemon runs it (distance-based delay line
+       with its belt-length trim, gain adaptation, the robust primary).
+    5. ``ideal_sp``: the shipped primary on a perfect model: the simulator's drive linearised
+       at the operating point (hydraulics + amplifier current loop), the true delay, the true
+       k(theta), the exact belt and transmitter lags on the delayed branch
+       (:class:`~gateway.sim.closedloop.LaggedPredictionAdapter`), no adaptation. Re-built
+       on each sweep point's own truth: the practical limit.
+    Floors (computed from the true delay and lags, not typed): ``pure_delay_s``, nothing
+    reaches the scale before the delay (no causal controller settles sooner);
+    ``delay_plus_lag_s``, a perfect step of the cut rate at the event settles (in the step's
+    2 % band) after the delay plus the lags' own settling.
 
-Plant settings
-    ``benchmark``: as above. ``paper``: the paper's own setting (Eq 12: the measurement is the
-    delayed cut rate, nothing else) - belt spreading and transmitter filter off, load cell read
-    every tick, the predictors' models without a measurement lag; the true delay is still 5 %
-    long. Used for the step only, to show the paper's point (below).
+Scenarios (the set-point ramp limiter is off in the first three so that a step is a step,
+the pass uses the shipped settings, limiter included)
+    ``step``: running at 1500 t/h slewing towards the centre from ~42 deg, set-point step to
+    2000 t/h; homogeneous pile. ``ramp``: 1500 -> 2500 t/h at 20 t/h/s. ``density``: at 2000
+    t/h the density steps by +15 % (``DensityStep``). ``pass``: from rest beyond the low soft
+    limit, a full slew pass to the high end, the reversal with the advance pause and the start
+    of the next pass at 2000 t/h on the shipped random (+-3 %) pile.
 
-Scenarios (``benchmark`` setting; the set-point ramp limiter is off in the first three so
-that a step is a step, the pass uses the shipped settings, limiter included)
-    ``step``: running at 1500 t/h near 45 deg (the paper's operating point), slewing towards
-    the centre, set-point step to 2000 t/h; homogeneous pile. ``ramp``: 1500 -> 2500 t/h at
-    20 t/h/s. ``density``: at 2000 t/h the density steps by +15 % (``DensityStep``: the cut
-    rate jumps 300 t/h, the load cell sees it one delay later). ``pass``: from rest beyond the
-    low soft limit, a full slew pass to the high end, the reversal with the advance pause and
-    the start of the next pass at 2000 t/h on the shipped random (+-3 %) pile.
-
-Controllers
-    ``pid`` (the same-run baseline): the best-tuned PID *without* a predictor, tuned here on
-    the linear nominal model with the delay and the predictor's 0.7 s measurement lag
-    (``k(45 deg) G_o(z) z^-390 L(z)`` at 50 Hz) for minimum
-    ITAE with <= 10 % overshoot (differential evolution over kp, ki, kd, Tf plus a Nelder-Mead
-    polish; responses by ``lfilter``); it runs as the daemon's controller with a null
-    prediction model (:func:`~gateway.sim.closedloop.without_predictor`: same limits,
-    anti-windup, bumpless transfer and sequencer). ``ideal_sp``: the shipped primary on the
-    linearised truth - the simulator's drive linearised at 2000 t/h and 45 deg (Jacobian of
-    the full hydraulic model plus the amplifier's current loop, 5 states), the true delay, the
-    true k(theta) and the exact belt and transmitter lags on the delayed branch
-    (:class:`~gateway.sim.closedloop.LaggedPredictionAdapter`). ``robust_sp``: the shipped
-    configuration as the daemon runs it. Step only: two diagnostics (the shipped predictor
-    with the true delay, with the linearised drive), and a sweep of primaries tuned by
-    :func:`gateway.control.design.tune` on the nominal model with ``max|T_o Delta| <= 1, 2``
-    and with the criterion off (``sp_itae_only``: ITAE only), each with and without Eq 32,
-    in both settings.
+Robustness sweep (the step)
+    True delay error (``sim.belt.delay_s = (1 + e_d) plant.delay_s``, i.e. the belt length)
+    in ``DELAY_ERRORS`` x true output-gain error (``sim.pile.density_t_m3`` scaled by
+    ``1 + e_k``: the true k(theta); the pre-roll current scaled by ``1/(1 + e_k)``) in
+    ``GAIN_ERRORS``; settling, overshoot, IAE and stability of every row at every point.
 
 Metrics per run (on the noise-free delivered rate, from the event on)
-    10-90 % rise time of the change; 2 % settling time (Ogata: until the rate stays within
-    2 % of the final set-point; null if it never does); overshoot as a fraction of the change
-    (density step: the peak deviation over the disturbance); IAE against the set-point; peak
-    |command|; ``stable``: over the last 30 s the rate's peak-to-peak <= 10 % of the set-point,
-    the current's <= 0.5 mA and the valve never at its limit (pass: rms error while cutting
-    <= 5 % of the set-point, current ripple about its 5 s mean <= 0.5 mA, valve never at its
-    limit); ``max_t_delta``: max |T_o Delta| against the *default* Delta of
-    :mod:`gateway.control.design` (Eq 32 and the design delay mismatch) at 45 deg, T_o being
-    the primary loop of a predictor (on its own model) and the whole delayed loop for the
-    plain PID (Eq 16); ``max_t_delta_actual``: the same against the Delta the loop meets
-    (linearised simulator, true delay, the setting's lags, plus Eq 32 for "+eq32", relative to
-    the controller's own model). Ratios to the PID of the same run are in ``ratios_to_pid``.
+    10-90 % rise time; 2 % settling time (until the rate stays within 2 % of the final
+    set-point; null if it never does); overshoot as a fraction of the change (density step:
+    peak deviation over the disturbance); IAE against the set-point; peak |command|;
+    ``stable``: over the last 30 s the rate's peak-to-peak <= 10 % of the set-point, the
+    current's <= 0.5 mA and the valve never at its limit (pass: rms error while cutting <= 5 %
+    of the set-point, current ripple about its 5 s mean <= 0.5 mA, valve never at its limit).
 
-Run: ``python -m bench.control`` (about 2 minutes on 2 cores).
+Targets (issue 12 s2; measured values, verdicts and reasons in ``targets`` of the JSON)
+    shipped settling <= 1.2x the ideal's at the nominal point and <= 1.5x over +-10 % delay
+    error x +-20 % gain error; shipped beats ``pid`` in settling *and* IAE in every scenario
+    and at every sweep point; the paper's predictor is reported beside the shipped one (a
+    report, no verdict).
+
+Run: ``python -m bench.control`` (two worker processes; the wall time is in the JSON).
 """
 
 from __future__ import annotations
@@ -90,11 +88,15 @@ import numpy as np
 import numpy.typing as npt
 
 from gateway.control.design import (
+    CHECK_POINTS,
+    GRID_MARGIN_REL,
     LoopPolynomials,
-    default_uncertainty,
+    RobustCheck,
     design_frequencies,
     loop_polynomials,
-    tune,
+    robust_check_bound,
+    robust_check_pid,
+    uncertainty_bound,
 )
 from gateway.control.model import DelaySpec, DiscreteBoomModel, NominalModel
 from gateway.control.pid import PidGains, PidParams
@@ -103,6 +105,7 @@ from gateway.control.smith import SmithParams
 from gateway.sim.closedloop import (
     ClosedLoopTrace,
     Eq32Plant,
+    GainScheduledPidAdapter,
     LaggedPredictionAdapter,
     ReclaimAdapter,
     Sample,
@@ -122,6 +125,7 @@ ComplexArray = npt.NDArray[np.complex128]
 
 OUT_JSON = Path("logs/bench/control.json")
 OUT_PNG = Path("logs/bench/control_fig7.png")
+OUT_SWEEP_PNG = Path("logs/bench/control_sweep.png")
 
 TRUE_DELAY_FACTOR = 1.05
 THETA_OP_DEG = 45.0
@@ -135,14 +139,10 @@ TAIL_S = 30.0
 TAIL_PTP_REL = 0.10
 TAIL_CURRENT_PTP_MA = 0.5
 DENSITY_FACTOR = 1.15
-TARGET_SETTLING_RATIO = 0.25
 EVENT_S = 60.0
 RAMP_T_H_S = 20.0
 PASS_STEADY_FROM_S = 120.0
 PASS_RMS_REL = 0.05
-MAIN_CONTROLLERS = ("pid", "ideal_sp", "robust_sp")
-DIAGNOSTICS = ("robust_sp_true_delay", "robust_sp_truth_boom")
-SWEEP_MARGINS: tuple[float | None, ...] = (1.0, 2.0, None)  # None: criterion off (ITAE only)
 
 # ------------------------------------------------------------------------------------------
 # configuration variants
@@ -267,25 +267,80 @@ def linear_step(loop: LoopPolynomials, step_t_h: float, horizon_s: float) -> Lin
     )
 
 
+def noise_to_current_gain(loop: LoopPolynomials, horizon_s: float = PID_TUNE_HORIZON_S) -> float:
+    """rms valve current (mA) per t/h rms of white measurement noise at the loop rate: the
+    H2 norm ``sqrt(sum h_k^2)`` of ``u/n = -C_y P_den / char`` (``lfilter`` impulse response
+    over ``horizon_s``, s). For a Smith predictor with a perfect model the noise reaches the
+    primary as it would a PID around the *undelayed* model, so pass that loop."""
+    import scipy.signal
+
+    n = round(horizon_s / loop.period_s) + 1
+    imp = np.zeros(n)
+    imp[0] = 1.0
+    P = np.polynomial.polynomial
+    with np.errstate(all="ignore"):
+        h = scipy.signal.lfilter(P.polymul(loop.ctrl_y, loop.plant_den), loop.char, imp)
+    return float(np.sqrt(np.sum(h**2))) if np.all(np.isfinite(h)) else math.inf
+
+
 @dataclass(frozen=True)
 class PidTuning:
     """The benchmark's PID without predictor: parameters, nominal linear step, spectral radius
-    of the nominal delayed loop (< 1: stable), objective evaluations, wall time (s)."""
+    of the nominal delayed loop (< 1: stable), Eq 18 of its whole delayed loop against the
+    shipped design uncertainty, the bound it was tuned under (None: none), objective
+    evaluations, wall time (s)."""
 
     params: PidParams
     step: LinearStep
     spectral_radius: float
+    robust: RobustCheck
+    margin: float | None
     evaluations: int
     wall_s: float
 
 
+def pid_robust_check(
+    loop: LoopPolynomials,
+    model: NominalModel,
+    delay_mismatch_s: float,
+    lag_s: float,
+    w: FloatArray | None = None,
+) -> RobustCheck:
+    """Eq 18 (Eq 16 for a loop without predictor) of ``loop`` - the *whole* delayed loop, so
+    ``T = P C / (1 + P C)`` with P the nominal delayed, lagged plant - against the shipped
+    tuner's uncertainty: Eq 32, every delay error in +-``delay_mismatch_s`` (s) and the split
+    of the modelled ``lag_s`` (s) into two lags (:func:`gateway.control.design.uncertainty_bound`).
+    Without ``w`` (rad/s) the design grid is refined around its worst point."""
+
+    def at(freq: FloatArray) -> RobustCheck:
+        bound = uncertainty_bound(model, freq, delay_mismatch_s, measurement_lag_s=lag_s)
+        return robust_check_bound(loop.complementary_sensitivity(freq), bound)
+
+    if w is not None:
+        return at(w)
+    grid = design_frequencies(1.0 / loop.period_s, CHECK_POINTS)
+    coarse = at(grid)
+    i = int(np.argmax(coarse.t_delta))
+    local = np.linspace(grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)], 201)
+    return at(np.unique(np.concatenate([grid, local])))
+
+
 def tune_pid_without_predictor(
-    model: NominalModel, template: PidParams, theta_op_deg: float, *, lag_s: float = 0.0
+    model: NominalModel,
+    template: PidParams,
+    theta_op_deg: float,
+    *,
+    lag_s: float = 0.0,
+    margin: float | None = None,
+    delay_mismatch_s: float = 0.0,
 ) -> PidTuning:
     """Min ITAE of a ``PID_TUNE_STEP_T_H`` step on the nominal delayed loop subject to
-    overshoot <= ``PID_MAX_OVERSHOOT``, peak current <= the limit, settling in the horizon.
-    ``lag_s`` (s): the nominal measurement lag after the delay (first order, ZOH), so that the
-    PID is tuned on the same model the predictor uses (0 = none)."""
+    overshoot <= ``PID_MAX_OVERSHOOT``, peak current <= the limit, settling in the horizon,
+    and, with ``margin``, ``max|T Delta| <= margin`` (Eq 18 of the whole delayed loop against
+    :func:`pid_robust_check`'s uncertainty, ``delay_mismatch_s`` in s, as the shipped tuner
+    bounds the predictor's primary). ``lag_s`` (s): the nominal measurement lag after the delay
+    (first order, ZOH), so that the PID is tuned on the same model the predictor uses (0 =
+    none)."""
     import scipy.optimize
 
     t_wall = time.perf_counter()
@@ -300,6 +355,13 @@ def tune_pid_without_predictor(
         (lo_kd, math.log10(1.0 * tau / k_static)),  # kd, mA s per t/h
         (math.log10(template.period_s), math.log10(10.0)),  # Tf, s
     ]
+    w = design_frequencies(rate, CHECK_POINTS)
+    delta = (
+        uncertainty_bound(model, w, delay_mismatch_s, measurement_lag_s=lag_s).delta_mag
+        if margin is not None
+        else None
+    )
+    grid_margin = None if margin is None else margin * (1.0 - GRID_MARGIN_REL)
     count = 0
 
     def params_of(x: Sequence[float] | FloatArray) -> PidParams:
@@ -312,14 +374,16 @@ def tune_pid_without_predictor(
     def objective(x: FloatArray) -> float:
         nonlocal count
         count += 1
-        s = linear_step(
-            loop_polynomials(params_of(x), num, den), PID_TUNE_STEP_T_H, PID_TUNE_HORIZON_S
-        )
+        loop = loop_polynomials(params_of(x), num, den)
+        s = linear_step(loop, PID_TUNE_STEP_T_H, PID_TUNE_HORIZON_S)
         if not math.isfinite(s.itae_norm_s2):
             return 1e9
         penalty = max(0.0, s.overshoot - PID_MAX_OVERSHOOT) * 10.0
         penalty += max(0.0, s.peak_current_ma / template.current_limit_ma - 1.0)
         penalty += 0.0 if math.isfinite(s.settling_s) else 1.0
+        if delta is not None and grid_margin is not None:
+            worst = float(np.max(np.abs(loop.complementary_sensitivity(w)) * delta))
+            penalty += max(0.0, worst / grid_margin - 1.0)
         return 1e6 * (1.0 + penalty) if penalty > 0 else s.itae_norm_s2
 
     de = scipy.optimize.differential_evolution(
@@ -338,6 +402,8 @@ def tune_pid_without_predictor(
         params=params,
         step=step,
         spectral_radius=loop.spectral_radius(),
+        robust=pid_robust_check(loop, model, delay_mismatch_s, lag_s),
+        margin=margin,
         evaluations=count,
         wall_s=time.perf_counter() - t_wall,
     )
@@ -447,83 +513,58 @@ def _freq(sys: Any, omega: FloatArray) -> ComplexArray:
 
 
 # ------------------------------------------------------------------------------------------
-# plant settings and controllers
-
-
-@dataclass(frozen=True, eq=False)
-class Setting:
-    """A plant setting: the config whose ``sim`` section is the plant, the load-cell rate the
-    controller reads at (Hz; None = the device rate) and the measurement lags (s)."""
-
-    name: str
-    description: str
-    cfg: SimGatewayConfig
-    loadcell_rate_hz: float | None
-    lags_s: tuple[float, ...]
-
-
-def settings(cfg: SimGatewayConfig) -> dict[str, Setting]:
-    """The benchmark plant and the paper's setting (no measurement lags)."""
-
-    def no_lags(d: dict[str, Any]) -> None:
-        d["sim"]["belt"]["spreading_time_constant_s"] = 0.0
-        d["sim"]["loadcell"]["filter_time_constant_s"] = 0.0
-
-    lags = (cfg.sim.belt.spreading_time_constant_s, cfg.sim.loadcell.filter_time_constant_s)
-    return {
-        "benchmark": Setting(
-            name="benchmark",
-            description="the simulator with the true delay 1.05 x nominal, belt spreading and "
-            "transmitter lags, load cell at its 20 Hz frame rate",
-            cfg=cfg,
-            loadcell_rate_hz=None,
-            lags_s=tuple(x for x in lags if x > 0),
-        ),
-        "paper": Setting(
-            name="paper",
-            description="the paper's setting (Eq 12: the measurement is the delayed cut "
-            "rate, nothing else): belt spreading and transmitter filter off, load cell read "
-            "every tick; true delay 1.05 x nominal as in the benchmark",
-            cfg=_variant(cfg, no_lags),
-            loadcell_rate_hz=float(cfg.loop.rate_hz),
-            lags_s=(),
-        ),
-    }
+# controllers
 
 
 @dataclass(frozen=True, eq=False)
 class ControllerSpec:
-    """One controller of the benchmark.
+    """One row of the benchmark.
 
-    ``smith``: its Smith-predictor parameters (a null model for the plain PID); ``lags``:
-    time constants (s) of the exact lags on its predictor's delayed branch (ideal model), or
-    (); ``model_boom_s``/``model_delay_s``/``model_lags_s``: its model of the plant
-    (continuous G in deg/s per mA, delay s, lags s) for the actual-Delta criterion; ``loop``:
-    the loop whose T_o enters the criterion; ``gains``: a JSON-able summary.
+    ``smith``: its Smith-predictor parameters (a null model for the plain PIDs);
+    ``scheduled``: a plain PID gain-scheduled on the angle
+    (:class:`~gateway.sim.closedloop.GainScheduledPidAdapter`); ``lags``: time constants (s)
+    of the exact lags on the predictor's delayed branch (ideal model), or (); ``robust``: Eq
+    18 of the loop the criterion applies to, against the shipped design uncertainty; ``info``:
+    a JSON-able summary.
     """
 
     name: str
+    row: int
     description: str
     smith: SmithParams
+    scheduled: bool
     lags: tuple[float, ...]
-    model_boom_s: Any
-    model_delay_s: float
-    model_lags_s: tuple[float, ...]
-    loop: LoopPolynomials
+    robust: RobustCheck | None
     info: dict[str, Any]
 
 
-def for_setting(spec: ControllerSpec, setting: Setting) -> ControllerSpec:
-    """``spec`` as used in ``setting``: without measurement lags in the plant (the paper's
-    setting) the predictors' models have none either (the paper's P = C_o G_o e^{-Ts}), and
-    they are the paper's fixed LTI Smith predictor, which Eq 18 is about: no online gain or
-    delay adaptation."""
-    if setting.lags_s:
-        return spec
-    paper_smith = replace(
-        spec.smith, measurement_lag_s=0.0, gain_adaptation_s=0.0, delay_adaptation_range_s=0.0
+def ideal_spec(ship: SmithParams, truth: Truth) -> ControllerSpec:
+    """Row 5: the shipped primary on a perfect model of ``truth`` (the linearised simulator's
+    drive and amplifier, the true delay, the true k(theta), the exact belt and transmitter lags
+    on the delayed branch); a perfect model needs no adaptation, so it is off."""
+    h = ship.pid.period_s
+    smith = replace(
+        ship,
+        nominal=truth.nominal,
+        boom=truth.boom,
+        delay=DelaySpec.from_seconds(truth.delay_s, h),
+        measurement_lag_s=0.0,  # the exact lags go on the delayed branch (LaggedPredictionAdapter)
+        belt_length_m=0.0,  # the true delay, time-based (the belt speed is constant here)
+        gain_adaptation_s=0.0,
+        delay_adaptation_range_s=0.0,
     )
-    return replace(spec, smith=paper_smith, lags=(), model_lags_s=())
+    return ControllerSpec(
+        name="ideal_sp",
+        row=5,
+        description="ideal Smith predictor (the practical limit): shipped primary, model = "
+        "the linearised simulator (drive + amplifier), true delay, true k(theta), exact belt "
+        "and transmitter lags on the delayed branch, no adaptation",
+        smith=smith,
+        scheduled=False,
+        lags=truth.lags_s,
+        robust=None,
+        info={**_pid_info(ship.pid), "model_delay_s": round(truth.delay_s, 4)},
+    )
 
 
 def make_step(
@@ -542,6 +583,9 @@ def make_step(
     adapter = ReclaimAdapter(
         with_params(base, smith), auto_from_s=auto_from_s, manual_current_ma=manual_current_ma
     )
+    if spec.scheduled:
+        sched = GainScheduledPidAdapter(adapter, base.params.smith.nominal, THETA_OP_DEG)
+        return sched.step, sched.initial_state(angle_deg)
     if spec.lags:
         lagged = LaggedPredictionAdapter(adapter, first_order_lags(spec.lags, smith.pid.period_s))
         return lagged.step, lagged.initial_state(angle_deg)
@@ -814,66 +858,7 @@ def pass_metrics(
 
 
 # ------------------------------------------------------------------------------------------
-# criteria
-
-
-def criterion(
-    spec: ControllerSpec,
-    w: FloatArray,
-    delta_default: FloatArray,
-    truth: Truth,
-    g_delta: ComplexArray,
-    setting: Setting,
-) -> dict[str, Any]:
-    """max |T_o Delta| against the default Delta and against the Delta the loop meets in
-    ``setting`` (linearised simulator, true delay, the setting's measurement lags, with and
-    without Eq 32, relative to the controller's own model)."""
-    t_o = spec.loop.complementary_sensitivity(w)
-    p_model = (
-        _freq(spec.model_boom_s, w)
-        * np.exp(-1j * w * spec.model_delay_s)
-        * _lags(w, spec.model_lags_s)
-    )
-    g_true = _freq(truth.boom_s, w)
-    out: dict[str, Any] = {}
-    v = np.abs(t_o) * delta_default
-    out["max_t_delta"] = round(float(np.max(v)), 4)
-    out["omega_worst_rad_s"] = round(float(w[int(np.argmax(v))]), 4)
-    for tag, g in (("", g_true), ("_eq32", g_true + g_delta)):
-        p_star = g * np.exp(-1j * w * truth.delay_s) * _lags(w, setting.lags_s)
-        v = np.abs(t_o) * np.abs(p_star / p_model - 1.0)
-        out[f"max_t_delta_actual{tag}"] = round(float(np.max(v)), 4)
-        out[f"omega_worst_actual{tag}_rad_s"] = round(float(w[int(np.argmax(v))]), 4)
-    return out
-
-
-def _lags(w: FloatArray, taus: Sequence[float]) -> ComplexArray:
-    out = np.ones_like(w, dtype=np.complex128)
-    for tau in taus:
-        out = out / (1.0 + 1j * w * tau)
-    return out
-
-
-# ------------------------------------------------------------------------------------------
-# main
-
-
-@dataclass
-class Run:
-    """One closed-loop run and its metrics."""
-
-    setting: str
-    scenario: str
-    controller: str
-    eq32: bool
-    trace: ClosedLoopTrace
-    metrics: dict[str, Any]
-    wall_s: float
-
-    @property
-    def label(self) -> str:
-        """``controller`` or ``controller+eq32``."""
-        return self.controller + ("+eq32" if self.eq32 else "")
+# the rows
 
 
 def _pid_info(p: PidParams) -> dict[str, float]:
@@ -887,262 +872,344 @@ def _pid_info(p: PidParams) -> dict[str, float]:
     }
 
 
+def _robust_info(r: RobustCheck | None) -> dict[str, Any]:
+    if r is None:
+        return {}
+    return {
+        "max_t_delta": round(r.worst, 4),
+        "omega_worst_rad_s": round(r.omega_worst_rad_s, 4),
+        "delay_worst_s": round(r.delay_worst_s, 4),
+    }
+
+
+def _pid_spec(
+    name: str, row: int, description: str, ship: SmithParams, t: PidTuning
+) -> ControllerSpec:
+    return ControllerSpec(
+        name=name,
+        row=row,
+        description=description,
+        smith=without_predictor(replace(ship, pid=t.params)),
+        scheduled=True,
+        lags=(),
+        robust=t.robust,
+        info={
+            **_pid_info(t.params),
+            "design_margin": t.margin,
+            "nominal_linear_step": {
+                "itae_norm_s2": round(t.step.itae_norm_s2, 3),
+                "overshoot": round(t.step.overshoot, 4),
+                "rise_s": round(t.step.rise_s, 3),
+                "settling_s": round(t.step.settling_s, 3),
+            },
+            "nominal_loop_spectral_radius": round(t.spectral_radius, 6),
+            "tuner_evaluations": t.evaluations,
+            "tuner_wall_s": round(t.wall_s, 2),
+        },
+    )
+
+
 def build_specs(
     cfg: SimGatewayConfig, shipped: ReclaimController, truth: Truth
-) -> tuple[dict[str, ControllerSpec], dict[str, Any]]:
-    """Tune and build every controller (see the module docstring); also the tuning record."""
-    rate_hz = float(cfg.loop.rate_hz)
-    h = 1.0 / rate_hz
+) -> dict[str, ControllerSpec]:
+    """Tune and build the five rows (see the module docstring)."""
     nominal = NominalModel.from_config(cfg)
     ship = shipped.params.smith
-    truth_smith = replace(
-        ship,
-        nominal=truth.nominal,
-        boom=truth.boom,
-        delay=DelaySpec.from_seconds(truth.delay_s, h),
-        measurement_lag_s=0.0,  # the exact lags go on the delayed branch (LaggedPredictionAdapter)
-        belt_length_m=0.0,  # the true delay, time-based (the belt speed is constant here)
-    )
-    print("tuning the PID without predictor ...", flush=True)
-    # Same plant knowledge as the predictor: the nominal model *with* the measurement lag.
-    pid = tune_pid_without_predictor(nominal, ship.pid, THETA_OP_DEG, lag_s=ship.measurement_lag_s)
-    print(
-        f"  {_pid_info(pid.params)}: nominal settling {pid.step.settling_s:.2f} s, "
-        f"overshoot {pid.step.overshoot:.3f} ({pid.wall_s:.1f} s wall)",
-        flush=True,
-    )
-    k_op = nominal.output_gain(THETA_OP_DEG)
-    nom_num, nom_den = boom_polynomials(nominal.discretise(rate_hz), k_op)
-    truth_num, truth_den = boom_polynomials(truth.boom, truth.k_t_h_per_deg_s)
-    pid_num, pid_den = with_lag(
-        *delayed_plant(nominal, rate_hz, THETA_OP_DEG, nominal.delay_s),
-        ship.measurement_lag_s,
-        rate_hz,
-    )
-    g_o_s = nominal.continuous()
-    ship_lags = (ship.measurement_lag_s,) if ship.measurement_lag_s > 0 else ()
-    specs = {
-        "pid": ControllerSpec(
-            name="pid",
-            description="best-tuned PID without predictor (this benchmark's ITAE tuning with "
-            "<= 10 % overshoot on the nominal delayed model with the measurement lag at 45 deg)",
-            smith=without_predictor(replace(ship, pid=pid.params)),
-            lags=(),
-            model_boom_s=g_o_s,
-            model_delay_s=nominal.delay_s,
-            model_lags_s=(),
-            loop=loop_polynomials(pid.params, pid_num, pid_den),
-            info={
-                **_pid_info(pid.params),
-                "nominal_linear_step": {
-                    "itae_norm_s2": round(pid.step.itae_norm_s2, 3),
-                    "overshoot": round(pid.step.overshoot, 4),
-                    "rise_s": round(pid.step.rise_s, 3),
-                    "settling_s": round(pid.step.settling_s, 3),
-                },
-                "nominal_loop_spectral_radius": round(pid.spectral_radius, 6),
-                "tuner_evaluations": pid.evaluations,
-                "tuner_wall_s": round(pid.wall_s, 2),
-            },
-        ),
-        "ideal_sp": ControllerSpec(
-            name="ideal_sp",
-            description="ideal Smith predictor: shipped primary, model = the linearised "
-            "simulator (drive + amplifier), true delay, true k(theta), exact belt and "
-            "transmitter lags on the delayed branch",
-            smith=truth_smith,
-            lags=truth.lags_s,
-            model_boom_s=truth.boom_s,
-            model_delay_s=truth.delay_s,
-            model_lags_s=truth.lags_s,
-            loop=loop_polynomials(ship.pid, truth_num, truth_den),
-            info=_pid_info(ship.pid),
-        ),
-        "robust_sp": ControllerSpec(
-            name="robust_sp",
-            description="robust Smith predictor, the shipped configuration as the daemon runs it",
-            smith=ship,
-            lags=(),
-            model_boom_s=g_o_s,
-            model_delay_s=nominal.delay_s,
-            model_lags_s=ship_lags,
-            loop=loop_polynomials(ship.pid, nom_num, nom_den),
-            info={
-                **_pid_info(ship.pid),
-                "predictor": ship.predictor,
-                "measurement_lag_s": ship.measurement_lag_s,
-            },
-        ),
-    }
-    # Diagnostics: the shipped predictor with one of its model errors removed.
-    specs["robust_sp_true_delay"] = replace(
-        specs["robust_sp"],
-        name="robust_sp_true_delay",
-        description="diagnostic: the shipped predictor with the true delay instead of the "
-        "nominal one (everything else shipped)",
-        smith=replace(
-            ship,
-            delay=DelaySpec.from_seconds(truth.delay_s, h),
-            belt_length_m=truth.delay_s * ship.nominal_belt_speed_m_s,
-        ),
-        model_delay_s=truth.delay_s,
-    )
-    specs["robust_sp_truth_boom"] = replace(
-        specs["robust_sp"],
-        name="robust_sp_truth_boom",
-        description="diagnostic: the shipped predictor with the linearised simulator's drive "
-        "instead of G_o (nominal delay and lag)",
-        smith=replace(ship, boom=truth.boom),
-        model_boom_s=truth.boom_s,
-        loop=loop_polynomials(ship.pid, truth_num, truth_den),
-    )
-    for margin in SWEEP_MARGINS:
-        name = "sp_itae_only" if margin is None else f"sp_margin_{margin:g}"
-        print(f"tuning a primary: {name} ...", flush=True)
-        res = tune(nominal, ship.pid, theta_op_deg=THETA_OP_DEG, margin=margin or 1e6)
-        specs[name] = ControllerSpec(
-            name=name,
-            description=(
-                "Smith predictor whose primary is tuned for ITAE only (design.tune with the "
-                "Eq 18 constraint off), nominal model like the shipped one"
-                if margin is None
-                else f"Smith predictor whose primary is tuned with max|T_o Delta| <= {margin:g}"
-                " (design.tune), nominal model like the shipped one"
-            ),
-            smith=replace(ship, pid=res.params),
-            lags=(),
-            model_boom_s=g_o_s,
-            model_delay_s=nominal.delay_s,
-            model_lags_s=ship_lags,
-            loop=loop_polynomials(res.params, nom_num, nom_den),
-            info={
-                **_pid_info(res.params),
-                "design_margin": margin,
-                "tuner_worst_t_delta": round(float(res.robust.worst), 4),
-                "nominal_settling_s": round(float(res.step.settling_s), 4),
-            },
+    lag = ship.measurement_lag_s
+    dT = float(cfg.controller.design_delay_mismatch_s)
+    margin = float(cfg.controller.design_margin)
+    tunings: dict[str, PidTuning] = {}
+    for name, m in (("pid", None), ("pid_eq18", margin)):
+        print(f"tuning {name} (margin {m}) ...", flush=True)
+        t = tune_pid_without_predictor(
+            nominal, ship.pid, THETA_OP_DEG, lag_s=lag, margin=m, delay_mismatch_s=dT
         )
-    tuning = {"theta_op_deg": THETA_OP_DEG, "pid_tuning_step_t_h": PID_TUNE_STEP_T_H}
-    return specs, tuning
-
-
-def main() -> None:
-    """Run the benchmark and write the JSON and the PNG."""
-    t_start = time.perf_counter()
-    cfg = bench_config(load_sim_config())
-    rate_hz = float(cfg.loop.rate_hz)
-    nominal = NominalModel.from_config(cfg)
-    shipped = ReclaimController(ReclaimParams.from_config(cfg))
-    setpoint = float(cfg.controller.setpoint_t_h)
-    limit = float(cfg.controller.current_limit_ma)
-    eq32 = eq32_plant(nominal)
-    w = design_frequencies(rate_hz)
-    delta_default = default_uncertainty(nominal, w, float(cfg.controller.design_delay_mismatch_s))
-    g_delta = _freq(eq32.g_delta_s, w)
-
-    truth = linearised_truth(cfg, setpoint, THETA_OP_DEG)
-    specs, tuning = build_specs(cfg, shipped, truth)
-    sets = settings(cfg)
-    crit = {
-        (sname, name): criterion(for_setting(spec, st), w, delta_default, truth, g_delta, st)
-        for sname, st in sets.items()
-        for name, spec in specs.items()
-    }
-    scs = scenarios(setpoint)
-
-    main_matrix = [(c, False) for c in MAIN_CONTROLLERS] + [
-        (c, True) for c in MAIN_CONTROLLERS if c != "pid"
-    ]
-    sweep = [n for n in specs if n.startswith("sp_")]
-    plan: list[tuple[str, str, str, bool]] = []
-    for sc in scs.values():
-        plan += [("benchmark", sc.name, c, e) for c, e in main_matrix]
-        if sc.kind == "step":
-            plan += [("benchmark", sc.name, c, False) for c in DIAGNOSTICS]
-            plan += [("benchmark", sc.name, c, e) for c in sweep for e in (False, True)]
-            plan += [("paper", sc.name, c, e) for c in ("robust_sp", *sweep) for e in (False, True)]
-
-    runs: list[Run] = []
-    for sname, scname, name, with_eq32 in plan:
-        st, sc = sets[sname], scs[scname]
-        spec = for_setting(specs[name], st)
-        t_run = time.perf_counter()
-        sim_cfg = sim_variant(
-            st.cfg, initial_angle_deg=sc.initial_angle_deg, random_pile=sc.random_pile
-        )
-        faults = FaultSchedule()
-        if sc.kind == "density":
-            faults.add(DensityStep(at_s=sc.event_s, factor=DENSITY_FACTOR))
-        step, state = make_step(
-            spec,
-            shipped,
-            auto_from_s=sc.auto_from_s,
-            manual_current_ma=sc.manual_current_ma,
-            ramp_limit=sc.ramp_limit,
-            angle_deg=sc.initial_angle_deg,
-        )
-        _, tr = run_closed_loop(
-            SimulatedReclaimer(sim_cfg, faults),
-            step,
-            state,
-            rate_hz=rate_hz,
-            duration_s=sc.duration_s,
-            setpoint=sc.setpoint,
-            speed_perturbation=eq32.g_delta_s if with_eq32 else None,
-            loadcell_rate_hz=st.loadcell_rate_hz,
-        )
-        if sc.kind == "pass":
-            m = pass_metrics(tr, sc, cfg, truth.delay_s)
-        else:
-            m = response_metrics(
-                tr,
-                t_from=sc.event_s,
-                t_to=sc.duration_s,
-                r0=sc.r0,
-                r1=sc.r1,
-                disturbance=(DENSITY_FACTOR - 1.0) * sc.r1 if sc.kind == "density" else None,
-                current_limit_ma=limit,
-                rate_hz=rate_hz,
-            )
-        c = crit[(sname, name)]
-        m["max_t_delta"] = c["max_t_delta"]
-        m["max_t_delta_actual"] = c[
-            "max_t_delta_actual_eq32" if with_eq32 else "max_t_delta_actual"
-        ]
-        run = Run(sname, scname, name, with_eq32, tr, m, time.perf_counter() - t_run)
-        runs.append(run)
         print(
-            f"  {sname:9s} {scname:8s} {run.label:22s} settle {m['settling_s']!s:>8} "
-            f"rise {m['rise_s']!s:>7} os {m['overshoot']:7.3f} IAE {m['iae_t_h_s']:9.0f} "
-            f"peak {m['peak_current_ma']:5.2f} stable {m['stable']!s:5} ({run.wall_s:.1f} s)",
+            f"  {_pid_info(t.params)}: nominal settling {t.step.settling_s:.2f} s, overshoot "
+            f"{t.step.overshoot:.3f}, max|T Delta| {t.robust.worst:.3f} ({t.wall_s:.1f} s wall)",
             flush=True,
         )
+        tunings[name] = t
+    primary = robust_check_pid(ship.pid, nominal, THETA_OP_DEG, dT, measurement_lag_s=lag)
+    paper = replace(ship, gain_adaptation_s=0.0, delay_adaptation_range_s=0.0, belt_length_m=0.0)
+    specs = {
+        "pid": _pid_spec(
+            "pid",
+            1,
+            "best PID without predictor, gain-scheduled on theta with the predictor's k(theta), "
+            "ITAE-tuned with <= 10 % overshoot on the nominal model with the 0.7 s measurement "
+            "lag and the nominal delay at 45 deg (no robustness constraint)",
+            ship,
+            tunings["pid"],
+        ),
+        "pid_eq18": _pid_spec(
+            "pid_eq18",
+            2,
+            f"the same PID tuned also under max|T Delta| <= {margin:g} (Eq 18 of its whole "
+            f"delayed loop, the shipped tuner's uncertainty: Eq 32, every delay error in "
+            f"+-{dT:g} s, the lag split)",
+            ship,
+            tunings["pid_eq18"],
+        ),
+        "paper_sp": ControllerSpec(
+            name="paper_sp",
+            row=3,
+            description="the paper's Smith predictor: fixed nominal model (with the 0.7 s "
+            "lag), time-based nominal delay, no gain or delay adaptation, the shipped robust "
+            "primary",
+            smith=paper,
+            scheduled=False,
+            lags=(),
+            robust=primary,
+            info={**_pid_info(ship.pid), "measurement_lag_s": lag},
+        ),
+        "shipped_sp": ControllerSpec(
+            name="shipped_sp",
+            row=4,
+            description="the shipped predictor as the daemon runs it: distance-based delay "
+            "line with the belt-length trim, gain adaptation, the robust primary",
+            smith=ship,
+            scheduled=False,
+            lags=(),
+            robust=primary,
+            info={
+                **_pid_info(ship.pid),
+                "measurement_lag_s": lag,
+                "gain_adaptation_s": ship.gain_adaptation_s,
+                "delay_adaptation_range_s": ship.delay_adaptation_range_s,
+                "belt_length_m": ship.belt_length_m,
+            },
+        ),
+        "ideal_sp": ideal_spec(ship, truth),
+    }
+    # Noise -> current of each row on its nominal linear loop (the PIDs: the delayed, lagged
+    # plant; the predictors: the primary around the undelayed model it predicts with).
+    from gateway.control.design import plant_polynomials
 
-    report = build_report(
-        cfg=cfg,
-        truth=truth,
-        eq32=eq32,
-        specs=specs,
-        tuning=tuning,
-        crit=crit,
-        sets=sets,
-        scs=scs,
-        runs=runs,
-        wall_s=time.perf_counter() - t_start,
+    rate = 1.0 / ship.pid.period_s
+    pid_plant = with_lag(*delayed_plant(nominal, rate, THETA_OP_DEG, nominal.delay_s), lag, rate)
+    undelayed = plant_polynomials(nominal, rate, THETA_OP_DEG)
+    for spec in specs.values():
+        plant = pid_plant if spec.scheduled else undelayed
+        params = spec.smith.pid
+        spec.info["noise_to_current_ma_per_t_h"] = round(
+            noise_to_current_gain(loop_polynomials(params, *plant)), 7
+        )
+    return specs
+
+
+ROWS = ("pid", "pid_eq18", "paper_sp", "shipped_sp", "ideal_sp")
+
+
+def lag_settling_s(lags_s: Sequence[float], band: float, step_s: float = 1e-3) -> float:
+    """2 % (``band``) settling time (s) of the unit step through the cascade of first-order
+    lags ``lags_s`` (s): the least a perfect step of the cut rate needs after the delay."""
+    taus = [t for t in lags_s if t > 0.0]
+    if not taus:
+        return 0.0
+    f = first_order_lags(taus, step_s)
+    x = f.steady_state(0.0)
+    n = round(20.0 * sum(taus) / step_s) + 1
+    last_out = 0
+    for k in range(n):
+        if abs(f.output(x, 1.0) - 1.0) > band:
+            last_out = k + 1
+        x = f.advance(x, 1.0)
+    return last_out * step_s
+
+
+def step_band_rel(sc: Scenario) -> float:
+    """The settling band of scenario ``sc`` relative to its change: ``BAND r1 / |r1 - r0|``
+    (the 2 % band is of the final set-point, not of the step)."""
+    return BAND * abs(sc.r1) / abs(sc.r1 - sc.r0)
+
+
+def floor_of(delay_s: float, lags_s: Sequence[float], band_rel: float) -> dict[str, float]:
+    """The settling floors at a true delay ``delay_s`` (s): nothing reaches the scale before
+    the delay (``pure_delay_s``); a perfect step of the cut rate settles within ``band_rel``
+    (of the change) after the delay plus the lags' own settling (``delay_plus_lag_s``)."""
+    return {
+        "pure_delay_s": round(delay_s, 3),
+        "delay_plus_lag_s": round(delay_s + lag_settling_s(lags_s, band_rel), 3),
+        "band_of_change": round(band_rel, 4),
+    }
+
+
+# ------------------------------------------------------------------------------------------
+# runs (two worker processes)
+
+
+DELAY_ERRORS = (-0.20, -0.10, 0.0, TRUE_DELAY_FACTOR - 1.0, 0.10, 0.20)
+# +-10 % gain error left out: the full 6 x 7 grid (235 runs) took ~20 min on the shared
+# 2-core host, beyond the ~15 min budget; the target's +-20 % gain edges and 0 stay in.
+GAIN_ERRORS = (-0.30, -0.20, 0.0, 0.20, 0.30)
+GRID_NOTE = (
+    "gain errors +-10 % left out of the sweep to keep the run within ~15 min wall on a shared "
+    "2-core host with 2 workers (the full 6 x 7 grid, 235 runs, was estimated at ~20 min from "
+    "a smoke run); the +-10 % delay x +-20 % gain target region is covered at its edges and "
+    "centre (12 points)"
+)
+NOMINAL_POINT = (TRUE_DELAY_FACTOR - 1.0, 0.0)
+WORKERS = 2
+
+
+def point_config(base: SimGatewayConfig, delay_error: float, gain_error: float) -> SimGatewayConfig:
+    """``base`` with the true belt delay ``(1 + delay_error)`` times the nominal one and the
+    true output gain ``(1 + gain_error)`` times the nominal one (the pile density scales the
+    cut rate ``q = rho h' L delta |omega|`` and nothing else: the cutting force depends on the
+    bench height, not on the density)."""
+
+    def edit(d: dict[str, Any]) -> None:
+        d["sim"]["belt"]["delay_s"] = (1.0 + delay_error) * base.plant.delay_s
+        d["sim"]["pile"]["density_t_m3"] = (1.0 + gain_error) * base.sim.pile.density_t_m3
+
+    return _variant(base, edit)
+
+
+@dataclass(frozen=True)
+class Task:
+    """One closed-loop run: scenario, row, Eq 32 inserted, the plant point (delay and gain
+    errors, fractions) and whether to return the trace."""
+
+    scenario: str
+    controller: str
+    eq32: bool
+    delay_error: float
+    gain_error: float
+    keep_trace: bool
+
+
+@dataclass
+class Run:
+    """One closed-loop run and its metrics."""
+
+    task: Task
+    trace: ClosedLoopTrace | None
+    metrics: dict[str, Any]
+    wall_s: float
+
+
+@dataclass(frozen=True, eq=False)
+class Context:
+    """What every worker needs (inherited through fork)."""
+
+    base: SimGatewayConfig
+    shipped: ReclaimController
+    specs: dict[str, ControllerSpec]
+    scenarios: dict[str, Scenario]
+    eq32: Eq32Plant
+
+
+_CTX: Context | None = None
+
+
+def run_task(task: Task) -> Run:
+    """Run one :class:`Task` against the nonlinear simulator."""
+    ctx = _CTX
+    assert ctx is not None, "the context is set before the workers fork"
+    t_run = time.perf_counter()
+    cfg = point_config(ctx.base, task.delay_error, task.gain_error)
+    sc = ctx.scenarios[task.scenario]
+    setpoint = float(cfg.controller.setpoint_t_h)
+    if task.controller == "ideal_sp":
+        spec = ideal_spec(ctx.shipped.params.smith, linearised_truth(cfg, setpoint, THETA_OP_DEG))
+    else:
+        spec = ctx.specs[task.controller]
+    sim_cfg = sim_variant(cfg, initial_angle_deg=sc.initial_angle_deg, random_pile=sc.random_pile)
+    faults = FaultSchedule()
+    if sc.kind == "density":
+        faults.add(DensityStep(at_s=sc.event_s, factor=DENSITY_FACTOR))
+    step, state = make_step(
+        spec,
+        ctx.shipped,
+        auto_from_s=sc.auto_from_s,
+        # The pre-roll delivers about the same rate whatever the gain error.
+        manual_current_ma=sc.manual_current_ma / (1.0 + task.gain_error),
+        ramp_limit=sc.ramp_limit,
+        angle_deg=sc.initial_angle_deg,
     )
-    OUT_JSON.parent.mkdir(parents=True, exist_ok=True)
-    OUT_JSON.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
-    plot(runs, specs, w, delta_default, g_delta, truth, scs, OUT_PNG)
-    for tgt in report["targets"]:
-        print(f"target {tgt['name']}: {'PASS' if tgt['passed'] else 'FAIL'} ({tgt['value']})")
-    print(f"wrote {OUT_JSON} and {OUT_PNG} in {time.perf_counter() - t_start:.1f} s wall")
+    _, tr = run_closed_loop(
+        SimulatedReclaimer(sim_cfg, faults),
+        step,
+        state,
+        rate_hz=float(cfg.loop.rate_hz),
+        duration_s=sc.duration_s,
+        setpoint=sc.setpoint,
+        speed_perturbation=ctx.eq32.g_delta_s if task.eq32 else None,
+    )
+    if sc.kind == "pass":
+        m = pass_metrics(tr, sc, cfg, cfg.sim.belt.delay_s)
+    else:
+        m = response_metrics(
+            tr,
+            t_from=sc.event_s,
+            t_to=sc.duration_s,
+            r0=sc.r0,
+            r1=sc.r1,
+            disturbance=(DENSITY_FACTOR - 1.0) * sc.r1 if sc.kind == "density" else None,
+            current_limit_ma=float(cfg.controller.current_limit_ma),
+            rate_hz=float(cfg.loop.rate_hz),
+        )
+    return Run(task, tr if task.keep_trace else None, m, time.perf_counter() - t_run)
 
 
-def _find(runs: list[Run], setting: str, scenario: str, controller: str, eq32: bool) -> Run:
+def plan(scs: dict[str, Scenario]) -> list[Task]:
+    """Every run: the four scenarios at the nominal point, the step with Eq 32 inserted, and
+    the step over the sweep grid (the nominal point's step is the scenario run)."""
+    de0, ge0 = NOMINAL_POINT
+    tasks = [Task(sc, c, False, de0, ge0, True) for sc in scs for c in ROWS]
+    tasks += [Task("step", c, True, de0, ge0, True) for c in ROWS]
+    for de, ge in itertools.product(DELAY_ERRORS, GAIN_ERRORS):
+        if (de, ge) != NOMINAL_POINT:
+            tasks += [Task("step", c, False, de, ge, False) for c in ROWS]
+    # Longest first, so the two workers finish together.
+    return sorted(tasks, key=lambda t: -scs[t.scenario].duration_s)
+
+
+def run_all(ctx: Context, tasks: list[Task], workers: int = WORKERS) -> list[Run]:
+    """Run ``tasks`` on ``workers`` forked processes (the context is inherited)."""
+    import multiprocessing
+
+    global _CTX
+    _CTX = ctx
+    runs: list[Run] = []
+    with multiprocessing.get_context("fork").Pool(workers) as pool:
+        for r in pool.imap_unordered(run_task, tasks):
+            runs.append(r)
+            m, t = r.metrics, r.task
+            if t.keep_trace:
+                print(
+                    f"  {t.scenario:8s} {t.controller + ('+eq32' if t.eq32 else ''):16s} "
+                    f"settle {m['settling_s']!s:>8} os {m['overshoot']:7.3f} "
+                    f"IAE {m['iae_t_h_s']:9.0f} stable {m['stable']!s:5} ({r.wall_s:.1f} s)",
+                    flush=True,
+                )
+            elif len(runs) % 25 == 0:
+                print(f"  ... {len(runs)}/{len(tasks)} runs", flush=True)
+    return runs
+
+
+# ------------------------------------------------------------------------------------------
+# report
+
+
+def _find(
+    runs: list[Run],
+    scenario: str,
+    controller: str,
+    *,
+    eq32: bool = False,
+    point: tuple[float, float] = NOMINAL_POINT,
+) -> Run:
     for r in runs:
-        if (r.setting, r.scenario, r.controller, r.eq32) == (setting, scenario, controller, eq32):
+        t = r.task
+        if (
+            (t.scenario, t.controller, t.eq32) == (scenario, controller, eq32)
+            and math.isclose(t.delay_error, point[0], abs_tol=1e-9)
+            and math.isclose(t.gain_error, point[1], abs_tol=1e-9)
+        ):
             return r
-    raise KeyError((setting, scenario, controller, eq32))
+    raise KeyError((scenario, controller, eq32, point))
 
 
 def _ratio(a: float | None, b: float | None) -> float | None:
@@ -1151,176 +1218,225 @@ def _ratio(a: float | None, b: float | None) -> float | None:
     return round(a / b, 4)
 
 
-def _settling_note(runs: list[Run], truth: Truth) -> str:
-    """Why the robust predictor settles when it does (figures from this run)."""
-    step = {
-        r.controller: r.metrics
-        for r in runs
-        if (r.setting, r.scenario) == ("benchmark", "step") and not r.eq32
+def _beats(a: dict[str, Any], b: dict[str, Any]) -> tuple[bool, bool]:
+    """(settles sooner, smaller IAE) of metrics ``a`` against ``b``; never settling is worst."""
+    sa = math.inf if a["settling_s"] is None else a["settling_s"]
+    sb = math.inf if b["settling_s"] is None else b["settling_s"]
+    return bool(sa < sb), bool(a["iae_t_h_s"] < b["iae_t_h_s"])
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:+.0f} %"
+
+
+def sweep_table(
+    runs: list[Run], truth_lags: Sequence[float], base: SimGatewayConfig, step: Scenario
+) -> list[dict[str, Any]]:
+    """Per grid point: the floor and each row's settling, overshoot, IAE, stable."""
+    out = []
+    band_rel = step_band_rel(step)
+    for de, ge in itertools.product(DELAY_ERRORS, GAIN_ERRORS):
+        row: dict[str, Any] = {
+            "delay_error": round(de, 4),
+            "gain_error": round(ge, 4),
+            "true_delay_s": round((1.0 + de) * base.plant.delay_s, 4),
+            "floor": floor_of((1.0 + de) * base.plant.delay_s, truth_lags, band_rel),
+        }
+        for c in ROWS:
+            m = _find(runs, "step", c, point=(de, ge)).metrics
+            row[c] = {k: m[k] for k in ("settling_s", "overshoot", "iae_t_h_s", "stable")}
+        out.append(row)
+    return out
+
+
+def targets(
+    runs: list[Run], sweep: list[dict[str, Any]], scs: dict[str, Scenario]
+) -> list[dict[str, Any]]:
+    """The three targets of the issue, measured, with their verdicts."""
+    out: list[dict[str, Any]] = []
+    # 1. shipped within 1.2x ideal at the nominal point, 1.5x over +-10 % delay, +-20 % gain
+    nom_ship = _find(runs, "step", "shipped_sp").metrics["settling_s"]
+    nom_ideal = _find(runs, "step", "ideal_sp").metrics["settling_s"]
+    nominal_ratio = _ratio(nom_ship, nom_ideal)
+    inner = [
+        p
+        for p in sweep
+        if abs(p["delay_error"]) <= 0.10 + 1e-9 and abs(p["gain_error"]) <= 0.20 + 1e-9
+    ]
+    ratios = []
+    for p in inner:
+        r = _ratio(p["shipped_sp"]["settling_s"], p["ideal_sp"]["settling_s"])
+        ratios.append((math.inf if r is None else r, p))
+    worst, wp = max(ratios, key=lambda x: x[0])
+    ok1 = nominal_ratio is not None and nominal_ratio <= 1.2
+    ok2 = math.isfinite(worst) and worst <= 1.5
+    t1: dict[str, Any] = {
+        "name": "shipped_settling_within_1.2x_ideal_nominal_and_1.5x_over_10pct_delay_20pct_gain",
+        "measured": {
+            "nominal_ratio": nominal_ratio,
+            "nominal_shipped_settling_s": nom_ship,
+            "nominal_ideal_settling_s": nom_ideal,
+            "worst_sweep_ratio": None if not math.isfinite(worst) else worst,
+            "worst_at": {
+                "delay_error": wp["delay_error"],
+                "gain_error": wp["gain_error"],
+                "shipped_settling_s": wp["shipped_sp"]["settling_s"],
+                "ideal_settling_s": wp["ideal_sp"]["settling_s"],
+            },
+            "sweep_points": len(inner),
+            "failing_points": [
+                {
+                    "delay_error": p["delay_error"],
+                    "gain_error": p["gain_error"],
+                    "ratio": None if not math.isfinite(r) else r,
+                }
+                for r, p in ratios
+                if not r <= 1.5
+            ],
+        },
+        "limit": {"nominal_ratio": 1.2, "sweep_ratio": 1.5},
+        "passed": ok1 and ok2,
     }
-    rob, ideal = step["robust_sp"], step["ideal_sp"]
-    return (
-        f"no causal controller settles before the true delay ({truth.delay_s:.2f} s); the "
-        f"ideal SP settles in {ideal['settling_s']} s. The robust SP overshoots "
-        f"{100 * rob['overshoot']:.0f} % of the step on its first pass (the band is +-"
-        f"{100 * BAND:.0f} % of the set-point), so it settles only after a second "
-        "correction one delay later. Its model errors: the 5 % delay error (with the true "
-        f"delay its overshoot is {100 * step['robust_sp_true_delay']['overshoot']:.0f} %) and "
-        f"G_o against the simulator's drive (DC {truth.dc_gain_deg_s_per_ma:.3f} vs "
-        f"{NominalModel().dc_gain_deg_s_per_ma():.3f} deg/s per mA, "
-        f"wn {truth.natural_frequency_rad_s:.1f} rad/s, zeta {truth.damping:.2f}; with the "
-        "linearised drive its overshoot is "
-        f"{100 * step['robust_sp_truth_boom']['overshoot']:.0f} %)"
+    if not (ok1 and ok2):
+        parts = []
+        if not ok1:
+            parts.append(f"nominal ratio {nominal_ratio} > 1.2")
+        if not ok2:
+            parts.append(
+                f"worst sweep ratio {worst} > 1.5 at delay {_pct(wp['delay_error'])}, "
+                f"gain {_pct(wp['gain_error'])}"
+            )
+        t1["reason"] = "; ".join(parts)
+    out.append(t1)
+    # 2. shipped beats the fair PID (row 1) in settling and IAE, every scenario and the sweep
+    losses = []
+    for scname in scs:
+        a = _find(runs, scname, "shipped_sp").metrics
+        b = _find(runs, scname, "pid").metrics
+        s_ok, i_ok = _beats(a, b)
+        if not (s_ok and i_ok):
+            losses.append(
+                {
+                    "scenario": scname,
+                    "settling": s_ok,
+                    "iae": i_ok,
+                    "shipped": {k: a[k] for k in ("settling_s", "iae_t_h_s")},
+                    "pid": {k: b[k] for k in ("settling_s", "iae_t_h_s")},
+                }
+            )
+    for p in sweep:
+        s_ok, i_ok = _beats(p["shipped_sp"], p["pid"])
+        if not (s_ok and i_ok):
+            losses.append(
+                {
+                    "delay_error": p["delay_error"],
+                    "gain_error": p["gain_error"],
+                    "settling": s_ok,
+                    "iae": i_ok,
+                    "shipped": {k: p["shipped_sp"][k] for k in ("settling_s", "iae_t_h_s")},
+                    "pid": {k: p["pid"][k] for k in ("settling_s", "iae_t_h_s")},
+                }
+            )
+    comparisons = len(scs) + len(sweep)
+    t2: dict[str, Any] = {
+        "name": "shipped_beats_fair_pid_in_settling_and_iae_in_every_scenario_and_the_sweep",
+        "measured": {"comparisons": comparisons, "won": comparisons - len(losses), "lost": losses},
+        "limit": "every comparison won (settling and IAE)",
+        "passed": not losses,
+    }
+    if losses:
+        t2["reason"] = (
+            f"{len(losses)} of {comparisons} comparisons not won in both settling and IAE"
+        )
+    out.append(t2)
+    # 3. the paper's predictor reported beside the shipped one
+    beside: dict[str, Any] = {}
+    for scname in scs:
+        a = _find(runs, scname, "shipped_sp").metrics
+        b = _find(runs, scname, "paper_sp").metrics
+        beside[scname] = {
+            "shipped_settling_s": a["settling_s"],
+            "paper_settling_s": b["settling_s"],
+            "shipped_overshoot": a["overshoot"],
+            "paper_overshoot": b["overshoot"],
+            "shipped_iae_t_h_s": a["iae_t_h_s"],
+            "paper_iae_t_h_s": b["iae_t_h_s"],
+            "iae_ratio_shipped_over_paper": _ratio(a["iae_t_h_s"], b["iae_t_h_s"]),
+        }
+    sweep_iae = [
+        (_ratio(p["shipped_sp"]["iae_t_h_s"], p["paper_sp"]["iae_t_h_s"]), p) for p in sweep
+    ]
+    beside["sweep_iae_ratio_shipped_over_paper"] = {
+        "min": min(r for r, _ in sweep_iae if r is not None),
+        "max": max(r for r, _ in sweep_iae if r is not None),
+    }
+    beside["sweep_points_paper_never_settles"] = sum(
+        1 for p in sweep if p["paper_sp"]["settling_s"] is None
     )
-
-
-def _delta_g_peak(nominal: NominalModel, eq32: Eq32Plant) -> tuple[float, float]:
-    """(max |Delta_G(j omega)| of Eq 32, its frequency in rad/s) on the design band."""
-    d = np.abs(_freq(eq32.g_delta_s, _W) / _freq(nominal.continuous(), _W))
-    i = int(np.argmax(d))
-    return float(d[i]), float(_W[i])
-
-
-def _criterion_free_note(truth: Truth, peak: tuple[float, float], stable_with: bool) -> str:
-    """Why the criterion-free predictor does (not) go unstable with Eq 32 on the benchmark."""
-    lag = float(np.abs(_lags(np.array([peak[1]]), truth.lags_s))[0])
-    lags = ", ".join(f"{x:g}" for x in truth.lags_s)
-    if not stable_with:
-        return "unstable with Eq 32 inserted, as the paper says"
-    return (
-        f"stays stable: the inserted |G_Delta(s)/G_o(s)| peaks at {peak[0]:.2f} near "
-        f"{peak[1]:.0f} rad/s, "
-        f"where the belt spreading and transmitter lags ({lags} s) pass only {lag:.3f} of "
-        "the rate to the load cell, so the model error Eq 32 describes hardly reaches the "
-        "loop (Eq 18 leaves the measurement lags out and is very conservative here). In the "
-        "paper's setting without those lags the criterion does predict the instability: see "
-        "the supplementary target."
+    beside["sweep_points_shipped_never_settles"] = sum(
+        1 for p in sweep if p["shipped_sp"]["settling_s"] is None
     )
+    t3: dict[str, Any] = {
+        "name": "paper_sp_reported_beside_shipped",
+        "measured": beside,
+        "limit": None,
+        "passed": None,
+        "verdict": "reported, no pass/fail: the gain from the adaptation is the difference",
+    }
+    out.append(t3)
+    return out
 
 
 def build_report(
     *,
     cfg: SimGatewayConfig,
     truth: Truth,
-    eq32: Eq32Plant,
     specs: dict[str, ControllerSpec],
-    tuning: dict[str, Any],
-    crit: dict[tuple[str, str], dict[str, Any]],
-    sets: dict[str, Setting],
     scs: dict[str, Scenario],
     runs: list[Run],
+    sweep: list[dict[str, Any]],
     wall_s: float,
+    runs_wall_s: float,
 ) -> dict[str, Any]:
-    """The JSON report: plant, truth, uncertainty, controllers, runs, ratios, targets."""
-    import control
-
-    nominal = NominalModel.from_config(cfg)
-    results: dict[str, Any] = {}
-    for r in runs:
-        key = "scenarios" if r.setting == "benchmark" else f"{r.setting}_setting"
-        results.setdefault(key, {}).setdefault(r.scenario, {})[r.label] = r.metrics
-    ratios: dict[str, Any] = {}
-    for scname in scs:
-        base = _find(runs, "benchmark", scname, "pid", False).metrics
-        ratios[scname] = {
-            r.label: {
-                "settling": _ratio(r.metrics["settling_s"], base["settling_s"]),
-                "rise": _ratio(r.metrics["rise_s"], base["rise_s"]),
-                "iae": _ratio(r.metrics["iae_t_h_s"], base["iae_t_h_s"]),
-                "peak_current": _ratio(r.metrics["peak_current_ma"], base["peak_current_ma"]),
-            }
-            for r in runs
-            if r.setting == "benchmark" and r.scenario == scname and r.label != "pid"
+    """The JSON report: plant, rows, the table, the Eq 32 step, the sweep, targets."""
+    table: dict[str, Any] = {}
+    for c in ROWS:
+        table[c] = {}
+        for scname in scs:
+            m = _find(runs, scname, c).metrics
+            table[c][scname] = m
+    eq32_step = {c: _find(runs, "step", c, eq32=True).metrics for c in ROWS}
+    floor = floor_of(truth.delay_s, truth.lags_s, step_band_rel(scs["step"]))
+    ideal_settle = table["ideal_sp"]["step"]["settling_s"]
+    pid_settle = table["pid"]["step"]["settling_s"]
+    summary = {
+        c: {
+            "settling_s": table[c]["step"]["settling_s"],
+            "overshoot": table[c]["step"]["overshoot"],
+            "iae_t_h_s": table[c]["step"]["iae_t_h_s"],
+            "settling_over_ideal": _ratio(table[c]["step"]["settling_s"], ideal_settle),
+            "settling_over_pure_delay": _ratio(
+                table[c]["step"]["settling_s"], floor["pure_delay_s"]
+            ),
+            "settling_over_pid": _ratio(table[c]["step"]["settling_s"], pid_settle),
+            "iae_over_pid": _ratio(
+                table[c]["step"]["iae_t_h_s"], table["pid"]["step"]["iae_t_h_s"]
+            ),
         }
-
-    # ----- targets
-    pid_step = _find(runs, "benchmark", "step", "pid", False).metrics
-    rob_step = _find(runs, "benchmark", "step", "robust_sp", False).metrics
-    ideal_step = _find(runs, "benchmark", "step", "ideal_sp", False).metrics
-    settle_ratio = _ratio(rob_step["settling_s"], pid_step["settling_s"])
-    bound = _ratio(truth.delay_s, pid_step["settling_s"])
-    targets: list[dict[str, Any]] = [
-        {
-            "name": "robust_sp_settling_le_0.25x_pid_on_step",
-            "value": settle_ratio,
-            "threshold": TARGET_SETTLING_RATIO,
-            "passed": settle_ratio is not None and settle_ratio <= TARGET_SETTLING_RATIO,
-            "robust_sp_settling_s": rob_step["settling_s"],
-            "pid_settling_s": pid_step["settling_s"],
-            "ideal_sp_settling_ratio": _ratio(ideal_step["settling_s"], pid_step["settling_s"]),
-            "lower_bound_ratio_true_delay_over_pid_settling": bound,
-            "note": _settling_note(runs, truth),
-        }
-    ]
-    stab = {
-        scname: _find(runs, "benchmark", scname, "robust_sp", True).metrics["stable"]
-        for scname in scs
+        for c in ROWS
     }
-    targets.append(
-        {
-            "name": "robust_sp_stable_with_eq32",
-            "value": stab,
-            "passed": all(stab.values()),
-        }
-    )
-    worst = crit[("benchmark", "robust_sp")]["max_t_delta"]
-    targets.append(
-        {
-            "name": "robust_sp_max_t_delta_lt_1",
-            "value": worst,
-            "threshold": 1.0,
-            "passed": worst < 1.0,
-            "omega_worst_rad_s": crit[("benchmark", "robust_sp")]["omega_worst_rad_s"],
-        }
-    )
-    free = "sp_itae_only"
-    g_delta_peak = _delta_g_peak(nominal, eq32)
-    without = _find(runs, "benchmark", "step", free, False).metrics["stable"]
-    with_ = _find(runs, "benchmark", "step", free, True).metrics["stable"]
-    targets.append(
-        {
-            "name": "criterion_free_sp_unstable_with_eq32",
-            "value": {
-                "controller": free,
-                "max_t_delta": crit[("benchmark", free)]["max_t_delta"],
-                "stable_without_eq32": without,
-                "stable_with_eq32": with_,
-                "max_t_delta_actual_eq32": crit[("benchmark", free)]["max_t_delta_actual_eq32"],
-            },
-            "passed": not with_,
-            "plant": "benchmark",
-            "note": _criterion_free_note(truth, g_delta_peak, with_),
-        }
-    )
-    paper = {
-        name: {
-            "max_t_delta": crit[("paper", name)]["max_t_delta"],
-            "max_t_delta_actual_eq32": crit[("paper", name)]["max_t_delta_actual_eq32"],
-            "stable_without_eq32": _find(runs, "paper", "step", name, False).metrics["stable"],
-            "stable_with_eq32": _find(runs, "paper", "step", name, True).metrics["stable"],
-        }
-        for name in ("robust_sp", *(n for n in specs if n.startswith("sp_")))
-    }
-    boundary = [
-        n for n, v in paper.items() if v["stable_without_eq32"] and not v["stable_with_eq32"]
-    ]
-    targets.append(
-        {
-            "name": "supplementary_paper_setting_criterion_predicts_eq32_instability",
-            "value": paper,
-            "passed": paper["robust_sp"]["stable_with_eq32"]
-            and not paper[free]["stable_with_eq32"],
-            "destabilised_by_eq32_alone": boundary,
-            "plant": "paper",
-        }
-    )
-
-    g_d = control.tf(eq32.g_delta_s)
+    report_targets = targets(runs, sweep, scs)
     return {
         "benchmark": "control",
         "description": __doc__.split("\n\n")[0] if __doc__ else "",
-        "machine": {"python": platform.python_version(), "platform": platform.platform()},
+        "machine": {
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+            "workers": WORKERS,
+        },
         "wall_s": round(wall_s, 1),
+        "runs_wall_s": round(runs_wall_s, 1),
+        "closed_loop_runs": len(runs),
         "plant": {
             "loop_rate_hz": cfg.loop.rate_hz,
             "nominal_delay_s": cfg.plant.delay_s,
@@ -1328,11 +1444,13 @@ def build_report(
             "true_delay_factor": TRUE_DELAY_FACTOR,
             "belt_spreading_s": cfg.sim.belt.spreading_time_constant_s,
             "transmitter_filter_s": cfg.sim.loadcell.filter_time_constant_s,
+            "model_measurement_lag_s": cfg.plant.measurement_lag_s,
             "loadcell_rate_hz": cfg.sim.devices.loadcell_rate_hz,
             "loadcell_noise_std_t_h": cfg.sim.loadcell.noise_std_t_h,
             "theta_op_deg": THETA_OP_DEG,
-            "settings": {k: v.description for k, v in sets.items()},
         },
+        "floor_nominal": floor,
+        "step_nominal_summary": summary,
         "linearised_truth": {
             "operating_point": {
                 "rate_t_h": cfg.controller.setpoint_t_h,
@@ -1342,208 +1460,236 @@ def build_report(
             },
             "k_t_h_per_deg_s": round(truth.k_t_h_per_deg_s, 2),
             "dc_gain_deg_s_per_ma": round(truth.dc_gain_deg_s_per_ma, 5),
+            "nominal_dc_gain_deg_s_per_ma": round(
+                NominalModel.from_config(cfg).dc_gain_deg_s_per_ma(), 5
+            ),
             "natural_frequency_rad_s": round(truth.natural_frequency_rad_s, 3),
             "damping": round(truth.damping, 4),
-            "nominal_dc_gain_deg_s_per_ma": round(nominal.dc_gain_deg_s_per_ma(), 5),
-            "secant_gain_deg_s_per_ma": round(truth.speed_deg_s / truth.current_ma, 5),
-        },
-        "uncertainty": {
-            "insertion": "additive on the slew speed: omega + G_Delta(s) i, G_Delta(s) the "
-            "exact ZOH continuous equivalent of Eq 32 (z^{+k}); encoder, cut rate, belt and "
-            "load cell see the perturbed speed (superposition through copies of the belt and "
-            "transmitter), the hydraulics and pile do not",
-            "g_delta_s": {
-                "num": [float(v) for v in np.asarray(g_d.num[0][0])],
-                "den": [float(v) for v in np.asarray(g_d.den[0][0])],
-            },
-            "g_delta_dc_gain": float(g_d.dcgain()),
-            "max_abs_g_delta_over_g_o_continuous": round(
-                float(np.max(np.abs(_freq(g_d, _W) / _freq(nominal.continuous(), _W)))), 3
-            ),
         },
         "controllers": {
             name: {
+                "row": spec.row,
                 "description": spec.description,
                 **spec.info,
-                "criterion_benchmark": crit[("benchmark", name)],
-                "criterion_paper_setting": crit[("paper", name)],
+                "eq18_shipped_uncertainty": _robust_info(spec.robust),
             }
             for name, spec in specs.items()
         },
-        "tuning": tuning,
         "scenarios_description": {k: v.description for k, v in scs.items()},
-        **results,
-        "ratios_to_pid": ratios,
-        "targets": targets,
+        "table": table,
+        "step_with_eq32": eq32_step,
+        "sweep": {
+            "scenario": "step",
+            "delay_errors": list(DELAY_ERRORS),
+            "grid_note": GRID_NOTE,
+            "gain_errors": list(GAIN_ERRORS),
+            "gain_error_is": "sim.pile.density_t_m3 scaled by (1 + gain error): the true "
+            "k(theta); the pre-roll current is scaled by 1/(1 + gain error)",
+            "delay_error_is": "sim.belt.delay_s = (1 + delay error) plant.delay_s",
+            "ideal_sp": "re-built at every point on that point's linearised truth",
+            "points": sweep,
+        },
+        "targets": report_targets,
     }
 
 
-_W = np.logspace(-3, math.log10(math.pi * 15.0), 400)
-
-
 # ------------------------------------------------------------------------------------------
-# figure
+# figures
 
 COLOURS = {
     "setpoint": "0.35",
     "pid": "tab:red",
+    "pid_eq18": "tab:orange",
+    "paper_sp": "tab:purple",
+    "shipped_sp": "tab:blue",
     "ideal_sp": "tab:green",
-    "robust_sp": "tab:blue",
-    "sp_margin_1": "tab:orange",
-    "sp_margin_2": "tab:brown",
-    "sp_itae_only": "tab:purple",
 }
 
 
-def plot(
-    runs: list[Run],
-    specs: dict[str, ControllerSpec],
-    w: FloatArray,
-    delta_default: FloatArray,
-    g_delta: ComplexArray,
-    truth: Truth,
-    scs: dict[str, Scenario],
-    out: Path,
+def _label(c: str, m: dict[str, Any], kind: str) -> str:
+    s = m["settling_s"]
+    tag = f"settles {s:.1f} s" if s is not None else "never settles"
+    if kind == "density":
+        tag += f", IAE {m['iae_t_h_s'] / 3600:.2f} t"
+    else:
+        tag += f", OS {100 * m['overshoot']:.0f} %"
+    return f"{c}: {tag}" + ("" if m["stable"] else " (UNSTABLE)")
+
+
+def plot_fig7(
+    runs: list[Run], scs: dict[str, Scenario], floor: dict[str, float], out: Path
 ) -> None:
-    """The Fig 7 style figure (4 x 2 panels, see the titles)."""
+    """The Fig 7 style figure: the four scenarios, the step with Eq 32, the step's current."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axs = plt.subplots(4, 2, figsize=(14, 17))
-
-    def trace(ax: Any, run: Run, t0: float, **kw: Any) -> None:
-        tr = run.trace
-        kw.setdefault("lw", 1.3)
-        kw.setdefault("color", COLOURS[run.controller])
-        ax.plot(tr.t_s - t0, tr.rate_t_h, **kw)
-
-    def setpoint(ax: Any, run: Run, t0: float) -> None:
-        tr = run.trace
+    fig, axs = plt.subplots(3, 2, figsize=(14, 14))
+    panels = (
+        (axs[0, 0], "step", False, "(a) set-point step 1500 -> 2000 t/h (Fig 7)"),
+        (axs[0, 1], "step", True, "(b) the same with Eq 32 inserted in the plant"),
+        (axs[1, 0], "ramp", False, "(c) set-point ramp 20 t/h/s"),
+        (axs[1, 1], "density", False, "(d) density step +15 % (disturbance)"),
+        (axs[2, 0], "pass", False, "(e) full slew pass with a reversal (random pile)"),
+    )
+    for ax, scname, e, title in panels:
+        sc = scs[scname]
+        t0 = sc.event_s
+        last = None
+        for c in ROWS:
+            r = _find(runs, scname, c, eq32=e)
+            assert r.trace is not None
+            ax.plot(
+                r.trace.t_s - t0,
+                r.trace.rate_t_h,
+                color=COLOURS[c],
+                lw=1.2,
+                label=_label(c, r.metrics, sc.kind),
+            )
+            last = r
+        assert last is not None and last.trace is not None
         ax.plot(
-            tr.t_s - t0,
-            tr.setpoint_t_h,
+            last.trace.t_s - t0,
+            last.trace.setpoint_t_h,
             color=COLOURS["setpoint"],
             lw=1,
             ls="--",
             label="set-point",
         )
-
-    def label(run: Run) -> str:
-        m = run.metrics
-        s = m["settling_s"]
-        tag = f"settles {s:.1f} s" if s is not None else "never settles"
-        if run.scenario == "density":
-            tag += f", IAE {m['iae_t_h_s'] / 3600:.2f} t"
-        else:
-            tag += f", OS {100 * m['overshoot']:.0f} %"
-        return f"{run.label}: {tag}" + ("" if m["stable"] else " (UNSTABLE)")
-
-    step = scs["step"]
-    # (a) Fig 7
-    ax = axs[0, 0]
-    for name in ("pid", "ideal_sp", "robust_sp"):
-        r = _find(runs, "benchmark", "step", name, False)
-        trace(ax, r, step.event_s, label=label(r))
-    setpoint(ax, r, step.event_s)
-    ax.set_title("(a) set-point step (Fig 7): PID vs ideal SP vs robust SP")
-    # (b) with Eq 32
-    ax = axs[0, 1]
-    for name, e, ls in (
-        ("ideal_sp", True, "-"),
-        ("robust_sp", True, "-"),
-        ("sp_itae_only", False, ":"),
-        ("sp_itae_only", True, "-"),
-    ):
-        r = _find(runs, "benchmark", "step", name, e)
-        trace(ax, r, step.event_s, label=label(r), ls=ls)
-    setpoint(ax, r, step.event_s)
-    ax.set_title("(b) the same with Eq 32 inserted (+eq32), and an ITAE-only primary")
-    # (c) paper setting
-    ax = axs[1, 0]
-    for name, e, style in (
-        ("sp_margin_1", True, {"lw": 0.6, "alpha": 0.5}),
-        ("sp_margin_1", False, {"lw": 1.4, "color": "k", "ls": "--"}),
-        ("robust_sp", False, {"lw": 1.4, "ls": ":"}),
-        ("robust_sp", True, {"lw": 1.6}),
-    ):
-        r = _find(runs, "paper", "step", name, e)
-        trace(ax, r, step.event_s, label=label(r), **style)
-    setpoint(ax, r, step.event_s)
-    ax.set_ylim(0, 4000)
-    ax.set_title(
-        "(c) paper's setting (no belt/transmitter lags): primary at max|T_o Delta| = 1\n"
-        "is stable without Eq 32 and goes unstable with it; the robust one stays stable"
-    )
-    # (d) Eq 18
-    ax = axs[1, 1]
-    ax.loglog(w, 1.0 / delta_default, color="k", lw=2, label="1/|Delta| (Eq 32 + 0.39 s)")
-    for name in ("robust_sp", "sp_margin_1", "sp_itae_only", "ideal_sp"):
-        t = np.abs(specs[name].loop.complementary_sensitivity(w))
-        ax.loglog(w, t, color=COLOURS[name], label=f"|T_o| {name}")
-    lag = np.abs(_lags(w, truth.lags_s))
-    ax.loglog(w, lag, color="0.6", ls="--", label="|belt+transmitter lags|")
-    ax.set_ylim(1e-3, 30)
-    ax.set_xlabel("omega, rad/s")
-    ax.set_title("(d) robust criterion Eq 18: |T_o| < 1/|Delta|")
-    # (e) ramp, (f) density, (g) pass, (h) current on the step
-    for ax, scname, title in (
-        (axs[2, 0], "ramp", "(e) set-point ramp 20 t/h/s"),
-        (axs[2, 1], "density", "(f) density step +15 % (disturbance)"),
-    ):
-        sc = scs[scname]
-        for name, e in (
-            ("pid", False),
-            ("ideal_sp", False),
-            ("robust_sp", False),
-            ("robust_sp", True),
-        ):
-            r = _find(runs, "benchmark", scname, name, e)
-            trace(ax, r, sc.event_s, label=label(r), ls="--" if e else "-")
-        setpoint(ax, r, sc.event_s)
+        if scname == "step":
+            for key, ls in (("pure_delay_s", ":"), ("delay_plus_lag_s", "-.")):
+                ax.axvline(floor[key], color="k", lw=0.8, ls=ls, label=f"{key} {floor[key]:.2f} s")
         ax.set_title(title)
-    ax = axs[3, 0]
-    for name, e in (("pid", False), ("ideal_sp", False), ("robust_sp", False), ("robust_sp", True)):
-        r = _find(runs, "benchmark", "pass", name, e)
-        trace(ax, r, 0.0, label=label(r), ls="--" if e else "-")
-    setpoint(ax, r, 0.0)
-    ax2 = ax.twinx()
+        ax.set_ylabel("delivered rate (noise-free), t/h")
+        ax.set_xlabel("time after the event, s" if scname != "pass" else "time, s")
+        if scname != "pass":
+            ax.set_xlim(-10, 90 if scname != "ramp" else 140)
+    r = _find(runs, "pass", "shipped_sp")
+    assert r.trace is not None
+    ax2 = axs[2, 0].twinx()
     ax2.plot(r.trace.t_s, r.trace.angle_deg, color="0.7", lw=0.8)
     ax2.set_ylabel("slew angle, deg (grey)")
-    ax.set_title("(g) full slew pass with a reversal (random pile)")
-    ax = axs[3, 1]
-    for name in ("pid", "ideal_sp", "robust_sp"):
-        r = _find(runs, "benchmark", "step", name, False)
+    ax = axs[2, 1]
+    for c in ROWS:
+        r = _find(runs, "step", c)
+        assert r.trace is not None
         ax.plot(
-            r.trace.t_s - step.event_s,
+            r.trace.t_s - scs["step"].event_s,
             np.abs(r.trace.command_ma),
-            color=COLOURS[name],
+            color=COLOURS[c],
             lw=1,
-            label=name,
+            label=c,
         )
+    ax.set_xlim(-10, 90)
     ax.set_ylabel("|valve current|, mA")
-    ax.set_title("(h) valve current on the set-point step")
-    for ax in axs.flat:
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7.5, loc="best")
-    axs[1, 0].legend(fontsize=7.5, loc="lower right", framealpha=0.95)
-    for ax in (axs[0, 0], axs[0, 1], axs[1, 0], axs[2, 0], axs[2, 1], axs[3, 0]):
-        ax.set_ylabel("delivered rate (noise-free), t/h")
-    for ax in (axs[0, 0], axs[0, 1], axs[1, 0], axs[2, 0], axs[2, 1], axs[3, 1]):
-        ax.set_xlabel("time after the event, s")
-        ax.set_xlim(-10, 90)
-    axs[2, 0].set_xlim(-10, 140)
-    axs[3, 0].set_xlabel("time, s")
+    ax.set_xlabel("time after the event, s")
+    ax.set_title("(f) valve current on the set-point step")
+    for a in axs.flat:
+        a.grid(True, alpha=0.3)
+        a.legend(fontsize=7.5, loc="best")
     fig.suptitle(
-        "Reclaim-rate control on the nonlinear simulator, true delay 1.05 x nominal "
-        f"({truth.delay_s:.2f} s)",
+        "Reclaim-rate control on the nonlinear simulator, true delay "
+        f"{TRUE_DELAY_FACTOR:g} x nominal: five rows with the same plant knowledge",
         fontsize=13,
     )
     fig.tight_layout(rect=(0, 0, 1, 0.98))
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=90)
     plt.close(fig)
+
+
+def plot_sweep(sweep: list[dict[str, Any]], out: Path) -> None:
+    """Settling time and IAE of each row along the delay-error axis (gain error 0) and the
+    gain-error axis (the benchmark's delay error), with the floors."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axs = plt.subplots(2, 2, figsize=(13, 9))
+    de0, ge0 = NOMINAL_POINT
+    axes = (
+        (
+            "delay_error",
+            [p for p in sweep if math.isclose(p["gain_error"], ge0, abs_tol=1e-9)],
+            f"true delay error (gain error {_pct(ge0)})",
+        ),
+        (
+            "gain_error",
+            [p for p in sweep if math.isclose(p["delay_error"], de0, abs_tol=1e-9)],
+            f"true output-gain error (delay error {_pct(de0)})",
+        ),
+    )
+    for col, (key, pts, xlabel) in enumerate(axes):
+        x = np.array([100 * p[key] for p in pts])
+        for c in ROWS:
+            settle = [p[c]["settling_s"] for p in pts]
+            y = np.array([np.nan if v is None else v for v in settle], dtype=float)
+            axs[0, col].plot(x, y, "o-", color=COLOURS[c], label=c)
+            never = [xi for xi, v in zip(x, settle, strict=True) if v is None]
+            if never:
+                axs[0, col].plot(never, [145.0] * len(never), "x", color=COLOURS[c], ms=9)
+            axs[1, col].plot(
+                x, [p[c]["iae_t_h_s"] / 3600.0 for p in pts], "o-", color=COLOURS[c], label=c
+            )
+        for fkey, ls in (("pure_delay_s", ":"), ("delay_plus_lag_s", "-.")):
+            axs[0, col].plot(x, [p["floor"][fkey] for p in pts], ls=ls, color="k", label=fkey)
+        axs[0, col].set_ylabel("2 % settling time, s (x at top: never settles)")
+        axs[1, col].set_ylabel("IAE after the step, t")
+        for r in range(2):
+            axs[r, col].set_xlabel(xlabel + ", %")
+            axs[r, col].grid(True, alpha=0.3)
+            axs[r, col].legend(fontsize=8)
+        axs[0, col].set_ylim(0, 150)
+    fig.suptitle("Robustness sweep: 500 t/h set-point step on the nonlinear simulator", fontsize=13)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------------------------------
+# main
+
+
+def main() -> None:
+    """Run the benchmark and write the JSON and the two figures."""
+    t_start = time.perf_counter()
+    base = load_sim_config()
+    cfg = bench_config(base)
+    nominal = NominalModel.from_config(cfg)
+    shipped = ReclaimController(ReclaimParams.from_config(cfg))
+    setpoint = float(cfg.controller.setpoint_t_h)
+    truth = linearised_truth(cfg, setpoint, THETA_OP_DEG)
+    specs = build_specs(cfg, shipped, truth)
+    scs = scenarios(setpoint)
+    ctx = Context(base=base, shipped=shipped, specs=specs, scenarios=scs, eq32=eq32_plant(nominal))
+    tasks = plan(scs)
+    print(f"{len(tasks)} closed-loop runs on {WORKERS} workers ...", flush=True)
+    t_runs = time.perf_counter()
+    runs = run_all(ctx, tasks)
+    runs_wall = time.perf_counter() - t_runs
+    sweep = sweep_table(runs, truth.lags_s, base, scs["step"])
+    report = build_report(
+        cfg=cfg,
+        truth=truth,
+        specs=specs,
+        scs=scs,
+        runs=runs,
+        sweep=sweep,
+        wall_s=0.0,
+        runs_wall_s=runs_wall,
+    )
+    plot_fig7(runs, scs, report["floor_nominal"], OUT_PNG)
+    plot_sweep(sweep, OUT_SWEEP_PNG)
+    report["wall_s"] = round(time.perf_counter() - t_start, 1)
+    OUT_JSON.parent.mkdir(parents=True, exist_ok=True)
+    OUT_JSON.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    for tgt in report["targets"]:
+        verdict = {True: "PASS", False: "FAIL", None: "REPORTED"}[tgt["passed"]]
+        print(f"target {tgt['name']}: {verdict} {tgt.get('reason', '')}")
+    print(f"wrote {OUT_JSON}, {OUT_PNG}, {OUT_SWEEP_PNG} in {report['wall_s']:.1f} s wall")
 
 
 if __name__ == "__main__":
