@@ -1040,15 +1040,8 @@ def floor_of(delay_s: float, lags_s: Sequence[float], band_rel: float) -> dict[s
 
 
 DELAY_ERRORS = (-0.20, -0.10, 0.0, TRUE_DELAY_FACTOR - 1.0, 0.10, 0.20)
-# +-10 % gain error left out: the full 6 x 7 grid (235 runs) took ~20 min on the shared
-# 2-core host, beyond the ~15 min budget; the target's +-20 % gain edges and 0 stay in.
-GAIN_ERRORS = (-0.30, -0.20, 0.0, 0.20, 0.30)
-GRID_NOTE = (
-    "gain errors +-10 % left out of the sweep to keep the run within ~15 min wall on a shared "
-    "2-core host with 2 workers (the full 6 x 7 grid, 235 runs, was estimated at ~20 min from "
-    "a smoke run); the +-10 % delay x +-20 % gain target region is covered at its edges and "
-    "centre (12 points)"
-)
+GAIN_ERRORS = (-0.30, -0.20, -0.10, 0.0, 0.10, 0.20, 0.30)
+GRID_NOTE = "full grid: every delay error x every gain error, the step at each point"
 NOMINAL_POINT = (TRUE_DELAY_FACTOR - 1.0, 0.0)
 WORKERS = 2
 
@@ -1249,6 +1242,34 @@ def sweep_table(
     return out
 
 
+def _losses(
+    runs: list[Run], sweep: list[dict[str, Any]], scs: dict[str, Scenario], pid: str
+) -> list[dict[str, Any]]:
+    """The scenarios and sweep points where the shipped predictor does not beat row ``pid``
+    in both settling and IAE."""
+    pairs: list[tuple[dict[str, Any], dict[str, Any], dict[str, Any]]] = []
+    for scname in scs:
+        a = _find(runs, scname, "shipped_sp").metrics
+        pairs.append(({"scenario": scname}, a, _find(runs, scname, pid).metrics))
+    for p in sweep:
+        where = {"delay_error": p["delay_error"], "gain_error": p["gain_error"]}
+        pairs.append((where, p["shipped_sp"], p[pid]))
+    losses = []
+    for where, a, b in pairs:
+        s_ok, i_ok = _beats(a, b)
+        if not (s_ok and i_ok):
+            losses.append(
+                {
+                    **where,
+                    "settling": s_ok,
+                    "iae": i_ok,
+                    "shipped": {k: a[k] for k in ("settling_s", "iae_t_h_s")},
+                    pid: {k: b[k] for k in ("settling_s", "iae_t_h_s")},
+                }
+            )
+    return losses
+
+
 def targets(
     runs: list[Run], sweep: list[dict[str, Any]], scs: dict[str, Scenario]
 ) -> list[dict[str, Any]]:
@@ -1309,34 +1330,7 @@ def targets(
         t1["reason"] = "; ".join(parts)
     out.append(t1)
     # 2. shipped beats the fair PID (row 1) in settling and IAE, every scenario and the sweep
-    losses = []
-    for scname in scs:
-        a = _find(runs, scname, "shipped_sp").metrics
-        b = _find(runs, scname, "pid").metrics
-        s_ok, i_ok = _beats(a, b)
-        if not (s_ok and i_ok):
-            losses.append(
-                {
-                    "scenario": scname,
-                    "settling": s_ok,
-                    "iae": i_ok,
-                    "shipped": {k: a[k] for k in ("settling_s", "iae_t_h_s")},
-                    "pid": {k: b[k] for k in ("settling_s", "iae_t_h_s")},
-                }
-            )
-    for p in sweep:
-        s_ok, i_ok = _beats(p["shipped_sp"], p["pid"])
-        if not (s_ok and i_ok):
-            losses.append(
-                {
-                    "delay_error": p["delay_error"],
-                    "gain_error": p["gain_error"],
-                    "settling": s_ok,
-                    "iae": i_ok,
-                    "shipped": {k: p["shipped_sp"][k] for k in ("settling_s", "iae_t_h_s")},
-                    "pid": {k: p["pid"][k] for k in ("settling_s", "iae_t_h_s")},
-                }
-            )
+    losses = _losses(runs, sweep, scs, "pid")
     comparisons = len(scs) + len(sweep)
     t2: dict[str, Any] = {
         "name": "shipped_beats_fair_pid_in_settling_and_iae_in_every_scenario_and_the_sweep",
@@ -1348,6 +1342,12 @@ def targets(
         t2["reason"] = (
             f"{len(losses)} of {comparisons} comparisons not won in both settling and IAE"
         )
+    eq18_losses = _losses(runs, sweep, scs, "pid_eq18")
+    t2["measured"]["beside_against_pid_eq18"] = {
+        "note": "the same comparison against row 2 (reported, not part of the verdict)",
+        "won": comparisons - len(eq18_losses),
+        "lost": eq18_losses,
+    }
     out.append(t2)
     # 3. the paper's predictor reported beside the shipped one
     beside: dict[str, Any] = {}
