@@ -19,11 +19,13 @@ from gateway.control.smith import SmithInputs, SmithPredictor
 from gateway.errors import ControlError
 from gateway.sim.closedloop import (
     DiscreteFilter,
+    GainScheduledPidAdapter,
     LaggedPredictionAdapter,
     ReclaimAdapter,
     Sample,
     eq32_plant,
     first_order_lags,
+    gain_schedule_factor,
     run_closed_loop,
     with_params,
     without_predictor,
@@ -265,3 +267,73 @@ def test_shipped_controller_reaches_the_setpoint_on_the_simulator(cfg: SimGatewa
     assert tr.final.stop_hits == 0
     with pytest.raises(ControlError):  # 1/300 s is not a whole number of physics steps
         run_closed_loop(sim, _constant(0.0), None, rate_hz=300.0, duration_s=1.0, setpoint=_zero)
+
+
+def test_gain_schedule_factor_maps_the_cut_at_any_angle_to_the_design_angle(
+    cfg: SimGatewayConfig,
+) -> None:
+    nominal = NominalModel.from_config(cfg)
+    assert gain_schedule_factor(nominal, 45.0, 45.0) == 1.0
+    for angle in (-55.0, -20.0, 0.0, 16.0, 42.0, 60.0):
+        f = gain_schedule_factor(nominal, 45.0, angle)
+        # f k(theta) = k(45): the same slew speed cuts k(45) |omega| at the design angle.
+        assert f * nominal.rate_t_h(angle, 0.3) == pytest.approx(nominal.rate_t_h(45.0, 0.3))
+    # The cut is widest at the centre (delta(0) = d1) and narrows with |theta|: towards the
+    # centre the plant's gain rises, so the schedule lowers the controller's gain there.
+    assert gain_schedule_factor(nominal, 45.0, 0.0) < gain_schedule_factor(nominal, 45.0, 16.0)
+    assert gain_schedule_factor(nominal, 45.0, 16.0) < 1.0 < gain_schedule_factor(nominal, 45, 55)
+    assert gain_schedule_factor(nominal, 45.0, -30.0) == pytest.approx(
+        gain_schedule_factor(nominal, 45.0, 30.0)
+    )
+    with pytest.raises(ControlError):
+        gain_schedule_factor(nominal, 45.0, math.nan)
+
+
+def test_gain_scheduled_pid_inverts_k_theta_at_the_valve(cfg: SimGatewayConfig) -> None:
+    """Defining property: the scheduled PID commands ``f = k(45)/k(theta)`` times what the
+    plain PID commands on the same inputs, so the rate ``k(theta) |G i|`` the PID's output
+    makes is ``k(45) |G i|`` at every angle; MANUAL passes the manual current through and the
+    transfer to AUTO is bumpless; the valve limit holds; a Smith predictor is refused."""
+    base = ReclaimController(ReclaimParams.from_config(cfg))
+    smith = without_predictor(base.params.smith)
+    smith = replace(smith, pid=replace(smith.pid, setpoint_ramp_t_h_s=math.inf))
+    nominal = base.params.smith.nominal
+    h = smith.pid.period_s
+    limit = smith.pid.current_limit_ma
+    manual = -1.6
+
+    def run(
+        scheduled: bool, angle_of: Callable[[int], float], swing_t_h: float, auto_s: float = 0.0
+    ) -> np.ndarray:
+        adapter = ReclaimAdapter(
+            with_params(base, smith), auto_from_s=auto_s, manual_current_ma=manual
+        )
+        ctl = GainScheduledPidAdapter(adapter, nominal, 45.0) if scheduled else adapter
+        state = ctl.initial_state(angle_of(0))
+        rng = np.random.default_rng(7)
+        out = []
+        for k in range(round(40.0 / h)):
+            y = 2000.0 + swing_t_h * math.sin(0.02 * k) + float(rng.normal(0.0, 30.0))
+            state, u = ctl.step(state, Sample(k * h, 2000.0, y, angle_of(k), -0.4))
+            out.append(u)
+        return np.array(out)
+
+    def drifting(k: int) -> float:
+        return 50.0 - 30.0 * k * h / 40.0  # 50 -> 20 deg over the run
+
+    f = np.array([gain_schedule_factor(nominal, 45.0, drifting(k)) for k in range(2000)])
+    assert f.min() < 0.95 and f.max() > 1.0  # the schedule moves both ways
+    sched, plain = run(True, drifting, 300.0), run(False, drifting, 300.0)
+    assert np.max(np.abs(plain)) < limit / f.max()  # the clip does not act here
+    assert np.allclose(sched, f * plain, rtol=1e-12, atol=1e-12)
+    manual_ticks = round(2.0 / h)
+    with_manual = run(True, drifting, 300.0, auto_s=2.0)
+    # MANUAL: the manual current itself (after the slew limit's ramp from 0)
+    assert np.allclose(with_manual[manual_ticks // 2 : manual_ticks], manual)
+    assert abs(with_manual[manual_ticks] - manual) < 0.05  # bumpless into AUTO
+    assert np.max(np.abs(sched - plain)) > 0.05  # the schedule changed the command
+    assert np.array_equal(run(True, lambda k: 45.0, 300.0), run(False, lambda k: 45.0, 300.0))
+    # Driven hard into the limit the scaled current is still within it.
+    assert np.max(np.abs(run(True, lambda k: 60.0, 5000.0))) <= limit
+    with pytest.raises(ControlError):  # a Smith predictor carries k(theta) already
+        GainScheduledPidAdapter(ReclaimAdapter(base), nominal, 45.0)
