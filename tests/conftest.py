@@ -8,12 +8,18 @@ from collections.abc import Iterator
 
 import can
 import pytest
-from hypothesis import settings
 
-# Property tests check behaviour, not speed (speed targets live in bench/): no per-example
-# deadline, which a loaded CI machine would turn into a flaky failure.
-settings.register_profile("suite", deadline=None)
-settings.load_profile("suite")
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Property tests check behaviour, not speed (speed targets live in bench/): no
+    per-example deadline, which a loaded CI machine would turn into a flaky failure. Only where
+    hypothesis's plugin is loaded (the hil run in a slow guest leaves it out)."""
+    if config.pluginmanager.has_plugin("hypothesispytest"):
+        from hypothesis import settings
+
+        settings.register_profile("suite", deadline=None)
+        settings.load_profile("suite")
+
 
 _open_buses: set[int] = set()
 _orig_init = can.BusABC.__init__
