@@ -16,7 +16,9 @@ Baseline, measured in the same run on the same files: the config loader this cha
 ``check-config`` ran. A case counts as mishandled by the baseline when it is accepted, raises
 anything but its ConfigError, or takes longer than the timeout.
 
-Writes ``logs/bench/reliability_configs.json``. Target: 0 mishandled of >= 70 tried.
+Writes ``logs/bench/reliability_configs.json`` (every case) and its summary as the ``configs``
+section of ``logs/bench/reliability.json`` (beside the attack scenarios of
+:mod:`bench.reliability`). Target: 0 mishandled of >= 70 tried.
 """
 
 from __future__ import annotations
@@ -35,10 +37,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from bench.reliability import write_sections
 from tests.hostile_configs import Case, cases, controls
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "logs" / "bench" / "reliability_configs.json"
+RELIABILITY_OUT = ROOT / "logs" / "bench" / "reliability.json"
 TARGET_MIN_TRIED = 70
 #: Address-space limit of a baseline process, in bytes: the old loader's repr() of an alias bomb
 #: grows by gigabytes; on a shared machine it stops at a MemoryError (counted as mishandled).
@@ -194,6 +198,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout-s", type=float, default=30.0, help="per process, in s")
     parser.add_argument("--only", nargs="*", default=None, help="case names (default: all)")
     parser.add_argument("--out", type=Path, default=OUT)
+    parser.add_argument(
+        "--reliability-out",
+        type=Path,
+        default=RELIABILITY_OUT,
+        help="also write the summary as the 'configs' section of this file",
+    )
     args = parser.parse_args(argv)
 
     is_root = hasattr(os, "geteuid") and os.geteuid() == 0
@@ -280,6 +290,20 @@ def main(argv: list[str] | None = None) -> int:
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    if args.reliability_out is not None:
+        # the count of issue 9's done-when, beside the attack scenarios (per-case detail stays
+        # in args.out)
+        write_sections(
+            {
+                "configs": {
+                    **{k: v for k, v in result.items() if k != "cases"},
+                    "detail": str(args.out.relative_to(ROOT))
+                    if args.out.is_relative_to(ROOT)
+                    else str(args.out),
+                }
+            },
+            args.reliability_out,
+        )
     b = result["baseline"]
     print(
         f"hostile configs: {summary['tried']} tried, {summary['mishandled']} mishandled "
