@@ -49,14 +49,14 @@ async def main(directory: Path) -> dict[str, float]:
     from asyncua import Client, ua
     from asyncua.crypto.security_policies import SecurityPolicyAes256Sha256RsaPss
 
-    from gateway.config import load_config, parse_config
     from gateway.face.auth import hash_password
     from gateway.face.opcua import OBJECT_NAMES
     from gateway.face.pki import make_certificate, write_private
     from gateway.face.service import Face
+    from gateway.sim.composed import load_sim_config, parse_sim_config
 
     logging.basicConfig(level=logging.ERROR)
-    shipped = load_config()
+    shipped = load_sim_config()  # config/reclaimer.yaml carries the simulated plant's section
     data = shipped.model_dump(mode="json")
     password = "bench-password"
     data["face"] = {
@@ -71,7 +71,7 @@ async def main(directory: Path) -> dict[str, float]:
         "prometheus": {"port": 0},
     }
     data["bus"]["channel"] = "bench-face"
-    cfg = parse_config(data, base_dir=shipped.base_dir)
+    cfg = parse_sim_config(data, base_dir=shipped.base_dir)
     der, key = make_certificate("bench client", "urn:bench:client", server=False, days=2)
     (directory / "client").mkdir(parents=True, exist_ok=True)
     (directory / "client" / "c.der").write_bytes(der)
