@@ -909,12 +909,13 @@ def _pid_spec(
     )
 
 
-def build_specs(
-    cfg: SimGatewayConfig, shipped: ReclaimController, truth: Truth
-) -> dict[str, ControllerSpec]:
-    """Tune and build the five rows (see the module docstring)."""
+def build_pid_specs(cfg: SimGatewayConfig, ship: SmithParams) -> dict[str, ControllerSpec]:
+    """Tune and build rows 1 (``pid``) and 2 (``pid_eq18``): the gain-scheduled PID without
+    predictor, ITAE-tuned on the nominal model of ``cfg`` with the measurement lag of ``ship``
+    and the nominal delay at ``THETA_OP_DEG``, row 2 also under ``controller.design_margin``
+    over +-``controller.design_delay_mismatch_s`` (s). The other benchmarks reuse it (the belt
+    benchmark's PID baselines)."""
     nominal = NominalModel.from_config(cfg)
-    ship = shipped.params.smith
     lag = ship.measurement_lag_s
     dT = float(cfg.controller.design_delay_mismatch_s)
     margin = float(cfg.controller.design_margin)
@@ -930,9 +931,7 @@ def build_specs(
             flush=True,
         )
         tunings[name] = t
-    primary = robust_check_pid(ship.pid, nominal, THETA_OP_DEG, dT, measurement_lag_s=lag)
-    paper = replace(ship, gain_adaptation_s=0.0, delay_adaptation_range_s=0.0, belt_length_m=0.0)
-    specs = {
+    return {
         "pid": _pid_spec(
             "pid",
             1,
@@ -951,42 +950,20 @@ def build_specs(
             ship,
             tunings["pid_eq18"],
         ),
-        "paper_sp": ControllerSpec(
-            name="paper_sp",
-            row=3,
-            description="the paper's Smith predictor: fixed nominal model (with the 0.7 s "
-            "lag), time-based nominal delay, no gain or delay adaptation, the shipped robust "
-            "primary",
-            smith=paper,
-            scheduled=False,
-            lags=(),
-            robust=primary,
-            info={**_pid_info(ship.pid), "measurement_lag_s": lag},
-        ),
-        "shipped_sp": ControllerSpec(
-            name="shipped_sp",
-            row=4,
-            description="the shipped predictor as the daemon runs it: distance-based delay "
-            "line with the belt-length trim, gain adaptation, the robust primary",
-            smith=ship,
-            scheduled=False,
-            lags=(),
-            robust=primary,
-            info={
-                **_pid_info(ship.pid),
-                "measurement_lag_s": lag,
-                "gain_adaptation_s": ship.gain_adaptation_s,
-                "delay_adaptation_range_s": ship.delay_adaptation_range_s,
-                "belt_length_m": ship.belt_length_m,
-            },
-        ),
-        "ideal_sp": ideal_spec(ship, truth),
     }
-    # Noise -> current of each row on its nominal linear loop (the PIDs: the delayed, lagged
-    # plant; the predictors: the primary around the undelayed model it predicts with).
+
+
+def add_noise_to_current(
+    specs: dict[str, ControllerSpec], nominal: NominalModel, ship: SmithParams
+) -> None:
+    """Write ``noise_to_current_ma_per_t_h`` (mA per t/h, the l2 gain from measurement noise
+    to the current) into each spec's info, on its nominal linear loop: the scheduled PIDs on
+    the delayed, lagged plant; the predictors on the primary around the undelayed model it
+    predicts with."""
     from gateway.control.design import plant_polynomials
 
     rate = 1.0 / ship.pid.period_s
+    lag = ship.measurement_lag_s
     pid_plant = with_lag(*delayed_plant(nominal, rate, THETA_OP_DEG, nominal.delay_s), lag, rate)
     undelayed = plant_polynomials(nominal, rate, THETA_OP_DEG)
     for spec in specs.values():
@@ -995,6 +972,54 @@ def build_specs(
         spec.info["noise_to_current_ma_per_t_h"] = round(
             noise_to_current_gain(loop_polynomials(params, *plant)), 7
         )
+
+
+def build_specs(
+    cfg: SimGatewayConfig, shipped: ReclaimController, truth: Truth
+) -> dict[str, ControllerSpec]:
+    """Tune and build the five rows (see the module docstring)."""
+    nominal = NominalModel.from_config(cfg)
+    ship = shipped.params.smith
+    lag = ship.measurement_lag_s
+    dT = float(cfg.controller.design_delay_mismatch_s)
+    specs = build_pid_specs(cfg, ship)
+    primary = robust_check_pid(ship.pid, nominal, THETA_OP_DEG, dT, measurement_lag_s=lag)
+    paper = replace(ship, gain_adaptation_s=0.0, delay_adaptation_range_s=0.0, belt_length_m=0.0)
+    specs.update(
+        {
+            "paper_sp": ControllerSpec(
+                name="paper_sp",
+                row=3,
+                description="the paper's Smith predictor: fixed nominal model (with the 0.7 s "
+                "lag), time-based nominal delay, no gain or delay adaptation, the shipped robust "
+                "primary",
+                smith=paper,
+                scheduled=False,
+                lags=(),
+                robust=primary,
+                info={**_pid_info(ship.pid), "measurement_lag_s": lag},
+            ),
+            "shipped_sp": ControllerSpec(
+                name="shipped_sp",
+                row=4,
+                description="the shipped predictor as the daemon runs it: distance-based delay "
+                "line with the belt-length trim, gain adaptation, the robust primary",
+                smith=ship,
+                scheduled=False,
+                lags=(),
+                robust=primary,
+                info={
+                    **_pid_info(ship.pid),
+                    "measurement_lag_s": lag,
+                    "gain_adaptation_s": ship.gain_adaptation_s,
+                    "delay_adaptation_range_s": ship.delay_adaptation_range_s,
+                    "belt_length_m": ship.belt_length_m,
+                },
+            ),
+            "ideal_sp": ideal_spec(ship, truth),
+        }
+    )
+    add_noise_to_current(specs, nominal, ship)
     return specs
 
 
