@@ -15,31 +15,39 @@ speed), so the belt-length trim has something to learn. Scenarios (homogeneous p
 * ``speed_lost``: as ``steps``, but the belt scale's speed is missing from 40 to 55 s
   (the distance-based line falls back to the time-based one with an alarm).
 
-Controllers (all with the shipped primary and limits, the shipped sequencer):
-``distance_sp``: the shipped predictor, distance-based delay line with the belt-length trim
-and gain adaptation; ``time_sp``: the same predictor with the time-based line and its online
-delay estimate (+-2 s), i.e. the predictor before the belt speed was used; ``pid``: the same-run
-baseline, a PID without predictor tuned here for minimum ITAE with <= 10 % overshoot on the
-nominal model *with* the 0.7 s measurement lag and the nominal delay at 45 deg (no angle
-schedule: see the README's limits). The pure delay is the hard floor of any settling time.
+Controllers (all with the shipped limits and sequencer; the predictors with the shipped
+primary): ``distance_sp``: the shipped predictor, distance-based delay line with the belt-length
+trim and gain adaptation; ``time_sp``: the same predictor with the time-based line and its
+online delay estimate (+-2 s), i.e. the predictor before the belt speed was used; ``pid`` and
+``pid_eq18``: the fair comparison's rows 1 and 2 (:func:`bench.control.build_pid_specs`, the
+same tuner and the same plant knowledge): a PID without predictor, ITAE-tuned with <= 10 %
+overshoot on the nominal model with the 0.7 s measurement lag and the nominal delay at 45 deg,
+gain-scheduled on the measured angle with k(theta)
+(:class:`~gateway.sim.closedloop.GainScheduledPidAdapter`); row 2 also under Eq 18
+(``max|T Delta| <= controller.design_margin`` over +-``design_delay_mismatch_s``). Neither PID
+uses the belt speed: the true delay they meet (6.55-10.9 s) is -16..+40 % off the nominal
+7.8 s, far beyond the +-0.39 s row 2's bound covers. The pure delay is the hard floor of the
+*scale's* settling.
 
 Metrics on the noise-free *cut* rate (the reclaiming rate the set-point is for; at a changing
 belt speed the scale's rate differs from it while a belt length passes): 2 % settling after
 each set-point step (null if it does not settle before the next event), IAE against the
 set-point from 10 s, the largest error from then on, and ``stable``: over the last 20 s the
-cut rate's peak-to-peak <= 10 % of the set-point. The runs are short (the 1 ms nonlinear
-simulator is the cost) and use two worker processes.
+cut rate's peak-to-peak <= 10 % of the set-point. Beside them, ``delivered``: the IAE and the
+tail's peak-to-peak of the noise-free rate at the scale, which is what the speed-blind
+controllers (``time_sp``, the PIDs) regulate; under the drift no controller can hold both
+constant. The runs are short and use two worker processes.
 
 Also the delay line's cost per tick at 1 kHz with a 30 s delay (30 000 samples): the ring
 buffer against the tuple-copying line it replaced (same run).
 
-Run: ``python -m bench.control_belt`` (about 3 minutes on 2 idle cores).
+Run: ``python -m bench.control_belt`` (the wall time is in the JSON: about 80 s on the shared
+2-core host, of which about 65 s are the two PID tunings).
 """
 
 from __future__ import annotations
 
 import json
-import math
 import platform
 import time
 from collections.abc import Callable
@@ -51,20 +59,24 @@ import numpy as np
 
 from bench.control import (
     TRUE_DELAY_FACTOR,
+    ControllerSpec,
     Setpoint,
+    _pid_info,
+    _robust_info,
     _variant,
-    tune_pid_without_predictor,
+    add_noise_to_current,
+    build_pid_specs,
+    make_step,
 )
 from gateway.control.model import DelaySpec, NominalModel, delay_line_init, delay_line_step
 from gateway.control.reclaim import ReclaimController, ReclaimParams
 from gateway.control.smith import SmithParams
-from gateway.sim.closedloop import ClosedLoopTrace, ReclaimAdapter, run_closed_loop, with_params
+from gateway.sim.closedloop import ClosedLoopTrace, run_closed_loop
 from gateway.sim.composed import SimGatewayConfig, load_sim_config
 from gateway.sim.plant import SimulatedReclaimer
 
 OUT_JSON = Path("logs/bench/control_belt.json")
 OUT_PNG = Path("logs/bench/control_belt.png")
-THETA_OP_DEG = 45.0
 BAND = 0.02
 TAIL_S = 20.0
 DURATION_S = 100.0
@@ -75,7 +87,8 @@ SP_WINDOWS = ((25.0, 60.0, R1), (70.0, DURATION_S, R0))
 STEPS_PROFILE = ((10.0, 1.0), (10.0, 0.75), (60.0, 0.75), (60.0, 1.25))
 SPEED_LOST = (40.0, 55.0)
 DRIFT_PERIOD_S = 60.0
-CONTROLLERS = ("distance_sp", "time_sp", "pid")
+CONTROLLERS = ("distance_sp", "time_sp", "pid", "pid_eq18")
+PIDS = ("pid", "pid_eq18")
 
 
 def scenario_config(cfg: SimGatewayConfig, name: str) -> SimGatewayConfig:
@@ -96,30 +109,45 @@ def scenario_config(cfg: SimGatewayConfig, name: str) -> SimGatewayConfig:
     return _variant(cfg, edit)
 
 
-def controllers(cfg: SimGatewayConfig) -> tuple[dict[str, SmithParams], dict[str, Any]]:
-    """The three controllers' parameters and the PID tuning record."""
+def controllers(cfg: SimGatewayConfig) -> dict[str, ControllerSpec]:
+    """The four controllers: the two predictors and bench/control.py's rows 1 and 2 (tuned and
+    built by :func:`bench.control.build_pid_specs`, the same tuner and the same plant
+    knowledge as the fair comparison)."""
     shipped = SmithParams.from_config(cfg)
     time_based = replace(shipped, belt_length_m=0.0)
-    tuning = tune_pid_without_predictor(
-        NominalModel.from_config(cfg),
-        shipped.pid,
-        THETA_OP_DEG,
-        lag_s=float(cfg.plant.measurement_lag_s),
-    )
-    from gateway.sim.closedloop import without_predictor
-
-    pid = without_predictor(replace(time_based, pid=tuning.params))
-    g = tuning.params.gains
     info = {
-        "kp_ma_per_t_h": g.kp_ma_per_t_h,
-        "ki_ma_per_t_h_s": g.ki_ma_per_t_h_s,
-        "kd_ma_s_per_t_h": g.kd_ma_s_per_t_h,
-        "derivative_filter_s": g.derivative_filter_s,
-        "nominal_overshoot": round(tuning.step.overshoot, 4),
-        "nominal_settling_s": round(tuning.step.settling_s, 2),
-        "tuning_wall_s": round(tuning.wall_s, 1),
+        **_pid_info(shipped.pid),
+        "measurement_lag_s": shipped.measurement_lag_s,
+        "gain_adaptation_s": shipped.gain_adaptation_s,
+        "delay_adaptation_range_s": shipped.delay_adaptation_range_s,
     }
-    return {"distance_sp": shipped, "time_sp": time_based, "pid": pid}, info
+    specs = {
+        "distance_sp": ControllerSpec(
+            name="distance_sp",
+            row=4,
+            description="the shipped predictor: distance-based delay line with the belt-length "
+            "trim, gain adaptation, the robust primary",
+            smith=shipped,
+            scheduled=False,
+            lags=(),
+            robust=None,
+            info={**info, "belt_length_m": shipped.belt_length_m},
+        ),
+        "time_sp": ControllerSpec(
+            name="time_sp",
+            row=0,
+            description="the same predictor with the time-based delay line and its online "
+            "delay estimate (the predictor before the belt speed was used)",
+            smith=time_based,
+            scheduled=False,
+            lags=(),
+            robust=None,
+            info={**info, "belt_length_m": 0.0},
+        ),
+        **build_pid_specs(cfg, shipped),
+    }
+    add_noise_to_current(specs, NominalModel.from_config(cfg), shipped)
+    return specs
 
 
 def _settling(t: np.ndarray, y: np.ndarray, target: float) -> float | None:
@@ -132,7 +160,10 @@ def _settling(t: np.ndarray, y: np.ndarray, target: float) -> float | None:
 
 
 def metrics(tr: ClosedLoopTrace, rate_hz: float) -> dict[str, Any]:
-    """Settling per set-point step, IAE, peak deviations, stability of the cut rate."""
+    """Settling per set-point step, IAE, peak deviations, stability of the cut rate; and, as
+    ``delivered``, the IAE and the tail's peak-to-peak of the noise-free rate at the scale
+    (what a speed-blind controller regulates: at a changing belt speed it differs from the
+    cut rate by ``v_now / v_cut``)."""
     t, y, r = tr.t_s, tr.cut_rate_t_h, tr.setpoint_t_h
     h = 1.0 / rate_hz
     settle = []
@@ -143,32 +174,39 @@ def metrics(tr: ClosedLoopTrace, rate_hz: float) -> dict[str, Any]:
     sel = t >= IAE_FROM_S
     tail = t >= t[-1] - TAIL_S
     ptp = float(np.ptp(y[tail]))
+    q = tr.rate_t_h
     return {
         "settling_s": settle,
         "iae_t_h_s": round(float(np.sum(np.abs(r[sel] - y[sel])) * h), 1),
         "max_abs_error_t_h": round(float(np.max(np.abs(r[sel] - y[sel]))), 1),
         "tail_ptp_t_h": round(ptp, 1),
         "stable": bool(ptp <= 0.10 * abs(r[-1])),
+        "delivered": {
+            "iae_t_h_s": round(float(np.sum(np.abs(r[sel] - q[sel])) * h), 1),
+            "tail_ptp_t_h": round(float(np.ptp(q[tail])), 1),
+        },
     }
 
 
 def run(
-    cfg: SimGatewayConfig, smith: SmithParams, scenario: str
+    cfg: SimGatewayConfig, spec: ControllerSpec, scenario: str
 ) -> tuple[ClosedLoopTrace, dict[str, Any]]:
-    """One closed-loop run."""
+    """One closed-loop run of controller ``spec`` in ``scenario`` (the set-point ramp limiter
+    off, so that a step is a step; the PIDs gain-scheduled on the measured angle)."""
     scfg = scenario_config(cfg, scenario)
     sim = SimulatedReclaimer(scfg.sim)
     base = ReclaimController(ReclaimParams.from_config(scfg))
-    smith = replace(smith, pid=replace(smith.pid, setpoint_ramp_t_h_s=math.inf))
-    adapter = ReclaimAdapter(with_params(base, smith), auto_from_s=2.0, manual_current_ma=-1.6)
+    step, state = make_step(
+        spec, base, auto_from_s=2.0, manual_current_ma=-1.6, ramp_limit=False, angle_deg=57.0
+    )
     valid: Callable[[float], bool] | None = None
     if scenario == "speed_lost":
         valid = lambda t: not (SPEED_LOST[0] <= t < SPEED_LOST[1])  # noqa: E731
     rate = cfg.loop.rate_hz
     _, tr = run_closed_loop(
         sim,
-        adapter.step,
-        adapter.initial_state(57.0),
+        step,
+        state,
         rate_hz=rate,
         duration_s=DURATION_S,
         setpoint=Setpoint(SP_STEPS),
@@ -213,12 +251,12 @@ def plot(traces: dict[tuple[str, str], ClosedLoopTrace], path: Path) -> None:
 
     scen = sorted({s for s, _ in traces})
     fig, axes = plt.subplots(2, len(scen), figsize=(5.5 * len(scen), 7), sharex=True)
-    colours = {"distance_sp": "C2", "time_sp": "C1", "pid": "C0"}
+    colours = {"distance_sp": "C2", "time_sp": "C1", "pid": "C0", "pid_eq18": "C4"}
     for i, s in enumerate(scen):
         ax, ax2 = axes[0][i], axes[1][i]
         for c in CONTROLLERS:
             tr = traces[(s, c)]
-            ax.plot(tr.t_s, tr.cut_rate_t_h, colours[c], lw=0.9, label=c)
+            ax.plot(tr.t_s, tr.cut_rate_t_h, colours[c], lw=0.9 if c != "pid" else 0.6, label=c)
         tr0 = traces[(s, CONTROLLERS[0])]
         ax.plot(tr0.t_s, tr0.setpoint_t_h, "k--", lw=0.8, label="set-point")
         ax.set_title(s)
@@ -236,11 +274,53 @@ def plot(traces: dict[tuple[str, str], ClosedLoopTrace], path: Path) -> None:
     plt.close(fig)
 
 
+def comparison_target(scenario: str, res: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The three-way target of ``scenario``: the distance-based predictor settles after every
+    set-point step, is stable, and has a lower IAE than the time-based predictor and than
+    *each* PID row (rows 1 and 2 of the fair comparison); the reason names every part that
+    fails."""
+    d = res["distance_sp"]
+    failed = []
+    if any(s is None for s in d["settling_s"]):
+        failed.append(f"distance_sp does not settle after every step ({d['settling_s']})")
+    if not d["stable"]:
+        failed.append(f"distance_sp not stable (tail p-p {d['tail_ptp_t_h']} t/h)")
+    for c in CONTROLLERS[1:]:
+        if not d["iae_t_h_s"] < res[c]["iae_t_h_s"]:
+            failed.append(f"IAE {d['iae_t_h_s']} not below {c}'s {res[c]['iae_t_h_s']}")
+    best_pid = min(PIDS, key=lambda c: res[c]["iae_t_h_s"])
+    return {
+        "target": f"{scenario}: the distance-based predictor settles after every set-point "
+        "step, is stable, and has a lower IAE than the time-based predictor and than each "
+        "fair PID (rows 1 and 2)",
+        "measured": {
+            c: {
+                "settling_s": res[c]["settling_s"],
+                "iae_t_h_s": res[c]["iae_t_h_s"],
+                "stable": res[c]["stable"],
+                "tail_ptp_t_h": res[c]["tail_ptp_t_h"],
+                "delivered": res[c]["delivered"],
+            }
+            for c in CONTROLLERS
+        },
+        "best_pid_by_iae": best_pid,
+        **{
+            f"iae_ratio_to_{c}": round(d["iae_t_h_s"] / res[c]["iae_t_h_s"], 3)
+            for c in CONTROLLERS[1:]
+        },
+        "time_sp_unstable_where_distance_stable": bool(
+            d["stable"] and not res["time_sp"]["stable"]
+        ),
+        "verdict": "fail" if failed else "pass",
+        "reason": "; ".join(failed) if failed else "",
+    }
+
+
 def main() -> None:
     """Run the benchmark and write the JSON and the figure."""
     t_wall = time.perf_counter()
     cfg = load_sim_config(Path("config/reclaimer.yaml"))
-    specs, pid_info = controllers(cfg)
+    specs = controllers(cfg)
     results: dict[str, dict[str, Any]] = {}
     traces: dict[tuple[str, str], ClosedLoopTrace] = {}
     jobs = [
@@ -257,32 +337,10 @@ def main() -> None:
         traces[(scenario, name)] = tr
         results.setdefault(scenario, {})[name] = m
         print(f"  {scenario} {name}: {m}", flush=True)
-    for name in ("time_sp", "pid"):  # the speed-lost panel shows them from the steps run
+    for name in CONTROLLERS[1:]:  # the speed-lost panel shows them from the steps run
         traces[("speed_lost", name)] = traces[("steps", name)]
     floor = TRUE_DELAY_FACTOR * cfg.plant.delay_s
-    targets = []
-    for scenario in ("steps", "drift"):
-        d, ts, pid = (results[scenario][c] for c in CONTROLLERS)
-        settles = all(s is not None for s in d["settling_s"])
-        ok = settles and d["stable"] and d["iae_t_h_s"] < min(ts["iae_t_h_s"], pid["iae_t_h_s"])
-        targets.append(
-            {
-                "target": f"{scenario}: the distance-based predictor settles after every "
-                "set-point step, is stable, and has a lower IAE than the time-based predictor "
-                "and the PID",
-                "measured": {
-                    c: {
-                        "settling_s": results[scenario][c]["settling_s"],
-                        "iae_t_h_s": results[scenario][c]["iae_t_h_s"],
-                        "stable": results[scenario][c]["stable"],
-                    }
-                    for c in CONTROLLERS
-                },
-                "iae_ratio_to_time_sp": round(d["iae_t_h_s"] / ts["iae_t_h_s"], 3),
-                "iae_ratio_to_pid": round(d["iae_t_h_s"] / pid["iae_t_h_s"], 3),
-                "verdict": "pass" if ok else "fail",
-            }
-        )
+    targets = [comparison_target(scenario, results[scenario]) for scenario in ("steps", "drift")]
     lost = results["speed_lost"]["distance_sp"]
     targets.append(
         {
@@ -318,7 +376,23 @@ def main() -> None:
             "first_step_belt_0.75x": round(floor / 0.75, 2),
             "second_step_belt_1.25x": round(floor / 1.25, 2),
         },
-        "pid_tuning": pid_info,
+        "controllers": {
+            name: {
+                "description": spec.description,
+                **spec.info,
+                **(
+                    {"eq18_shipped_uncertainty": _robust_info(spec.robust)}
+                    if spec.robust is not None
+                    else {}
+                ),
+            }
+            for name, spec in specs.items()
+        },
+        "pid_note": "pid and pid_eq18 are bench/control.py's rows 1 and 2 (build_pid_specs: "
+        "the same tuner, the nominal model with the measurement lag, the nominal delay at "
+        "45 deg, gain-scheduled on the measured angle with k(theta)); they do not use the "
+        "belt speed, so the delay they meet here (6.55-10.9 s true) is outside the "
+        "+-design_delay_mismatch_s that pid_eq18's Eq 18 bound covers",
         "results": results,
         "targets": targets,
         "figure": str(OUT_PNG),
