@@ -41,7 +41,7 @@ constant. The runs are short and use two worker processes.
 Also the delay line's cost per tick at 1 kHz with a 30 s delay (30 000 samples): the ring
 buffer against the tuple-copying line it replaced (same run).
 
-Run: ``python -m bench.control_belt`` (the wall time is in the JSON: about 80 s on the shared
+Run: ``python -m bench.control_belt`` (the wall time is in the JSON: about 85 s on the shared
 2-core host, of which about 65 s are the two PID tunings).
 """
 
