@@ -469,6 +469,10 @@ def bare_loop(clock: MonotonicClock, start_ns: int, period_ns: int, ticks: int) 
     return lateness
 
 
+CLOSE_TIMEOUT_S = 60.0
+"""How long the face helper may take to disconnect its client and stop, in s."""
+
+
 class FaceHelper:
     """The face and its 10 Hz client in another process (:mod:`bench._face_helper`), running
     only during the face-on segments: SIGSTOP'd otherwise, so it costs the others nothing."""
@@ -476,10 +480,13 @@ class FaceHelper:
     def __init__(self, directory: Path) -> None:
         directory = directory.resolve()  # config paths resolve against config/ otherwise
         directory.mkdir(parents=True, exist_ok=True)
+        self.stderr_path = directory / "stderr.log"
+        self._stderr = self.stderr_path.open("w", encoding="utf-8")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "bench._face_helper", str(directory)],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
+            stderr=self._stderr,
             text=True,
         )
         assert self.proc.stdout is not None
@@ -503,19 +510,26 @@ class FaceHelper:
             self.proc.send_signal(signal.SIGCONT if running else signal.SIGSTOP)
             self.running = running
 
-    def close(self) -> dict[str, float]:
-        """End the helper; its counters (reads, errors, frames)."""
+    def close(self) -> dict[str, float | str]:
+        """End the helper; its counters (reads, errors, frames), or ``error`` with the reason
+        (and the tail of its stderr) when it printed none."""
         self.set_running(True)
-        assert self.proc.stdin is not None and self.proc.stdout is not None
-        self.proc.stdin.close()
-        try:
-            out = self.proc.stdout.read()
-            self.proc.wait(timeout=30)
+        stats: dict[str, float | str] = {}
+        try:  # communicate() closes the helper's stdin: its signal to stop
+            out, _ = self.proc.communicate(timeout=CLOSE_TIMEOUT_S)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            return {}
-        lines = [ln for ln in out.splitlines() if ln.startswith("{")]
-        stats: dict[str, float] = json.loads(lines[-1]) if lines else {}
+            out, _ = self.proc.communicate()
+            stats["error"] = f"did not finish within {CLOSE_TIMEOUT_S:g} s of its stdin closing"
+        self._stderr.close()
+        lines = [ln for ln in (out or "").splitlines() if ln.startswith("{")]
+        if lines:
+            stats.update(json.loads(lines[-1]))
+        else:
+            stats.setdefault("error", f"exit {self.proc.returncode}, no counters printed")
+        if "error" in stats:
+            tail = self.stderr_path.read_text(encoding="utf-8", errors="replace")[-600:]
+            stats["stderr_tail"] = tail
         return stats
 
 
@@ -778,7 +792,7 @@ def run_benchmark(
             cfgs = [c for c in cfgs if c.face is None]
     witnesses = start_witnesses(grid, out.parent)
     t0 = time.monotonic()
-    face_stats: dict[str, float] = {}
+    face_stats: dict[str, float | str] = {}
     try:
         for r in range(rounds):
             order = cfgs[r % len(cfgs) :] + cfgs[: r % len(cfgs)]
@@ -880,7 +894,7 @@ def run_benchmark(
 
 
 def _face_report(
-    results: dict[str, dict[str, object]], helper: dict[str, float], error: str | None
+    results: dict[str, dict[str, object]], helper: dict[str, float | str], error: str | None
 ) -> dict[str, object]:
     """Face on vs face off, same run: gateway loop p99 lateness ratio against the target."""
     target = (
@@ -902,7 +916,15 @@ def _face_report(
     out["met"] = bool(out["met_stall_free"]) and bool(out["met_all_ticks"])
     reads = helper.get("client_reads")
     on_s = helper.get("face_on_wall_s")
-    out["client_reads_per_s_while_on"] = reads / on_s if reads and on_s else None
+    out["client_reads_per_s_while_on"] = (
+        reads / on_s
+        if isinstance(reads, float) and isinstance(on_s, float) and reads and on_s
+        else None
+    )
+    if "error" in helper or not reads:
+        # without the client's counters the face-on load is unproven: no verdict
+        out["met"] = False
+        out["reason"] = f"the face helper's client reads are unknown: {helper.get('error')}"
     out["helper"] = helper
     out["setup"] = (
         "face and client in one helper process (OPC UA Aes256Sha256RsaPss SignAndEncrypt, "
