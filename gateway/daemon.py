@@ -239,6 +239,7 @@ class Gateway:
             self._record_rx if recorder is not None else None,
             e2e_max_delta=cfg.safety.e2e_max_delta_counter,
             late_after_s=late_after,
+            plc_rate_window_s=cfg.safety.plc_rate_window_s,
         )
         self._rx_overflows_reported = 0
         self._rx_overflow_next_s = -math.inf

@@ -114,6 +114,13 @@ class PlcTraffic:
         e2e_errors: frames failing the E2E check: wrong CRC or length, repeated counter, or a
             counter jump beyond the tolerance (see :mod:`drivers.e2e`).
         last_e2e_error: the latest of those, in words.
+        window_frames_peak: not cumulative: the most PLC command frames whose receive times
+            (kernel stamps where the bus has them, in the loop clock) lie within one rate
+            window (``safety.plc_rate_window_s``), over the windows ending at each frame
+            received since the previous snapshot and the one ending at this snapshot; 0 if
+            none. Timed by the stamps, a burst of frames that waited in the socket's queue (a
+            stalled receive thread) counts at its true rate, and a second sender stays seen
+            for one window after its last frame, also on ticks without a PLC frame.
     """
 
     frames: int = 0
@@ -122,6 +129,7 @@ class PlcTraffic:
     stop_frames: int = 0
     e2e_errors: int = 0
     last_e2e_error: str | None = None
+    window_frames_peak: int = 0
 
 
 @dataclass(frozen=True, slots=True)

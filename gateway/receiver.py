@@ -28,6 +28,7 @@ import logging
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import replace
 from typing import Any
@@ -67,6 +68,8 @@ class Receiver:
             tests with the loop clock.
         late_after_s: staleness limit per device, in s:
             a frame older than its limit when read is counted in ``BusHealth.late``.
+        plc_rate_window_s: window of the PLC frame-rate count
+            (``safety.plc_rate_window_s``), in s: see ``PlcTraffic.window_frames_peak``.
     """
 
     def __init__(
@@ -78,6 +81,7 @@ class Receiver:
         e2e_max_delta: int = 2,
         wall_s: Callable[[], float] = time.time,
         late_after_s: Mapping[Device, float] | None = None,
+        plc_rate_window_s: float = 1.0,
     ) -> None:
         self._codecs = codecs
         self._now_s = now_s
@@ -96,6 +100,8 @@ class Receiver:
         self._hb_route = {Device.heartbeat(n): n for n in HEARTBEAT_NODES}
         self._plc_traffic = PlcTraffic()
         self._plc_e2e = e2e.E2EState()
+        self._plc_rate_window_s = plc_rate_window_s
+        self._plc_rx_window: deque[float] = deque()
         self._e2e_max_delta = e2e_max_delta
         self._nmt_lost: dict[str, int] = {n: 0 for n in HEARTBEAT_NODES}
 
@@ -177,9 +183,12 @@ class Receiver:
         E2E counter check, and the slot only from a frame that passes it."""
         t = self._plc_traffic
         estop_bit, _ = self._codecs.plc_command.raw_stop_bits(msg)
+        self._plc_rx_window.append(now)
+        in_window = self._plc_window_count(now)
         t = replace(
             t,
             frames=t.frames + 1,
+            window_frames_peak=max(t.window_frames_peak, in_window),
             estop_frames=t.estop_frames + int(estop_bit),
             last_estop_rx_s=now if estop_bit else t.last_estop_rx_s,
         )
@@ -199,6 +208,15 @@ class Receiver:
             self._plc = self._plc.invalidated(reading)
             t = replace(t, e2e_errors=t.e2e_errors + 1, last_e2e_error=reading.reason)
         self._plc_traffic = t
+
+    def _plc_window_count(self, until: float) -> int:
+        """PLC command frames received within the rate window ending at ``until`` (loop
+        clock, s), forgetting older ones (lock held). Receive times only grow: one socket
+        delivers its frames in kernel-stamp order."""
+        window = self._plc_rx_window
+        while window and window[0] <= until - self._plc_rate_window_s:
+            window.popleft()
+        return len(window)
 
     def _drain_backlog(self, msg: can.Message) -> None:
         name, reading = self._codecs.decode(msg) if not msg.is_error_frame else (Device.ERROR, None)
@@ -239,6 +257,11 @@ class Receiver:
         """
         now = self._now_s()
         with self._lock:
+            traffic = self._plc_traffic
+            in_window = self._plc_window_count(now)
+            if in_window > traffic.window_frames_peak:
+                # no new frame, or fewer: the window ending now still holds these
+                traffic = replace(traffic, window_frames_peak=in_window)
             snap = Snapshot(
                 now_s=now,
                 encoder=self._encoder,
@@ -247,13 +270,15 @@ class Receiver:
                 plc=self._plc,
                 heartbeats=dict(self._heartbeats),
                 health=self._health,
-                plc_traffic=self._plc_traffic,
+                plc_traffic=traffic,
                 nmt_lost=dict(self._nmt_lost),
             )
             self._encoder = self._encoder.gap_reset()
             self._loadcell = self._loadcell.gap_reset()
             self._valve = self._valve.gap_reset()
             self._plc = self._plc.gap_reset()
+            if self._plc_traffic.window_frames_peak:
+                self._plc_traffic = replace(self._plc_traffic, window_frames_peak=0)
             self._heartbeats = {n: s.gap_reset() for n, s in self._heartbeats.items()}
             return snap
 

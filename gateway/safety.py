@@ -534,10 +534,13 @@ def _plc_link(
     st: SafetyState, snap: Snapshot, now: float, s: SafetyConfig, out: dict[TripCode, str]
 ) -> SafetyState:
     """Two senders on the PLC id: a frame rate well above the configured one, or E2E errors
-    (CRC, repeated or skipped counter) past the tolerance within their window."""
+    (CRC, repeated or skipped counter) past the tolerance within their window.
+
+    The rate is counted on the frames' receive times (kernel stamps), not per tick: frames
+    that waited in the socket's queue and are read in one burst keep their true spacing."""
     t = snap.plc_traffic
     history = (*st.plc_history, (now, t.frames, t.e2e_errors))
-    frames = t.frames - _since(history, now, s.plc_rate_window_s, 1)
+    frames = t.window_frames_peak
     if frames > s.plc_max_rate_hz * s.plc_rate_window_s:
         out[TripCode.FOREIGN_PLC] = (
             f"{frames} PLC command frames within {s.plc_rate_window_s:g} s (limit "

@@ -186,6 +186,89 @@ def test_frames_older_than_their_limit_never_count_as_presence(codecs: Codecs) -
     assert out.state == State.STANDBY
 
 
+def _plc_frames(codecs: Codecs, wall_s: list[float]) -> list[can.Message]:
+    """PLC command frames kernel-stamped at ``wall_s`` (s), with consecutive E2E alive
+    counters (no E2E error: only the frame rate can tell a second sender)."""
+    return [
+        _stamped(
+            codecs.plc_command.encode(
+                PlcCommand(0.0, PlcMode.AUTO, 2000.0, counter=i % COUNTER_MODULO)
+            ),
+            t,
+        )
+        for i, t in enumerate(wall_s)
+    ]
+
+
+def _foreign_plc_cause(snap: Any, lim: Limits) -> str | None:
+    """The FOREIGN_PLC cause safety sees in ``snap`` from a fresh state (no history)."""
+    st, _ = safety_step(
+        SafetyState(state=State.AUTO, armed=True, last_mode=PlcMode.AUTO),
+        SafetyInputs(snapshot=snap),
+        lim,
+    )
+    return dict(st.latched).get(TripCode.FOREIGN_PLC)
+
+
+def test_plc_frames_queued_by_a_stall_count_at_their_kernel_stamped_rate(
+    codecs: Codecs,
+) -> None:
+    # The receive thread stalled for 3 s; the PLC's frames (every 99 ms, the PLC 1 % fast)
+    # waited in the socket queue and are all read in one tick. 31 frames in the tick, but
+    # only 11 within any 1 s window of their kernel stamps: no second sender.
+    c = Clocks()
+    lim = _limits()
+    s = lim.cfg
+    rx = Receiver(codecs, c.mono, wall_s=c.wall, plc_rate_window_s=s.plc_rate_window_s)
+    c.dt = 47.0
+    st = SafetyState(state=State.AUTO, armed=True, last_mode=PlcMode.AUTO)
+    st, _ = safety_step(st, SafetyInputs(snapshot=rx.snapshot()), lim)  # the tick before
+    c.dt = 50.0
+    period = 0.099
+    stamps = [c.wall() - 3.0 + i * period for i in range(31)]
+    for m in _plc_frames(codecs, stamps):
+        rx.ingest(m, kernel_stamped=True)
+    snap = rx.snapshot()
+    assert snap.plc_traffic.frames == 31
+    assert snap.plc_traffic.window_frames_peak == 11
+    assert 11 <= s.plc_max_rate_hz * s.plc_rate_window_s < 31  # the check can tell them apart
+    st, _ = safety_step(st, SafetyInputs(snapshot=snap), lim)
+    assert TripCode.FOREIGN_PLC not in st.latched_codes
+    assert st.plc_history[-1][1] == 31  # the per-tick count saw the whole burst
+
+
+def test_second_plc_sender_trips_on_kernel_stamps_and_stays_seen_for_a_window(
+    codecs: Codecs,
+) -> None:
+    # Frames on the PLC id every 49 ms (the PLC plus a second sender continuing its counter),
+    # read in one burst after a stall: 21 within 1 s, over the limit of 15.
+    c = Clocks()
+    lim = _limits()
+    s = lim.cfg
+    rx = Receiver(codecs, c.mono, wall_s=c.wall, plc_rate_window_s=s.plc_rate_window_s)
+    c.dt = 60.0
+    period = 0.049
+    n = 41  # 2 s of them, the last stamped now
+    stamps = [c.wall() - (n - 1 - i) * period for i in range(n)]
+    for m in _plc_frames(codecs, stamps):
+        rx.ingest(m, kernel_stamped=True)
+    snap = rx.snapshot()
+    assert snap.plc_traffic.window_frames_peak == 21 > s.plc_max_rate_hz * s.plc_rate_window_s
+    cause = _foreign_plc_cause(snap, lim)
+    assert cause is not None and cause.startswith("21 PLC command frames within 1 s")
+    # No new frame: 0.2 s later the window ending now still holds 17 of them (the cause stays
+    # present, a reset cannot clear it) ...
+    c.dt += 0.2
+    snap = rx.snapshot()
+    assert snap.plc_traffic.window_frames_peak == 17
+    assert _foreign_plc_cause(snap, lim) is not None
+    # ... and once the window has passed the last of them, the count is 0 and the cause gone.
+    c.dt += s.plc_rate_window_s - 0.2 + 0.01
+    snap = rx.snapshot()
+    assert snap.plc_traffic.window_frames_peak == 0
+    assert _foreign_plc_cause(snap, lim) is None
+
+
 class SinkSpy:
     """A FrameSink that keeps what it is given."""
 
