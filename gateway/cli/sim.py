@@ -1,8 +1,16 @@
-"""``reclaimer-gateway sim --config F``: the simulated reclaimer as CAN devices, in real time."""
+"""``reclaimer-gateway sim --config F``: the simulated reclaimer as CAN devices, in real time.
+
+With ``--stdin`` it reads commands while it runs, one per line, and acknowledges each applied
+one on stdout as ``sim: <command> at <simulated time> s``:
+
+- ``density FACTOR``: the material density is multiplied by FACTOR from now on (a new
+  material; the same as ``--density-step NOW:FACTOR``).
+"""
 
 from __future__ import annotations
 
 import argparse
+import queue
 import signal
 import sys
 import threading
@@ -38,6 +46,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="AT_S:FACTOR",
         help="multiply the material density by FACTOR at AT_S s of simulated time (repeatable)",
     )
+    parser.add_argument(
+        "--stdin",
+        action="store_true",
+        help="read commands from stdin while running, one per line: density FACTOR",
+    )
+
+
+def parse_command(line: str) -> float:
+    """``"density 1.15"`` -> the density factor. Raises ValueError with the reason."""
+    words = line.split()
+    if len(words) != 2 or words[0].lower() != "density":
+        raise ValueError(f"unknown command {line.strip()!r} (density FACTOR)")
+    factor = float(words[1])
+    if not 0.0 < factor <= 10.0:
+        raise ValueError(f"density factor {factor:g} outside (0, 10]")
+    return factor
+
+
+def _reader(lines: queue.Queue[str]) -> None:
+    for line in sys.stdin:
+        if line.strip():
+            lines.put(line)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -91,17 +121,42 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    lines: queue.Queue[str] = queue.Queue()
+    if args.stdin:
+        threading.Thread(target=_reader, args=(lines,), name="sim-stdin", daemon=True).start()
+
+    def on_tick(t_s: float) -> None:
+        """Apply the commands read since the last tick at simulated time ``t_s`` (s)."""
+        while True:
+            try:
+                line = lines.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                factor = parse_command(line)
+            except ValueError as e:
+                print(f"sim: {e}", file=sys.stderr, flush=True)
+                continue
+            faults.add(DensityStep(at_s=t_s, factor=factor))
+            print(f"sim: density {factor:g} at {t_s:.3f} s", flush=True)
+
     try:
         plant = SimulatedReclaimer(sim_cfg, faults)
         devices = SimDevices(plant, codecs, panel=panel)
         print(f"sim: running on {bus.channel_info}", flush=True)
         summary = run_realtime(
-            devices, bus, tick_s=sim_cfg.realtime_tick_s, duration_s=args.duration_s, stop=stop
+            devices,
+            bus,
+            tick_s=sim_cfg.realtime_tick_s,
+            duration_s=args.duration_s,
+            stop=stop,
+            on_tick=on_tick if args.stdin else None,
         )
     finally:
         bus.shutdown()
     print(
         f"sim: {summary.duration_s:.3f} s, {summary.frames_sent} frames sent, "
+        f"{summary.frames_skipped} skipped (late), "
         f"{summary.ticks} ticks, {summary.overruns} overruns, "
         f"max lateness {summary.max_lateness_s * 1e3:.2f} ms, "
         f"{devices.counters.commands} valve commands received"

@@ -131,6 +131,8 @@ class DeviceCounters:
         injected: injected command frames applied locally.
         encode_errors: frames not sent because a (faulted) value could not be encoded.
         send_errors: frames the bus refused (python-can CanError).
+        skipped: due frames never produced because the real-time runner polled too late for
+            them (a real device samples and sends now; it has no backlog to send).
     """
 
     sent: dict[str, int] = field(default_factory=dict)
@@ -142,6 +144,7 @@ class DeviceCounters:
     injected: int = 0
     encode_errors: int = 0
     send_errors: int = 0
+    skipped: int = 0
 
 
 class SimDevices:
@@ -214,11 +217,19 @@ class SimDevices:
         """Simulated time of the next frame due, s."""
         return min(s.due_s for s in self._active_streams())
 
-    def emit_until(self, now_s: float) -> list[can.Message]:
+    def emit_until(self, now_s: float, late_s: float | None = None) -> list[can.Message]:
         """Advance the plant to ``now_s`` (s) and return every frame due on the way, in order.
 
         Each frame is produced with the plant advanced to its due instant and carries that
         instant as ``timestamp``.
+
+        Args:
+            now_s: simulated time to advance to, s.
+            late_s: in real time, a frame due more than this long before ``now_s`` (s) is
+                skipped and counted in ``counters.skipped``, not produced: sent now, it would
+                reach the bus stamped ``now_s`` with the state of its older due instant (a
+                burst of them would compress their spacing and contradict the plant's own
+                motion). None (simulated time): every due frame is produced.
         """
         out: list[can.Message] = []
         eps = 1e-9
@@ -230,8 +241,11 @@ class SimDevices:
             t = stream.due_s
             if t > now_s + eps:
                 break
-            self.plant.advance_to(t)
             stream.k += 1
+            if late_s is not None and t < now_s - late_s:
+                self.counters.skipped += 1
+                continue
+            self.plant.advance_to(t)
             frames = stream.make(t)
             if frames:
                 self.counters.sent[stream.name] = self.counters.sent.get(stream.name, 0) + len(
@@ -249,14 +263,14 @@ class SimDevices:
         self.last_gateway_command = msg
         self._apply_command(msg)
 
-    def poll(self, bus: can.BusABC, now_s: float) -> int:
+    def poll(self, bus: can.BusABC, now_s: float, late_s: float | None = None) -> int:
         """Send every frame due up to ``now_s`` (s), then drain and apply received frames.
 
         Returns the number of frames sent. A frame the bus refuses is counted in
-        ``counters.send_errors``, not raised.
+        ``counters.send_errors``, not raised. ``late_s`` (s): see :meth:`emit_until`.
         """
         sent = 0
-        for msg in self.emit_until(now_s):
+        for msg in self.emit_until(now_s, late_s):
             try:
                 bus.send(msg)
                 sent += 1

@@ -5,11 +5,18 @@ up to ``(now - start)`` and then sleeps until the next absolute deadline
 ``start + k * tick`` on the monotonic clock (``time.monotonic_ns``; ``clock_nanosleep`` with
 ``TIMER_ABSTIME`` where libc has it), so lateness never accumulates. A tick that overruns its
 deadline is counted and the next deadline is the first one still in the future.
+
+A device in the field samples and sends when its frame is due; it never sends a backlog. So
+when a poll comes late (the process was starved of CPU, as in a loaded virtual machine), the
+frames due more than ``late_s`` before now are skipped and counted, not sent in a burst: the
+bus shows the gap that really happened, and every frame sent carries the state of about the
+moment it is stamped.
 """
 
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -18,6 +25,8 @@ import can
 from gateway.sim.devices import SimDevices
 
 NS_PER_S = 1_000_000_000
+LATE_S = 0.1
+"""Default of ``run_realtime(late_s=...)``: a frame this late (s) is skipped, not sent."""
 
 
 class Clock(Protocol):
@@ -42,6 +51,7 @@ class RealtimeSummary:
         overruns: ticks that finished after the next deadline.
         max_lateness_s: largest wake-up lateness past a deadline, s.
         frames_sent: frames sent.
+        frames_skipped: due frames skipped because the poll came more than ``late_s`` late.
     """
 
     duration_s: float
@@ -49,6 +59,7 @@ class RealtimeSummary:
     overruns: int
     max_lateness_s: float
     frames_sent: int
+    frames_skipped: int = 0
 
 
 def run_realtime(
@@ -59,6 +70,8 @@ def run_realtime(
     duration_s: float | None = None,
     stop: threading.Event | None = None,
     clock: Clock | None = None,
+    late_s: float | None = LATE_S,
+    on_tick: Callable[[float], None] | None = None,
 ) -> RealtimeSummary:
     """Pace ``devices`` against ``bus`` in real time until ``duration_s`` (s) or ``stop``.
 
@@ -69,6 +82,10 @@ def run_realtime(
         duration_s: stop after this long, s (None: until ``stop`` is set).
         stop: event that ends the run at the next tick.
         clock: the monotonic clock (default: ``gateway.loop.MonotonicClock()``).
+        late_s: frames due more than this long before a poll are skipped, s (None: send
+            every due frame, however late).
+        on_tick: called with the simulated time (s) before each poll, in this thread (run-time
+            commands, e.g. a density step, are applied here).
     """
     if clock is None:
         from gateway.loop import MonotonicClock
@@ -76,6 +93,8 @@ def run_realtime(
         clock = MonotonicClock()
     if not tick_s > 0.0:
         raise ValueError(f"tick_s must be > 0 (got {tick_s})")
+    if late_s is not None and not late_s >= 0.0:
+        raise ValueError(f"late_s must be >= 0 (got {late_s})")
     tick_ns = round(tick_s * NS_PER_S)
     t_sim0 = devices.plant.t_s
     start_ns = clock.now_ns()
@@ -89,7 +108,10 @@ def run_realtime(
         if end_ns is not None and now_ns >= end_ns:
             now_ns = end_ns
         elapsed_ns = now_ns - start_ns
-        sent += devices.poll(bus, t_sim0 + elapsed_ns / NS_PER_S)
+        t_sim = t_sim0 + elapsed_ns / NS_PER_S
+        if on_tick is not None:
+            on_tick(t_sim)
+        sent += devices.poll(bus, t_sim, late_s)
         ticks += 1
         if end_ns is not None and now_ns >= end_ns:
             break
@@ -110,4 +132,5 @@ def run_realtime(
         overruns=overruns,
         max_lateness_s=max_late_ns / NS_PER_S,
         frames_sent=sent,
+        frames_skipped=devices.counters.skipped,
     )

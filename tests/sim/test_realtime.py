@@ -88,3 +88,90 @@ def test_sim_subcommand_rejects_bad_input(
     assert any(line.startswith("sim.physics_step_s:") for line in err)
     assert any(line.startswith("sim.bogus:") for line in err)
     assert main(["sim", "--duration-s", "-1"]) == 2
+
+
+class StallingClock:
+    """A fake monotonic clock (ns): sleeps jump to their deadline; the first sleep past
+    ``stall_at_s`` wakes ``stall_s`` late (the process was starved of CPU)."""
+
+    def __init__(self, stall_at_s: float, stall_s: float) -> None:
+        self.now = 0
+        self.stall_at_ns = round(stall_at_s * 1e9)
+        self.stall_ns = round(stall_s * 1e9)
+        self.stalled = False
+
+    def now_ns(self) -> int:
+        return self.now
+
+    def sleep_until_ns(self, deadline_ns: int) -> None:
+        self.now = max(self.now, deadline_ns)
+        if not self.stalled and self.now >= self.stall_at_ns:
+            self.stalled = True
+            self.now += self.stall_ns
+
+
+def test_a_late_poll_skips_the_frames_it_missed_instead_of_bursting_them(
+    codecs: Codecs, bus_pair: tuple[can.BusABC, can.BusABC]
+) -> None:
+    # A 1 s stall: a field device would not send its missed frames afterwards. Frames due
+    # more than late_s before the late poll are skipped and counted; those sent carry their
+    # due instant, which is at most late_s before the poll that sent them.
+    sim_bus, gw_bus = bus_pair
+    cfg = SimConfig()
+    dev = SimDevices(SimulatedReclaimer(cfg), codecs)
+    t0 = dev.plant.t_s
+    clock = StallingClock(stall_at_s=0.5, stall_s=1.0)
+    late_s = 0.105
+    polls: list[float] = []
+    summary = run_realtime(
+        dev,
+        sim_bus,
+        tick_s=0.02,
+        duration_s=2.0,
+        clock=clock,
+        late_s=late_s,
+        on_tick=polls.append,
+    )
+    frames = []
+    while (msg := gw_bus.recv(timeout=0.0)) is not None:
+        frames.append(msg)
+    assert summary.frames_sent == len(frames) > 0
+    assert summary.overruns == 1
+    # polls at 0, 0.02 .. 0.48 s; the sleep to 0.5 s wakes at 1.5 s; then on time again
+    late_poll = next(p - t0 for p in polls if p - t0 > 0.49)
+    assert late_poll == pytest.approx(1.5)
+    period = 1.0 / cfg.devices.encoder_rate_hz
+    due = [k * period for k in range(round(2.0 / period) + 1)]
+    expected = [round(t, 6) for t in due if t <= 0.48 + 1e-9 or t >= late_poll - late_s]
+    enc = [
+        round(m.timestamp - t0, 6) for m in frames if m.arbitration_id == codecs.encoder.frame_id
+    ]
+    assert enc == expected
+    skipped = len(due) - len(expected)
+    assert skipped > 0
+    assert summary.frames_skipped == dev.counters.skipped > skipped  # the other streams too
+
+
+def test_without_late_s_a_late_poll_sends_every_missed_frame(
+    codecs: Codecs, bus_pair: tuple[can.BusABC, can.BusABC]
+) -> None:
+    sim_bus, gw_bus = bus_pair
+    cfg = SimConfig()
+    dev = SimDevices(SimulatedReclaimer(cfg), codecs)
+    summary = run_realtime(
+        dev, sim_bus, tick_s=0.02, duration_s=2.0, clock=StallingClock(0.5, 1.0), late_s=None
+    )
+    enc = 0
+    while (msg := gw_bus.recv(timeout=0.0)) is not None:
+        enc += msg.arbitration_id == codecs.encoder.frame_id
+    assert enc == round(2.0 * cfg.devices.encoder_rate_hz) + 1
+    assert summary.frames_skipped == 0
+
+
+def test_sim_stdin_density_command_is_parsed() -> None:
+    from gateway.cli.sim import parse_command
+
+    assert parse_command("density 1.15\n") == pytest.approx(1.15)
+    for bad in ("density", "density 0", "density 11", "speed 2", "density x"):
+        with pytest.raises(ValueError):
+            parse_command(bad)
