@@ -955,3 +955,20 @@ def test_supervisor_alarms_when_the_belt_delay_leaves_the_adaptation_range() -> 
     assert "delay estimate" in raised[0].detail
     assert not [e for e in run.events if e.kind == EventKind.TRIP]
     assert run.reports[-1].state == State.AUTO and run.reports[-1].alarms & Alarm.ADAPTATION_PINNED
+
+
+def test_missing_bus_with_recording_leaves_no_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The recorder starts before the bus opens (so no frame queues on an open socket while
+    # the writer process starts); a bus that does not open leaves no empty recording.
+    rec = tmp_path / "rec"
+    cfg = tmp_path / "gw.yaml"
+    dbc = Path(__file__).resolve().parents[1] / "config" / "reclaimer.dbc"
+    cfg.write_text(f"dbc:\n  path: {dbc}\nrecording:\n  directory: {rec}\n")
+    # "lo" exists (so the pre-flight check passes) but is no CAN interface: the open fails
+    argv = ["run", "--config", str(cfg), "--interface", "socketcan", "--channel", "lo"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("bus: ") and "Traceback" not in err, err
+    assert rec.is_dir() and list(rec.iterdir()) == []

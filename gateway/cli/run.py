@@ -48,16 +48,13 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         codecs = build_codecs(cfg)
-        bus = open_bus(
-            cfg.bus, interface=args.interface, channel=args.channel, can_filters=codecs.filters()
-        )
-    except GatewayError as e:
-        where = "dbc.path" if isinstance(e, DriverError) else "bus"
-        print(f"{where}: {' '.join(str(e).split())}", file=sys.stderr)
+    except DriverError as e:
+        print(f"dbc.path: {' '.join(str(e).split())}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
     notifier = Notifier()
     recorder = None
+    bus = None
     try:
         if cfg.recording.enabled and not args.no_record:
             from gateway.recording.sink import open_recorder
@@ -67,6 +64,24 @@ def run(args: argparse.Namespace) -> int:
             except OSError as e:
                 print(f"recording.directory: {cfg.recording_dir}: {e.strerror}", file=sys.stderr)
                 return EXIT_BAD_INPUT
+        # The bus opens after the recorder: its writer process takes seconds to start (minutes
+        # in a slow guest), and every frame queued on an open socket meanwhile would be
+        # start-up backlog, read late and never acted on.
+        try:
+            bus = open_bus(
+                cfg.bus,
+                interface=args.interface,
+                channel=args.channel,
+                can_filters=codecs.filters(),
+            )
+        except GatewayError as e:
+            print(f"bus: {' '.join(str(e).split())}", file=sys.stderr)
+            if recorder is not None:  # nothing was recorded: leave no empty file behind
+                recorder.close()
+                if recorder.path is not None:
+                    recorder.path.unlink(missing_ok=True)
+                recorder = None
+            return EXIT_BAD_INPUT
         stop = threading.Event()
         interval = watchdog_interval_ns()
         period_ns = round(1e9 / cfg.loop.rate_hz)
@@ -124,5 +139,6 @@ def run(args: argparse.Namespace) -> int:
         if recorder is not None:
             recorder.close()
         notifier.close()
-        bus.shutdown()
+        if bus is not None:
+            bus.shutdown()
     return 0

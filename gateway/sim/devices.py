@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import can
 
@@ -33,7 +34,9 @@ from drivers.valve import ValveCommand, ValveStatus
 from gateway.errors import DriverError
 from gateway.sim.config import DeviceRatesConfig, PanelConfig, PanelMode
 from gateway.sim.faults import BusFlood, CommandInjection, FaultSchedule, HeartbeatLoss, Node
-from gateway.sim.plant import SimulatedReclaimer
+
+if TYPE_CHECKING:  # the plant (numpy) only for annotations: `panel` imports SimPanel from here
+    from gateway.sim.plant import SimulatedReclaimer
 
 _PANEL_MODES = {
     PanelMode.STOP: PlcMode.STOP,

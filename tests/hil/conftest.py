@@ -105,12 +105,15 @@ class Proc:
     def text(self) -> str:
         return self.log.read_text(errors="replace") if self.log.exists() else ""
 
-    def wait_for_line(self, pattern: str, timeout_s: float = START_TIMEOUT_S) -> str:
-        """Block until the process log has a line matching ``pattern`` (regex)."""
+    def wait_for_line(
+        self, pattern: str, timeout_s: float = START_TIMEOUT_S, after_line: int = 0
+    ) -> str:
+        """Block until the process log has a line matching ``pattern`` (regex), among its
+        lines from number ``after_line`` (0-based) on."""
         end = time.monotonic() + timeout_s
         rx = re.compile(pattern)
         while time.monotonic() < end:
-            for line in self.text().splitlines():
+            for line in self.text().splitlines()[after_line:]:
                 if rx.search(line):
                     return line
             if self.popen.poll() is not None:
@@ -140,8 +143,11 @@ class Procs:
         self.started: list[Proc] = []
         self._files: list[IO[str]] = []
 
-    def start(self, name: str, argv: list[str], stdin: bool = False) -> Proc:
-        log = self.logdir / f"{name}.log"
+    def start(
+        self, name: str, argv: list[str], stdin: bool = False, log: Path | None = None
+    ) -> Proc:
+        """Start ``argv`` with stdout+stderr to ``log`` (default: ``<logdir>/<name>.log``)."""
+        log = log if log is not None else self.logdir / f"{name}.log"
         f = open(log, "w")  # noqa: SIM115 - closed at teardown
         self._files.append(f)
         env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -158,8 +164,9 @@ class Procs:
         self.started.append(proc)
         return proc
 
-    def cli(self, name: str, *args: str, stdin: bool = False) -> Proc:
-        return self.start(name, [sys.executable, "-m", "gateway", *args], stdin=stdin)
+    def cli(self, name: str, *args: str, stdin: bool = False, prefix: tuple[str, ...] = ()) -> Proc:
+        """``reclaimer-gateway ARGS`` with this Python, behind ``prefix`` (e.g. ``nice``)."""
+        return self.start(name, [*prefix, sys.executable, "-m", "gateway", *args], stdin=stdin)
 
     def close(self) -> None:
         for p in self.started:
@@ -168,6 +175,21 @@ class Procs:
                 p.popen.wait()
         for f in self._files:
             f.close()
+
+
+def priority_prefix(nice: int | None = None, fifo: int | None = None) -> tuple[str, ...]:
+    """A command prefix that runs a process at a higher priority (``nice -n``, or SCHED_FIFO
+    with ``chrt -f``) where this process may grant it (root in the guest), else nothing."""
+    if fifo is not None:
+        argv = ("chrt", "-f", str(fifo))
+    elif nice is not None:
+        argv = ("nice", "-n", str(nice))
+    else:
+        return ()
+    if shutil.which(argv[0]) is None:
+        return ()
+    probe = subprocess.run([*argv, "true"], capture_output=True, text=True)
+    return argv if probe.returncode == 0 and not probe.stderr.strip() else ()
 
 
 def hil_logdir(name: str) -> Path:
