@@ -111,6 +111,15 @@ def run_realtime(
         t_sim = t_sim0 + elapsed_ns / NS_PER_S
         if on_tick is not None:
             on_tick(t_sim)
+        if late_s is not None and devices.plant.t_s < t_sim - late_s:
+            # Late: the physics first (catching up can take long in a starved process), then
+            # the clock again, so the frames sent are those due by now, not by the late wake-up.
+            devices.plant.advance_to(t_sim)
+            now_ns = clock.now_ns()
+            if end_ns is not None and now_ns >= end_ns:
+                now_ns = end_ns
+            elapsed_ns = now_ns - start_ns
+            t_sim = t_sim0 + elapsed_ns / NS_PER_S
         sent += devices.poll(bus, t_sim, late_s)
         ticks += 1
         if end_ns is not None and now_ns >= end_ns:

@@ -152,6 +152,36 @@ def test_a_late_poll_skips_the_frames_it_missed_instead_of_bursting_them(
     assert summary.frames_skipped == dev.counters.skipped > skipped  # the other streams too
 
 
+def test_after_a_stall_frames_due_during_the_physics_catch_up_are_skipped_too(
+    codecs: Codecs, bus_pair: tuple[can.BusABC, can.BusABC]
+) -> None:
+    # The late wake-up at 1.5 s spends 0.3 s catching the physics up: the frames sent are
+    # those due within late_s of 1.8 s, when they are sent, not of the wake-up.
+    sim_bus, gw_bus = bus_pair
+    cfg = SimConfig()
+    dev = SimDevices(SimulatedReclaimer(cfg), codecs)
+    t0 = dev.plant.t_s
+    late_s = 0.105
+    clock = StallingClock(stall_at_s=0.5, stall_s=1.0)
+    advance = dev.plant.advance_to
+
+    def slow_physics(t_s: float) -> None:  # a whole second of physics costs 0.3 s here
+        if t_s - dev.plant.t_s > 0.5:
+            clock.now += 300_000_000
+        advance(t_s)
+
+    dev.plant.advance_to = slow_physics  # type: ignore[method-assign]
+    run_realtime(dev, sim_bus, tick_s=0.02, duration_s=2.5, clock=clock, late_s=late_s)
+    period = 1.0 / cfg.devices.encoder_rate_hz
+    due = [k * period for k in range(round(2.5 / period) + 1)]
+    expected = [round(t, 6) for t in due if t <= 0.48 + 1e-9 or t >= 1.8 - late_s]
+    enc = []
+    while (msg := gw_bus.recv(timeout=0.0)) is not None:
+        if msg.arbitration_id == codecs.encoder.frame_id:
+            enc.append(round(msg.timestamp - t0, 6))
+    assert enc == expected
+
+
 def test_without_late_s_a_late_poll_sends_every_missed_frame(
     codecs: Codecs, bus_pair: tuple[can.BusABC, can.BusABC]
 ) -> None:
