@@ -9,8 +9,9 @@ deadline is counted and the next deadline is the first one still in the future.
 A device in the field samples and sends when its frame is due; it never sends a backlog. So
 when a poll comes late (the process was starved of CPU, as in a loaded virtual machine), the
 frames due more than ``late_s`` before now are skipped and counted, not sent in a burst: the
-bus shows the gap that really happened, and every frame sent carries the state of about the
-moment it is stamped.
+bus shows the gap that really happened. With ``late_s`` set, the plant is advanced to the poll
+time before the frames due are produced, so each carries the state of the moment it is sent
+(the kernel's receive stamp), not of its due instant up to ``late_s`` earlier.
 """
 
 from __future__ import annotations
@@ -111,15 +112,20 @@ def run_realtime(
         t_sim = t_sim0 + elapsed_ns / NS_PER_S
         if on_tick is not None:
             on_tick(t_sim)
-        if late_s is not None and devices.plant.t_s < t_sim - late_s:
-            # Late: the physics first (catching up can take long in a starved process), then
-            # the clock again, so the frames sent are those due by now, not by the late wake-up.
+        if late_s is not None:
+            # The physics first, so every frame below carries the state of the moment it is
+            # sent (a field device samples when it sends; the kernel stamps the send).
+            late = devices.plant.t_s < t_sim - late_s
             devices.plant.advance_to(t_sim)
-            now_ns = clock.now_ns()
-            if end_ns is not None and now_ns >= end_ns:
-                now_ns = end_ns
-            elapsed_ns = now_ns - start_ns
-            t_sim = t_sim0 + elapsed_ns / NS_PER_S
+            if late:
+                # catching up can take long in a starved process: the clock again, so the
+                # frames sent are those due by now, not by the late wake-up
+                now_ns = clock.now_ns()
+                if end_ns is not None and now_ns >= end_ns:
+                    now_ns = end_ns
+                elapsed_ns = now_ns - start_ns
+                t_sim = t_sim0 + elapsed_ns / NS_PER_S
+                devices.plant.advance_to(t_sim)
         sent += devices.poll(bus, t_sim, late_s)
         ticks += 1
         if end_ns is not None and now_ns >= end_ns:

@@ -31,7 +31,7 @@ import pytest
 from drivers.codecs import Codecs, build_codecs
 from drivers.plc import GatewayStatus
 from drivers.valve import ValveCommand
-from gateway.recording.canframe import FRAMES_TOPIC, Direction, decode_frame
+from gateway.recording.canframe import Direction
 from gateway.recording.reader import RecordingReader, is_finished
 from gateway.recording.schemas import EVENTS_TOPIC, SAFETY_EVENT_SCHEMA
 from gateway.safety import COMMANDING, State, TripCode
@@ -405,8 +405,7 @@ def test_wire_witness_matches_counters_and_the_recording(rig: Rig) -> None:
     path = rig.recording()
     rx: list[tuple[int, int, bytes]] = []  # (kernel stamp ns, id, data)
     tx: list[tuple[int, bytes]] = []
-    for _, m in RecordingReader(path).messages([FRAMES_TOPIC]):
-        f = decode_frame(m.data)
+    for f in RecordingReader(path).decoded_frames():  # batches expanded, in frame order
         if f.direction == Direction.RX:
             rx.append((f.sec * 1_000_000_000 + f.nanosec, f.id, f.data))
         else:
@@ -489,5 +488,5 @@ def test_sigkill_leaves_a_recording_that_recovers(rig: Rig, vcan: str) -> None:
     assert not is_finished(path)
     report = recover(path)
     assert is_finished(path), report.summary()
-    frames = list(RecordingReader(path).messages([FRAMES_TOPIC]))
+    frames = list(RecordingReader(path).decoded_frames())
     assert len(frames) > 0

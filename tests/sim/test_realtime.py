@@ -13,6 +13,7 @@ import can
 import pytest
 
 from drivers.codecs import Codecs
+from drivers.encoder import EncoderReading
 from gateway.cli.main import main
 from gateway.sim.config import SimConfig
 from gateway.sim.devices import SimDevices
@@ -205,3 +206,28 @@ def test_sim_stdin_density_command_is_parsed() -> None:
     for bad in ("density", "density 0", "density 11", "speed 2", "density x"):
         with pytest.raises(ValueError):
             parse_command(bad)
+
+
+def test_frames_of_a_late_poll_carry_the_state_of_when_they_are_sent(
+    codecs: Codecs, bus_pair: tuple[can.BusABC, can.BusABC]
+) -> None:
+    # The boom slews; after the stall the encoder frames still due (within late_s) are sent
+    # at 1.5 s with the angle at 1.5 s, not at their older due instants.
+    sim_bus, gw_bus = bus_pair
+    cfg = SimConfig()
+    dev = SimDevices(SimulatedReclaimer(cfg), codecs)
+    dev.plant.command_valve(True, False, 5.0)
+    t0 = dev.plant.t_s
+    late_s = 0.105
+    run_realtime(
+        dev, sim_bus, tick_s=0.02, duration_s=1.5, clock=StallingClock(0.5, 1.0), late_s=late_s
+    )
+    late: list[float] = []
+    before: list[float] = []
+    while (msg := gw_bus.recv(timeout=0.0)) is not None:
+        if msg.arbitration_id == codecs.encoder.frame_id:
+            r = codecs.encoder.decode(msg)
+            assert isinstance(r, EncoderReading)
+            (late if msg.timestamp - t0 > 0.5 else before).append(r.angle_deg)
+    assert len(late) >= 2 and len(set(late)) == 1  # one sample, at the late poll
+    assert len(set(before)) > 1 and late[0] != before[-1]  # it moved meanwhile
