@@ -412,7 +412,16 @@ def test_wire_witness_matches_counters_and_the_recording(rig: Rig) -> None:
             tx.append((f.id, f.data))
     assert rx and tx
     ids = set(rig.codecs.routes)
-    passed = [f for f in wire if f.id in ids]  # what the gateway's receive filter lets in
+    cmd_id = rig.codecs.valve_command.frame_id
+    foreign = {(f.id, f.data) for f in rig.foreign_frames}
+
+    def received(f: Frame) -> bool:
+        """The gateway's receive filter passes it, and it is not the gateway's own frame (a
+        socket does not receive what it sent; the filter has the command id for a second
+        master)."""
+        return f.id in ids and (f.id != cmd_id or (f.id, f.data) in foreign)
+
+    passed = [f for f in wire if received(f)]
 
     def same(w: Frame, r: tuple[int, int, bytes]) -> bool:
         return (
@@ -444,7 +453,6 @@ def test_wire_witness_matches_counters_and_the_recording(rig: Rig) -> None:
         rig.codecs.gateway_status.frame_id2,
         rig.codecs.heartbeat["gateway"].frame_id,
     }
-    foreign = {(f.id, f.data) for f in rig.foreign_frames}
     wire_tx = [(f.id, f.data) for f in wire if f.id in gw_ids and (f.id, f.data) not in foreign]
     head = _find(wire_tx, tx[:20])
     assert head >= 0, "the recording's first transmitted frames are not on the wire"
@@ -470,6 +478,13 @@ def _count_frames(channel: str, frame_id: int, n: int, timeout_s: float) -> int:
     return got
 
 
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
 def test_sigkill_leaves_a_recording_that_recovers(rig: Rig, vcan: str) -> None:
     from gateway.recording.recover import recover
 
@@ -483,6 +498,17 @@ def test_sigkill_leaves_a_recording_that_recovers(rig: Rig, vcan: str) -> None:
     n = _count_frames(vcan, sid, 20, START_TIMEOUT_S)
     assert n == 20, f"{n} status frames from the second gateway:\n{gw.text()[-3000:]}"
     time.sleep(2.0 * rig.cfg.recording.flush_interval_s)
+    # Killed alone, the gateway's writer process would finish the file (its pipes close).
+    # Kill the writer with it, as a SIGKILL of the whole unit's control group (systemd's
+    # final kill) does, so that nothing finishes the file.
+    children = [
+        int(c)
+        for t in Path(f"/proc/{gw.popen.pid}/task").iterdir()
+        for c in (t / "children").read_text().split()
+    ]
+    writers = [c for c in children if "writer_main" in _cmdline(c)]
+    assert len(writers) == 1, [_cmdline(c) for c in children]
+    os.kill(writers[0], signal.SIGKILL)
     gw.stop(signal.SIGKILL)
     path = rig.recording()
     assert not is_finished(path)
