@@ -412,14 +412,23 @@ def test_wire_witness_matches_counters_and_the_recording(rig: Rig) -> None:
             tx.append((f.id, f.data))
     assert rx and tx
     ids = set(rig.codecs.routes)
-    cmd_id = rig.codecs.valve_command.frame_id
+    gw_ids = {  # what the gateway sends
+        rig.codecs.valve_command.frame_id,
+        rig.codecs.gateway_status.frame_id,
+        rig.codecs.gateway_status.frame_id2,
+        rig.codecs.heartbeat["gateway"].frame_id,
+        rig.codecs.gateway_diag.frame_id,
+    }
     foreign = {(f.id, f.data) for f in rig.foreign_frames}
+
+    def own(f: Frame) -> bool:
+        return f.id in gw_ids and (f.id, f.data) not in foreign
 
     def received(f: Frame) -> bool:
         """The gateway's receive filter passes it, and it is not the gateway's own frame (a
-        socket does not receive what it sent; the filter has the command id for a second
-        master)."""
-        return f.id in ids and (f.id != cmd_id or (f.id, f.data) in foreign)
+        socket does not receive what it sent; the filter has the gateway's own ids too, the
+        command id for a second master)."""
+        return f.id in ids and not own(f)
 
     passed = [f for f in wire if received(f)]
 
@@ -447,13 +456,7 @@ def test_wire_witness_matches_counters_and_the_recording(rig: Rig) -> None:
     )
     print(f"wire witness: {len(wire)} frames, {len(rx)} received and {len(tx)} sent recorded")
     # the gateway's own frames, one for one and in order
-    gw_ids = {
-        rig.codecs.valve_command.frame_id,
-        rig.codecs.gateway_status.frame_id,
-        rig.codecs.gateway_status.frame_id2,
-        rig.codecs.heartbeat["gateway"].frame_id,
-    }
-    wire_tx = [(f.id, f.data) for f in wire if f.id in gw_ids and (f.id, f.data) not in foreign]
+    wire_tx = [(f.id, f.data) for f in wire if own(f)]
     head = _find(wire_tx, tx[:20])
     assert head >= 0, "the recording's first transmitted frames are not on the wire"
     assert wire_tx[head : head + len(tx)] == tx
