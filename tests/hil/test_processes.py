@@ -430,7 +430,9 @@ def test_wire_witness_matches_counters_and_the_recording(rig: Rig) -> None:
         command id for a second master)."""
         return f.id in ids and not own(f)
 
-    passed = [f for f in wire if received(f)]
+    # in kernel-stamp order: candump's own reading order can differ from it where two senders
+    # raced on the two CPUs (a frame stamped 3.6 us earlier read after the other)
+    passed = sorted((f for f in wire if received(f)), key=lambda f: f.us)
 
     def same(w: Frame, r: tuple[int, int, bytes]) -> bool:
         return (
@@ -447,9 +449,16 @@ def test_wire_witness_matches_counters_and_the_recording(rig: Rig) -> None:
     assert not missed, f"{len(missed)} frames after the socket opened are not recorded"
     # every frame the filter passes, frame for frame by kernel stamp, id, data and order
     window = passed[start : start + len(rx)]
-    diff = next(
-        (i for i, (w, r) in enumerate(zip(window, rx, strict=False)) if not same(w, r)), None
-    )
+    diff: int | None = None
+    i = 0
+    while i < min(len(window), len(rx)):
+        if same(window[i], rx[i]):
+            i += 1
+        elif i + 1 < len(rx) and same(window[i], rx[i + 1]) and same(window[i + 1], rx[i]):
+            i += 2  # two frames stamped within a microsecond: candump's resolution
+        else:
+            diff = i
+            break
     assert diff is None and len(window) == len(rx), (
         f"recorded {len(rx)} frames, wire {len(window)} from the first; "
         + ("" if diff is None else f"first difference at {diff}: {rx[diff]} vs {window[diff]}")
@@ -491,8 +500,7 @@ def _cmdline(pid: int) -> str:
 def test_sigkill_leaves_a_recording_that_recovers(rig: Rig, vcan: str) -> None:
     from gateway.recording.recover import recover
 
-    for f in RECORDINGS.glob("*"):
-        f.unlink()
+    earlier = set(RECORDINGS.glob("*.mcap"))  # the first gateway's, kept for a post-mortem
     gw = rig.procs.cli(
         "gateway2", "run", "--config", str(HIL_CONFIG), prefix=priority_prefix(nice=-5)
     )
@@ -513,7 +521,7 @@ def test_sigkill_leaves_a_recording_that_recovers(rig: Rig, vcan: str) -> None:
     assert len(writers) == 1, [_cmdline(c) for c in children]
     os.kill(writers[0], signal.SIGKILL)
     gw.stop(signal.SIGKILL)
-    path = rig.recording()
+    (path,) = set(RECORDINGS.glob("*.mcap")) - earlier
     assert not is_finished(path)
     report = recover(path)
     assert is_finished(path), report.summary()
