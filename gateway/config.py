@@ -1003,6 +1003,13 @@ def validation_problems(exc: ValidationError) -> list[str]:
     return lines
 
 
+_SIM_SECTION_HINT = (
+    "sim: unknown key in the production schema: it is the simulated reclaimer's section "
+    "(load the file with gateway.sim.composed.load_sim_config, as the command line does, or "
+    "leave the section out)"
+)
+
+
 @overload
 def parse_config(data: Any, base_dir: Path | None = None) -> GatewayConfig: ...
 @overload
@@ -1052,7 +1059,10 @@ def parse_config(
     try:
         cfg = schema.model_validate_json(document, strict=True)
     except ValidationError as e:
-        raise ConfigError(validation_problems(e)) from e
+        problems = validation_problems(e)
+        if "sim" in data and "sim" not in schema.model_fields:
+            problems = [_SIM_SECTION_HINT if p == "sim: unknown key" else p for p in problems]
+        raise ConfigError(problems) from e
     return cfg.with_base_dir(base_dir if base_dir is not None else DEFAULT_CONFIG_PATH.parent)
 
 
@@ -1068,6 +1078,10 @@ def load_config(
     path: str | Path | None = None, schema: type[GatewayConfig] = GatewayConfig
 ) -> GatewayConfig:
     """Read and validate a YAML config file (default: the shipped ``config/reclaimer.yaml``).
+
+    The shipped file also carries the simulated reclaimer (``sim:``), which the production
+    schema refuses: read it with ``gateway.sim.composed.load_sim_config`` (the command line's
+    loader), or pass ``schema=SimGatewayConfig``.
 
     Args:
         path: the file; None for the shipped config.

@@ -11,7 +11,7 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from gateway.config import DEFAULT_CONFIG_PATH
+from gateway.config import DEFAULT_CONFIG_PATH, load_config, parse_config
 from gateway.errors import ConfigError
 from gateway.sim.composed import SimGatewayConfig, load_sim_config, parse_sim_config
 
@@ -132,6 +132,23 @@ def test_unknown_keys_are_rejected_with_path() -> None:
     problems = problems_of(data)
     assert "controller.kp: unknown key" in problems
     assert "extra_section: unknown key" in problems
+
+
+def test_production_schema_names_the_sim_section_loader() -> None:
+    """The shipped file carries ``sim:``; the production loader refuses it and says which
+    loader reads it, while every other problem keeps its plain line."""
+    with pytest.raises(ConfigError) as exc:
+        load_config()
+    assert len(exc.value.problems) == 1
+    assert exc.value.problems[0].startswith("sim: unknown key in the production schema")
+    assert "load_sim_config" in exc.value.problems[0]
+    data = yaml.safe_load(DEFAULT_CONFIG_PATH.read_text())
+    data["extra_section"] = {}
+    with pytest.raises(ConfigError) as exc:
+        parse_config(data)
+    assert "extra_section: unknown key" in exc.value.problems
+    del data["sim"], data["extra_section"]
+    assert parse_config(data).bus.channel == load_sim_config().bus.channel
 
 
 def test_one_line_per_problem() -> None:
