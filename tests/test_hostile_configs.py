@@ -199,7 +199,8 @@ def test_permission_denied_is_one_line(tmp_path: Path, monkeypatch: pytest.Monke
 def test_production_schema_refuses_the_sim_section_the_composed_one_takes() -> None:
     with pytest.raises(ConfigError) as info:
         load_config(SHIPPED_YAML)
-    assert info.value.problems == ["sim: unknown key"]
+    (problem,) = info.value.problems
+    assert problem.startswith("sim: unknown key in the production schema")
     assert load_sim_config(SHIPPED_YAML).sim.seed == 1
 
 
