@@ -41,8 +41,8 @@ constant. The runs are short and use two worker processes.
 Also the delay line's cost per tick at 1 kHz with a 30 s delay (30 000 samples): the ring
 buffer against the tuple-copying line it replaced (same run).
 
-Run: ``python -m bench.control_belt`` (the wall time is in the JSON: about 85 s on the shared
-2-core host, of which about 65 s are the two PID tunings).
+Run: ``python -m bench.control_belt`` (the wall time is in the JSON: 43 s on the quiet 2-core
+host, about 85 s on a loaded one, of which about 65 s were the two PID tunings).
 """
 
 from __future__ import annotations

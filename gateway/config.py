@@ -936,12 +936,21 @@ def _shown(value: Any) -> str:
     return f"a {type(value).__name__}"
 
 
+_SIM_SECTION_HINT = (
+    "sim: unknown key in the production schema: it is the simulated reclaimer's section "
+    "(load the file with gateway.sim.composed.load_sim_config, as the command line does, or "
+    "leave the section out)"
+)
+
+
 def _describe(err: Any) -> list[str]:
     """Turn one pydantic error into ``path: message`` lines."""
     kind: str = err["type"]
     ctx: dict[str, Any] = err.get("ctx") or {}
     path = _format_loc(tuple(err["loc"]))
     value = err.get("input")
+    if kind == "extra_forbidden" and tuple(err["loc"]) == ("sim",):
+        return [_SIM_SECTION_HINT]  # only a schema without the simulator refuses it
     if kind == "value_error":
         text = str(ctx.get("error", err["msg"]))
         lines = text.splitlines()
@@ -1003,13 +1012,6 @@ def validation_problems(exc: ValidationError) -> list[str]:
     return lines
 
 
-_SIM_SECTION_HINT = (
-    "sim: unknown key in the production schema: it is the simulated reclaimer's section "
-    "(load the file with gateway.sim.composed.load_sim_config, as the command line does, or "
-    "leave the section out)"
-)
-
-
 @overload
 def parse_config(data: Any, base_dir: Path | None = None) -> GatewayConfig: ...
 @overload
@@ -1059,10 +1061,7 @@ def parse_config(
     try:
         cfg = schema.model_validate_json(document, strict=True)
     except ValidationError as e:
-        problems = validation_problems(e)
-        if "sim" in data and "sim" not in schema.model_fields:
-            problems = [_SIM_SECTION_HINT if p == "sim: unknown key" else p for p in problems]
-        raise ConfigError(problems) from e
+        raise ConfigError(validation_problems(e)) from e
     return cfg.with_base_dir(base_dir if base_dir is not None else DEFAULT_CONFIG_PATH.parent)
 
 

@@ -216,7 +216,8 @@ class SafetyState:
             e.g. while the valve amplifier resets its own fault; None when none is pending.
         estop_seen / stop_seen / valve_nmt_seen / encoder_count_seen: PLC-traffic, NMT and
             encoder-frame counters already accounted for.
-        plc_history: (time s, PLC frames, PLC E2E errors) per tick over the check windows.
+        plc_history: (time s, PLC E2E errors) per tick over ``safety.e2e_error_window_s``
+            (the frame rate is counted by the receiver, on kernel stamps).
         encoder_prev_rx_s: receive time (s) of the encoder frame the previous tick saw.
         encoder_history: (rx s, angle deg, speed deg/s) per new encoder frame over the window.
         boom_x: state of the nominal boom model driven by the commanded current.
@@ -240,7 +241,7 @@ class SafetyState:
     stop_seen: int = 0
     valve_nmt_seen: int = 0
     encoder_count_seen: int = 0
-    plc_history: tuple[tuple[float, int, int], ...] = ()
+    plc_history: tuple[tuple[float, int], ...] = ()
     encoder_prev_rx_s: float | None = None
     encoder_history: tuple[tuple[float, float, float], ...] = ()
     boom_x: tuple[float, ...] = ()
@@ -506,12 +507,10 @@ def _causes(
     return out, st
 
 
-def _since(
-    history: tuple[tuple[float, int, int], ...], now: float, window_s: float, idx: int
-) -> int:
-    """The count ``idx`` (1 frames, 2 E2E errors) at the start of the window ending ``now``:
-    the latest sample at least ``window_s`` old, else the first sample."""
-    ref: tuple[float, int, int] | None = None
+def _since(history: tuple[tuple[float, int], ...], now: float, window_s: float) -> int:
+    """The E2E error count at the start of the window ending ``now``: that of the latest
+    sample at least ``window_s`` old, else of the first sample."""
+    ref: tuple[float, int] | None = None
     for h in history:
         if h[0] <= now - window_s + 1e-9:
             ref = h
@@ -519,7 +518,7 @@ def _since(
             break
     if ref is None:
         ref = history[0] if history else None
-    return int(ref[idx]) if ref is not None else 0
+    return ref[1] if ref is not None else 0
 
 
 def plc_link_errors(st: SafetyState, now: float, cfg: SafetyConfig) -> int:
@@ -527,7 +526,7 @@ def plc_link_errors(st: SafetyState, now: float, cfg: SafetyConfig) -> int:
     the history recorded (the current tick included once :func:`_causes` has run)."""
     if not st.plc_history:
         return 0
-    return st.plc_history[-1][2] - _since(st.plc_history, now, cfg.e2e_error_window_s, 2)
+    return st.plc_history[-1][1] - _since(st.plc_history, now, cfg.e2e_error_window_s)
 
 
 def _plc_link(
@@ -539,22 +538,21 @@ def _plc_link(
     The rate is counted on the frames' receive times (kernel stamps), not per tick: frames
     that waited in the socket's queue and are read in one burst keep their true spacing."""
     t = snap.plc_traffic
-    history = (*st.plc_history, (now, t.frames, t.e2e_errors))
+    history = (*st.plc_history, (now, t.e2e_errors))
     frames = t.window_frames_peak
     if frames > s.plc_max_rate_hz * s.plc_rate_window_s:
         out[TripCode.FOREIGN_PLC] = (
             f"{frames} PLC command frames within {s.plc_rate_window_s:g} s (limit "
             f"{s.plc_max_rate_hz:g} Hz): a second sender on the PLC id"
         )
-    errors = t.e2e_errors - _since(history, now, s.e2e_error_window_s, 2)
+    errors = t.e2e_errors - _since(history, now, s.e2e_error_window_s)
     if errors >= s.e2e_errors_trip:
         out[TripCode.FOREIGN_PLC] = (
             f"{errors} E2E error(s) on the PLC command within {s.e2e_error_window_s:g} s "
             f"(limit {s.e2e_errors_trip}), last: {t.last_e2e_error}"
         )
     # Keep the window plus the one sample just older than it (the reference).
-    keep = max(s.e2e_error_window_s, s.plc_rate_window_s)
-    old = [i for i, h in enumerate(history) if h[0] <= now - keep + 1e-9]
+    old = [i for i, h in enumerate(history) if h[0] <= now - s.e2e_error_window_s + 1e-9]
     if old:
         history = history[old[-1] :]
     return replace(st, plc_history=history)

@@ -200,6 +200,14 @@ def _plc_frames(codecs: Codecs, wall_s: list[float]) -> list[can.Message]:
     ]
 
 
+def _plc_rate_receiver(codecs: Codecs) -> tuple[Clocks, Limits, Receiver]:
+    """Clocks, the default limits and a receiver counting the PLC rate over their window."""
+    c = Clocks()
+    lim = _limits()
+    rx = Receiver(codecs, c.mono, wall_s=c.wall, plc_rate_window_s=lim.cfg.plc_rate_window_s)
+    return c, lim, rx
+
+
 def _foreign_plc_cause(snap: Any, lim: Limits) -> str | None:
     """The FOREIGN_PLC cause safety sees in ``snap`` from a fresh state (no history)."""
     st, _ = safety_step(
@@ -216,10 +224,8 @@ def test_plc_frames_queued_by_a_stall_count_at_their_kernel_stamped_rate(
     # The receive thread stalled for 3 s; the PLC's frames (every 99 ms, the PLC 1 % fast)
     # waited in the socket queue and are all read in one tick. 31 frames in the tick, but
     # only 11 within any 1 s window of their kernel stamps: no second sender.
-    c = Clocks()
-    lim = _limits()
+    c, lim, rx = _plc_rate_receiver(codecs)
     s = lim.cfg
-    rx = Receiver(codecs, c.mono, wall_s=c.wall, plc_rate_window_s=s.plc_rate_window_s)
     c.dt = 47.0
     st = SafetyState(state=State.AUTO, armed=True, last_mode=PlcMode.AUTO)
     st, _ = safety_step(st, SafetyInputs(snapshot=rx.snapshot()), lim)  # the tick before
@@ -234,7 +240,6 @@ def test_plc_frames_queued_by_a_stall_count_at_their_kernel_stamped_rate(
     assert 11 <= s.plc_max_rate_hz * s.plc_rate_window_s < 31  # the check can tell them apart
     st, _ = safety_step(st, SafetyInputs(snapshot=snap), lim)
     assert TripCode.FOREIGN_PLC not in st.latched_codes
-    assert st.plc_history[-1][1] == 31  # the per-tick count saw the whole burst
 
 
 def test_second_plc_sender_trips_on_kernel_stamps_and_stays_seen_for_a_window(
@@ -242,10 +247,8 @@ def test_second_plc_sender_trips_on_kernel_stamps_and_stays_seen_for_a_window(
 ) -> None:
     # Frames on the PLC id every 49 ms (the PLC plus a second sender continuing its counter),
     # read in one burst after a stall: 21 within 1 s, over the limit of 15.
-    c = Clocks()
-    lim = _limits()
+    c, lim, rx = _plc_rate_receiver(codecs)
     s = lim.cfg
-    rx = Receiver(codecs, c.mono, wall_s=c.wall, plc_rate_window_s=s.plc_rate_window_s)
     c.dt = 60.0
     period = 0.049
     n = 41  # 2 s of them, the last stamped now

@@ -208,9 +208,8 @@ def _cpu_s(proc: Proc) -> float | None:
 
 @pytest.fixture(scope="module")
 def rig(vcan: str) -> Iterator[Rig]:
-    for tool in ("candump",):
-        if shutil.which(tool) is None:
-            pytest.skip(f"{tool} not installed (apt-get install can-utils)")
+    if shutil.which("candump") is None:
+        pytest.skip("candump not installed (apt-get install can-utils)")
     cfg = load_sim_config(HIL_CONFIG)
     codecs = build_codecs(cfg)
     procs = Procs(hil_logdir("rig"))

@@ -111,6 +111,27 @@ class StallingClock:
             self.now += self.stall_ns
 
 
+def _received(bus: can.BusABC) -> list[can.Message]:
+    """Every frame waiting on ``bus``."""
+    frames = []
+    while (msg := bus.recv(timeout=0.0)) is not None:
+        frames.append(msg)
+    return frames
+
+
+def _encoder_times(frames: list[can.Message], codecs: Codecs, t0: float) -> list[float]:
+    """The encoder frames' stamps, s after ``t0`` (rounded to 1 us)."""
+    return [
+        round(m.timestamp - t0, 6) for m in frames if m.arbitration_id == codecs.encoder.frame_id
+    ]
+
+
+def _encoder_due(cfg: SimConfig, duration_s: float) -> list[float]:
+    """Every encoder frame's due instant from 0 to ``duration_s`` (s)."""
+    period = 1.0 / cfg.devices.encoder_rate_hz
+    return [k * period for k in range(round(duration_s / period) + 1)]
+
+
 def test_a_late_poll_skips_the_frames_it_missed_instead_of_bursting_them(
     codecs: Codecs, bus_pair: tuple[can.BusABC, can.BusABC]
 ) -> None:
@@ -133,21 +154,15 @@ def test_a_late_poll_skips_the_frames_it_missed_instead_of_bursting_them(
         late_s=late_s,
         on_tick=polls.append,
     )
-    frames = []
-    while (msg := gw_bus.recv(timeout=0.0)) is not None:
-        frames.append(msg)
+    frames = _received(gw_bus)
     assert summary.frames_sent == len(frames) > 0
     assert summary.overruns == 1
     # polls at 0, 0.02 .. 0.48 s; the sleep to 0.5 s wakes at 1.5 s; then on time again
     late_poll = next(p - t0 for p in polls if p - t0 > 0.49)
     assert late_poll == pytest.approx(1.5)
-    period = 1.0 / cfg.devices.encoder_rate_hz
-    due = [k * period for k in range(round(2.0 / period) + 1)]
+    due = _encoder_due(cfg, 2.0)
     expected = [round(t, 6) for t in due if t <= 0.48 + 1e-9 or t >= late_poll - late_s]
-    enc = [
-        round(m.timestamp - t0, 6) for m in frames if m.arbitration_id == codecs.encoder.frame_id
-    ]
-    assert enc == expected
+    assert _encoder_times(frames, codecs, t0) == expected
     skipped = len(due) - len(expected)
     assert skipped > 0
     assert summary.frames_skipped == dev.counters.skipped > skipped  # the other streams too
@@ -173,14 +188,9 @@ def test_after_a_stall_frames_due_during_the_physics_catch_up_are_skipped_too(
 
     dev.plant.advance_to = slow_physics  # type: ignore[method-assign]
     run_realtime(dev, sim_bus, tick_s=0.02, duration_s=2.5, clock=clock, late_s=late_s)
-    period = 1.0 / cfg.devices.encoder_rate_hz
-    due = [k * period for k in range(round(2.5 / period) + 1)]
+    due = _encoder_due(cfg, 2.5)
     expected = [round(t, 6) for t in due if t <= 0.48 + 1e-9 or t >= 1.8 - late_s]
-    enc = []
-    while (msg := gw_bus.recv(timeout=0.0)) is not None:
-        if msg.arbitration_id == codecs.encoder.frame_id:
-            enc.append(round(msg.timestamp - t0, 6))
-    assert enc == expected
+    assert _encoder_times(_received(gw_bus), codecs, t0) == expected
 
 
 def test_without_late_s_a_late_poll_sends_every_missed_frame(
@@ -189,13 +199,11 @@ def test_without_late_s_a_late_poll_sends_every_missed_frame(
     sim_bus, gw_bus = bus_pair
     cfg = SimConfig()
     dev = SimDevices(SimulatedReclaimer(cfg), codecs)
+    t0 = dev.plant.t_s
     summary = run_realtime(
         dev, sim_bus, tick_s=0.02, duration_s=2.0, clock=StallingClock(0.5, 1.0), late_s=None
     )
-    enc = 0
-    while (msg := gw_bus.recv(timeout=0.0)) is not None:
-        enc += msg.arbitration_id == codecs.encoder.frame_id
-    assert enc == round(2.0 * cfg.devices.encoder_rate_hz) + 1
+    assert len(_encoder_times(_received(gw_bus), codecs, t0)) == len(_encoder_due(cfg, 2.0))
     assert summary.frames_skipped == 0
 
 
