@@ -21,9 +21,10 @@ import shutil
 import signal
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 import can
 import pytest
@@ -53,6 +54,7 @@ from tests.hil.conftest import (
 pytestmark = pytest.mark.timeout(900)
 
 RECORDINGS = ROOT / "logs" / "hil" / "recordings"
+T = TypeVar("T")
 DENSITY_FACTOR = 1.15  # the material change: a disturbance to reject
 SETTLE_TOL = 0.06  # |mean rate - set-point| / set-point over the settle window
 SETTLE_WINDOW_S = 10.0
@@ -448,26 +450,61 @@ def test_wire_witness_matches_counters_and_the_recording(rig: Rig) -> None:
     assert not missed, f"{len(missed)} frames after the socket opened are not recorded"
     # every frame the filter passes, frame for frame by kernel stamp, id, data and order
     window = passed[start : start + len(rx)]
-    diff: int | None = None
-    i = 0
-    while i < min(len(window), len(rx)):
-        if same(window[i], rx[i]):
-            i += 1
-        elif i + 1 < len(rx) and same(window[i], rx[i + 1]) and same(window[i + 1], rx[i]):
-            i += 2  # two frames stamped within a microsecond: candump's resolution
-        else:
-            diff = i
-            break
+    # two frames stamped within a microsecond (candump's resolution) may be read either way
+    diff = _first_difference(window, rx, same, lambda a, b: True)
     assert diff is None and len(window) == len(rx), (
         f"recorded {len(rx)} frames, wire {len(window)} from the first; "
         + ("" if diff is None else f"first difference at {diff}: {rx[diff]} vs {window[diff]}")
     )
     print(f"wire witness: {len(wire)} frames, {len(rx)} received and {len(tx)} sent recorded")
-    # the gateway's own frames, one for one and in order
-    wire_tx = [(f.id, f.data) for f in wire if own(f)]
-    head = _find(wire_tx, tx[:20])
+    # the gateway's own frames, one for one and in send order. In kernel-stamp order too: one
+    # thread's sends can reach candump out of order (the kernel loops each sent frame back
+    # through netif_rx, onto the backlog of the CPU that sent it, and the sender may move
+    # between the guest's two CPUs; CI once read a status frame before the valve command
+    # sent just ahead of it)
+    sent = sorted((f for f in wire if own(f)), key=lambda f: f.us)
+    head = _find([(f.id, f.data) for f in sent], tx[:20])
     assert head >= 0, "the recording's first transmitted frames are not on the wire"
-    assert wire_tx[head : head + len(tx)] == tx
+    window = sent[head : head + len(tx)]
+    diff = _first_difference(
+        window, tx, lambda w, r: (w.id, w.data) == r, lambda a, b: a.us == b.us
+    )
+    assert diff is None and len(window) == len(tx), (
+        f"sent {len(tx)} frames recorded, wire {len(window)} from the first; "
+        + ("" if diff is None else f"first difference at {diff}: {_around(tx, window, diff)}")
+    )
+
+
+def _first_difference(
+    window: list[Frame],
+    recorded: Sequence[T],
+    same: Callable[[Frame, T], bool],
+    tied: Callable[[Frame, Frame], bool],
+) -> int | None:
+    """Index of the first recorded frame that the wire's ``window`` does not match, or None.
+    Two neighbours on the wire that ``tied`` says were stamped alike may match swapped."""
+    i = 0
+    while i < min(len(window), len(recorded)):
+        if same(window[i], recorded[i]):
+            i += 1
+        elif (
+            i + 1 < min(len(window), len(recorded))
+            and tied(window[i], window[i + 1])
+            and same(window[i], recorded[i + 1])
+            and same(window[i + 1], recorded[i])
+        ):
+            i += 2
+        else:
+            return i
+    return None
+
+
+def _around(recorded: Sequence[tuple[int, bytes]], window: list[Frame], i: int) -> str:
+    """The recording and the wire around index ``i``, for a failure message."""
+    lo = max(0, i - 3)
+    rec = [(hex(r[0]), r[1].hex()) for r in recorded[lo : i + 4]]
+    got = [(f.us, hex(f.id), f.data.hex()) for f in window[lo : i + 4]]
+    return f"recorded {rec}, wire (us, id, data) {got}"
 
 
 def _find(seq: list[tuple[int, bytes]], head: list[tuple[int, bytes]]) -> int:
