@@ -75,6 +75,14 @@ class Frame:
     data: bytes
 
 
+def _stamp_us(f: Frame) -> int:
+    return f.us
+
+
+def _stamp_s(f: Frame) -> float:
+    return f.t
+
+
 def _candump(text: str) -> list[Frame]:
     """Frames of ``candump -L`` lines: ``(SEC.USEC) IFACE ID#DATA``."""
     out = []
@@ -92,12 +100,17 @@ def _candump(text: str) -> list[Frame]:
 @dataclass
 class Monitor:
     """Every frame on the bus with its kernel stamp, read incrementally from the candump
-    witness's log (no Python receive loop competing for a slow guest's CPUs)."""
+    witness's log (no Python receive loop competing for a slow guest's CPUs).
+
+    ``frames`` are kept in kernel-stamp order, which candump's reading order can break: the
+    kernel loops each sent frame back through netif_rx, onto the backlog of the CPU that
+    sent it, so two senders racing on the guest's two CPUs, or one sender that moved
+    between them, can be read in the other order (CI once read a status frame before the
+    valve command sent just ahead of it)."""
 
     codecs: Codecs
     log: Path
     frames: list[Frame] = field(default_factory=list)
-    _times: list[float] = field(default_factory=list)
     _offset: int = 0
     _partial: bytes = b""
 
@@ -113,13 +126,13 @@ class Monitor:
         lines = (self._partial + chunk).split(b"\n")
         self._partial = lines.pop()
         new = _candump(b"\n".join(lines).decode(errors="replace"))
-        self.frames.extend(new)
-        self._times.extend(f.t for f in new)
+        for f in new:  # nearly always at the end: stable, equal stamps keep candump's order
+            bisect.insort_right(self.frames, f, key=_stamp_us)
 
     def since(self, t: float = 0.0) -> list[Frame]:
         """Frames stamped at or after ``t`` (s, wall clock), in order."""
         self.poll()
-        return self.frames[bisect.bisect_left(self._times, t) :]
+        return self.frames[bisect.bisect_left(self.frames, t, key=_stamp_s) :]
 
     def _decoded(
         self, frame_id: int, decode: Callable[[can.Message], object], since: float
@@ -431,9 +444,7 @@ def test_wire_witness_matches_counters_and_the_recording(rig: Rig) -> None:
         command id for a second master)."""
         return f.id in ids and not own(f)
 
-    # in kernel-stamp order: candump's own reading order can differ from it where two senders
-    # raced on the two CPUs (a frame stamped 3.6 us earlier read after the other)
-    passed = sorted((f for f in wire if received(f)), key=lambda f: f.us)
+    passed = [f for f in wire if received(f)]  # in kernel-stamp order (see Monitor)
 
     def same(w: Frame, r: tuple[int, int, bytes]) -> bool:
         return (
@@ -457,12 +468,8 @@ def test_wire_witness_matches_counters_and_the_recording(rig: Rig) -> None:
         + ("" if diff is None else f"first difference at {diff}: {rx[diff]} vs {window[diff]}")
     )
     print(f"wire witness: {len(wire)} frames, {len(rx)} received and {len(tx)} sent recorded")
-    # the gateway's own frames, one for one and in send order. In kernel-stamp order too: one
-    # thread's sends can reach candump out of order (the kernel loops each sent frame back
-    # through netif_rx, onto the backlog of the CPU that sent it, and the sender may move
-    # between the guest's two CPUs; CI once read a status frame before the valve command
-    # sent just ahead of it)
-    sent = sorted((f for f in wire if own(f)), key=lambda f: f.us)
+    # the gateway's own frames, one for one and in send order (its kernel stamps' order)
+    sent = [f for f in wire if own(f)]
     head = _find([(f.id, f.data) for f in sent], tx[:20])
     assert head >= 0, "the recording's first transmitted frames are not on the wire"
     window = sent[head : head + len(tx)]
