@@ -574,7 +574,7 @@ class Gateway:
             return
         h = self.snapshot.health
         key: tuple[object, ...] = (h.frames > 0, h.rx_overflows, h.backlog, h.late)
-        key += (h.unknown, h.foreign_commands, h.error_frames)
+        key += (h.unknown, h.foreign_commands, h.error_frames, h.reordered)
         now = self.snapshot.now_s
         if not force and (key == self._receive_key or now < self._receive_next_s):
             return
@@ -596,6 +596,7 @@ class Gateway:
                 "foreign_commands": h.foreign_commands,
                 "error_frames": h.error_frames,
                 "receive_buffer_bytes": -1 if size is None else size,
+                "reordered": h.reordered,
             },
             self.clock.now_ns(),
         )

@@ -83,6 +83,8 @@ class BusHealth:
             it): drained and counted, recorded, never applied to a slot.
         late: frames older than their device's staleness limit when read (applied with their
             true, old stamp, so they never count as presence).
+        reordered: valid readings stamped before the one their slot already held (read out
+            of kernel-stamp order): counted, never applied, so a slot's time never goes back.
         bus_off: the controller reports bus-off / the bus is unusable.
         receiver_failure: why the receive path died, or None while it runs.
     """
@@ -94,6 +96,7 @@ class BusHealth:
     rx_overflows: int = 0
     backlog: int = 0
     late: int = 0
+    reordered: int = 0
     bus_off: bool = False
     receiver_failure: str | None = None
 

@@ -10,6 +10,13 @@ age. Frames stamped before the receive path started are the start-up backlog: dr
 counted and recorded, never applied. A gap between two frames of one device stays visible
 (:attr:`gateway.inputs.Slot.max_gap_s`) even when both were read within one tick.
 
+A socket does not always deliver its frames in kernel-stamp order: the kernel puts each
+frame on the backlog of the CPU that received (on vcan: sent) it, so a sender that moves
+between CPUs can be read out of order (the hil guest's candump witness saw it). A valid
+reading stamped before the one its slot already holds is counted (``BusHealth.reordered``)
+and recorded, never applied: a slot's receive time never goes back. Its e-stop and STOP
+bits, and an NMT BOOTUP or STOPPED, still count.
+
 :class:`Receiver` routes each frame through the codecs into its device's :class:`Slot` under a
 lock; the loop takes one consistent :class:`Snapshot` per tick. It runs two ways:
 
@@ -152,6 +159,7 @@ class Receiver:
         with self._lock:
             h = self._health
             h = replace(h, frames=h.frames + 1)
+            out_of_order = False
             if limit is not None and age > limit:
                 h = replace(h, late=h.late + 1)
             if name == Device.UNKNOWN:
@@ -160,27 +168,32 @@ class Receiver:
                 # Our own socket never receives our own frames: this is another master.
                 h = replace(h, foreign_commands=h.foreign_commands + 1)
             elif name == Device.ENCODER:
-                self._encoder = _apply(self._encoder, reading, EncoderReading, now)
+                self._encoder, out_of_order = _apply(self._encoder, reading, EncoderReading, now)
             elif name == Device.LOADCELL:
-                self._loadcell = _apply(self._loadcell, reading, LoadCellReading, now)
+                self._loadcell, out_of_order = _apply(self._loadcell, reading, LoadCellReading, now)
             elif name == Device.VALVE:
-                self._valve = _apply(self._valve, reading, ValveStatus, now)
+                self._valve, out_of_order = _apply(self._valve, reading, ValveStatus, now)
             elif name == Device.PLC:
-                self._ingest_plc(msg, reading, now)
+                out_of_order = self._ingest_plc(msg, reading, now)
             elif name in self._hb_route:
                 node = self._hb_route[name]
-                self._heartbeats[node] = _apply(self._heartbeats[node], reading, Heartbeat, now)
+                self._heartbeats[node], out_of_order = _apply(
+                    self._heartbeats[node], reading, Heartbeat, now
+                )
                 if isinstance(reading, Heartbeat) and reading.state in (
                     NmtState.BOOTUP,
                     NmtState.STOPPED,
                 ):
                     self._nmt_lost[node] += 1
+            if out_of_order:
+                h = replace(h, reordered=h.reordered + 1)
             self._health = h
         self._notify(msg, name, reading)
 
-    def _ingest_plc(self, msg: can.Message, reading: object, now: float) -> None:
+    def _ingest_plc(self, msg: can.Message, reading: object, now: float) -> bool:
         """One frame on the PLC command id (lock held): e-stop/STOP from every frame, the
-        E2E counter check, and the slot only from a frame that passes it."""
+        E2E counter check, and the slot only from a frame that passes it. True for a command
+        stamped before the slot's (read out of order): its bits count, nothing else."""
         t = self._plc_traffic
         estop_bit, _ = self._codecs.plc_command.raw_stop_bits(msg)
         self._plc_rx_window.append(now)
@@ -190,8 +203,15 @@ class Receiver:
             frames=t.frames + 1,
             window_frames_peak=max(t.window_frames_peak, in_window),
             estop_frames=t.estop_frames + int(estop_bit),
-            last_estop_rx_s=now if estop_bit else t.last_estop_rx_s,
+            last_estop_rx_s=(now if t.last_estop_rx_s is None else max(now, t.last_estop_rx_s))
+            if estop_bit
+            else t.last_estop_rx_s,
         )
+        if isinstance(reading, PlcCommand) and self._plc.rx_s is not None and now < self._plc.rx_s:
+            if reading.mode == PlcMode.STOP:
+                t = replace(t, stop_frames=t.stop_frames + 1)
+            self._plc_traffic = t
+            return True
         if isinstance(reading, PlcCommand):
             if reading.mode == PlcMode.STOP:
                 t = replace(t, stop_frames=t.stop_frames + 1)
@@ -208,11 +228,13 @@ class Receiver:
             self._plc = self._plc.invalidated(reading)
             t = replace(t, e2e_errors=t.e2e_errors + 1, last_e2e_error=reading.reason)
         self._plc_traffic = t
+        return False
 
     def _plc_window_count(self, until: float) -> int:
         """PLC command frames received within the rate window ending at ``until`` (loop
-        clock, s), forgetting older ones (lock held). Receive times only grow: one socket
-        delivers its frames in kernel-stamp order."""
+        clock, s), forgetting older ones (lock held). The times are in reading order, which
+        is kernel-stamp order but for a frame read out of order, a few ms at most: the count
+        is exact to that."""
         window = self._plc_rx_window
         while window and window[0] <= until - self._plc_rate_window_s:
             window.popleft()
@@ -297,12 +319,16 @@ class Receiver:
         return n
 
 
-def _apply(slot: Slot[Any], reading: object, kind: type, now: float) -> Slot[Any]:
+def _apply(slot: Slot[Any], reading: object, kind: type, now: float) -> tuple[Slot[Any], bool]:
+    """``slot`` after ``reading`` received at ``now`` (s, loop clock), and whether that was a
+    valid reading stamped before the one the slot holds (read out of order: not applied)."""
     if isinstance(reading, Invalid):
-        return slot.invalidated(reading)
+        return slot.invalidated(reading), False
     if isinstance(reading, kind):
-        return slot.updated(reading, now)
-    return slot
+        if slot.rx_s is not None and now < slot.rx_s:
+            return slot, True
+        return slot.updated(reading, now), False
+    return slot, False
 
 
 class ReceiveThread(threading.Thread):

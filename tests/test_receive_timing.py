@@ -13,6 +13,7 @@ import pytest
 
 from drivers.bus import set_receive_buffer
 from drivers.codecs import Codecs, build_codecs
+from drivers.contracts import Node
 from drivers.e2e import COUNTER_MODULO
 from drivers.encoder import EncoderReading
 from drivers.heartbeat import Heartbeat, NmtState
@@ -131,6 +132,69 @@ def test_a_gap_read_within_one_tick_still_trips(codecs: Codecs) -> None:
     assert "gap" in dict(_.latched)[TripCode.ENCODER_STALE]
     # the gap window restarts with each snapshot
     assert rx.snapshot().encoder.max_gap_s == 0.0
+
+
+def test_a_reading_read_out_of_stamp_order_is_counted_not_applied(codecs: Codecs) -> None:
+    # A socket can deliver two frames of one sender out of kernel-stamp order (the sender
+    # moved between CPUs: each CPU's backlog is drained on its own). The older reading, read
+    # second, must not replace the newer one nor move the slot's time back.
+    c = Clocks()
+    rx = Receiver(codecs, c.mono, wall_s=c.wall)
+    c.dt = 10.0
+    newer = _stamped(codecs.encoder.encode(EncoderReading(0.0, 2.0, 0.5)), c.wall() - 0.01)
+    older = _stamped(codecs.encoder.encode(EncoderReading(0.0, 1.0, 0.5)), c.wall() - 0.02)
+    rx.ingest(newer, kernel_stamped=True)
+    rx.ingest(older, kernel_stamped=True)
+    snap = rx.snapshot()
+    assert snap.encoder.value is not None
+    assert snap.encoder.value.angle_deg == pytest.approx(2.0, abs=0.01)  # in whole counts
+    assert snap.encoder.rx_s == pytest.approx(c.mono() - 0.01, abs=1e-6)
+    assert snap.encoder.count == 1 and snap.encoder.max_gap_s == 0.0
+    assert snap.health.reordered == 1 and snap.health.frames == 2
+    # the next frame in order is applied as usual
+    rx.ingest(
+        _stamped(codecs.encoder.encode(EncoderReading(0.0, 3.0, 0.5)), c.wall()),
+        kernel_stamped=True,
+    )
+    snap = rx.snapshot()
+    assert snap.encoder.value is not None
+    assert snap.encoder.value.angle_deg == pytest.approx(3.0, abs=0.01)  # in whole counts
+    assert snap.health.reordered == 1
+    # frames stamped alike are in order, not reordered
+    for m in _all_devices(codecs, c.wall(), counter=0) + _all_devices(codecs, c.wall(), 1):
+        rx.ingest(m, kernel_stamped=True)
+    assert rx.snapshot().health.reordered == 1
+
+
+def test_an_e_stop_or_reboot_read_out_of_stamp_order_still_counts(codecs: Codecs) -> None:
+    # Out of order, a frame's reading is not applied; what it says about safety still counts.
+    c = Clocks()
+    lim = _limits()
+    rx = Receiver(codecs, c.mono, wall_s=c.wall, plc_rate_window_s=lim.cfg.plc_rate_window_s)
+    c.dt = 20.0
+    for m in _all_devices(codecs, c.wall() - 0.01, counter=1):
+        rx.ingest(m, kernel_stamped=True)
+    estop = codecs.plc_command.encode(
+        PlcCommand(0.0, PlcMode.AUTO, 2000.0, emergency_stop=True, counter=0)
+    )
+    rx.ingest(_stamped(estop, c.wall() - 0.05), kernel_stamped=True)
+    valve_hb = codecs.heartbeat[Node.VALVE]
+    boot = valve_hb.encode(Heartbeat(0.0, valve_hb.node_id, NmtState.BOOTUP))
+    rx.ingest(_stamped(boot, c.wall() - 0.05), kernel_stamped=True)
+    snap = rx.snapshot()
+    assert snap.health.reordered == 2
+    # the PLC slot keeps the newer frame, and its E2E check never saw the older counter
+    assert snap.plc.value is not None and not snap.plc.value.emergency_stop
+    assert snap.plc.value.counter == 1 and snap.plc_traffic.e2e_errors == 0
+    assert snap.plc_traffic.estop_frames == 1
+    assert snap.plc_traffic.last_estop_rx_s == pytest.approx(c.mono() - 0.05, abs=1e-6)
+    assert snap.nmt_lost[Node.VALVE] == 1
+    beat = snap.heartbeats[Node.VALVE].value
+    assert beat is not None and beat.state == NmtState.OPERATIONAL
+    st = SafetyState(state=State.AUTO, armed=True, last_mode=PlcMode.AUTO)
+    st, out = safety_step(st, SafetyInputs(snapshot=snap), lim)
+    assert {TripCode.EMERGENCY_STOP, TripCode.VALVE_REBOOT} <= set(st.latched_codes)
+    assert out.state == State.ESTOP
 
 
 def test_startup_backlog_is_drained_counted_recorded_not_acted_on(

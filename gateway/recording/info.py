@@ -19,7 +19,7 @@ import numpy as np
 
 from gateway.recording.canframe import FRAMES_TOPIC
 from gateway.recording.reader import RecordingReader
-from gateway.recording.schemas import RECEIVE_HEALTH_SCHEMA, RECEIVE_TOPIC
+from gateway.recording.schemas import RECEIVE_TOPIC
 from gateway.recording.sink import RECORDER_STATUS_SCHEMA, STATUS_TOPIC
 
 __all__ = ["RecordingInfo", "TopicInfo", "format_info", "inspect_recording"]
@@ -72,7 +72,7 @@ class RecordingInfo:
     extra: dict[str, Any] = field(default_factory=dict)
     receive: dict[str, Any] | None = None
     """The last /gateway/receive message: the gateway's kernel drop (SO_RXQ_OVFL), start-up
-    backlog and late-frame counters, and its granted receive buffer."""
+    backlog, late and reordered-frame counters, and its granted receive buffer."""
 
 
 def inspect_recording(path: Path, gap_s: float = 1.0) -> RecordingInfo:
@@ -82,7 +82,7 @@ def inspect_recording(path: Path, gap_s: float = 1.0) -> RecordingInfo:
     seqs: dict[int, list[int]] = {}
     status: dict[str, Any] | None = None
     drop_events = 0
-    receive: bytes | None = None
+    receive: dict[str, Any] | None = None
     frames_cid: int | None = None
     n_messages: dict[int, int] = {}
     for ch, m in reader.messages():
@@ -101,8 +101,8 @@ def inspect_recording(path: Path, gap_s: float = 1.0) -> RecordingInfo:
                 t.append(fr.sec * _NS + fr.nanosec)
         else:
             t.append(m.log_time)
-        if ch.topic == RECEIVE_TOPIC:
-            receive = m.data
+        if ch.topic == RECEIVE_TOPIC:  # by the file's own schema: older ones have fewer fields
+            receive = reader.decoder(ch)(m.data)
         if ch.topic == STATUS_TOPIC:
             st = RECORDER_STATUS_SCHEMA.decode(m.data)
             if st["reason"] == "drops":
@@ -164,7 +164,7 @@ def inspect_recording(path: Path, gap_s: float = 1.0) -> RecordingInfo:
         recorder_status=status,
         drop_events=drop_events,
         gap_s=gap_s,
-        receive=None if receive is None else RECEIVE_HEALTH_SCHEMA.decode(receive),
+        receive=receive,
     )
 
 
@@ -222,6 +222,8 @@ def format_info(info: RecordingInfo) -> str:
             f"startup_backlog={r['backlog']} late={r['late']} frames={r['frames']} "
             f"unknown={r['unknown']} foreign_commands={r['foreign_commands']} "
             f"error_frames={r['error_frames']} rcvbuf={'?' if size < 0 else size} B"
+            # a recording from before this counter existed has no such field
+            + (f" reordered={r['reordered']}" if "reordered" in r else "")
         )
     rec = info.metadata.get("reclaimer_gateway.recovery")
     if rec:

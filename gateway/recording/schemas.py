@@ -88,6 +88,7 @@ RECEIVE_HEALTH_SCHEMA: Final = MessageSchema(
         Field("foreign_commands", "uint64", "frames on the gateway's own command id, total"),
         Field("error_frames", "uint64", "CAN error frames, total"),
         Field("receive_buffer_bytes", "int64", "SO_RCVBUF granted by the kernel, -1 unknown [B]"),
+        Field("reordered", "uint64", "readings stamped before their slot's, not applied, total"),
     ],
     doc="The receive path's counters, recorded when one changes (at most 1 Hz) and at stop.",
 )
