@@ -49,6 +49,11 @@ class Slot(Generic[R]):
         """Seconds since the latest valid frame (infinite if none)."""
         return float("inf") if self.rx_s is None else now_s - self.rx_s
 
+    def holds_later(self, rx_s: float) -> bool:
+        """The slot's value was received after ``rx_s`` (s, loop clock): a frame received at
+        ``rx_s`` now was read out of order."""
+        return self.rx_s is not None and rx_s < self.rx_s
+
     def updated(self, value: R, rx_s: float) -> Slot[R]:
         """This slot after a valid frame received at ``rx_s`` (s, loop clock)."""
         gap = 0.0 if self.rx_s is None else rx_s - self.rx_s

@@ -198,23 +198,20 @@ class Receiver:
         estop_bit, _ = self._codecs.plc_command.raw_stop_bits(msg)
         self._plc_rx_window.append(now)
         in_window = self._plc_window_count(now)
+        last_estop = t.last_estop_rx_s
+        if estop_bit and (last_estop is None or now > last_estop):  # never moves back
+            last_estop = now
         t = replace(
             t,
             frames=t.frames + 1,
             window_frames_peak=max(t.window_frames_peak, in_window),
             estop_frames=t.estop_frames + int(estop_bit),
-            last_estop_rx_s=(now if t.last_estop_rx_s is None else max(now, t.last_estop_rx_s))
-            if estop_bit
-            else t.last_estop_rx_s,
+            last_estop_rx_s=last_estop,
         )
-        if isinstance(reading, PlcCommand) and self._plc.rx_s is not None and now < self._plc.rx_s:
-            if reading.mode == PlcMode.STOP:
-                t = replace(t, stop_frames=t.stop_frames + 1)
-            self._plc_traffic = t
-            return True
-        if isinstance(reading, PlcCommand):
-            if reading.mode == PlcMode.STOP:
-                t = replace(t, stop_frames=t.stop_frames + 1)
+        out_of_order = isinstance(reading, PlcCommand) and self._plc.holds_later(now)
+        if isinstance(reading, PlcCommand) and reading.mode == PlcMode.STOP:
+            t = replace(t, stop_frames=t.stop_frames + 1)
+        if isinstance(reading, PlcCommand) and not out_of_order:  # else: only its bits count
             self._plc_e2e, status = e2e.check(self._plc_e2e, reading.counter, self._e2e_max_delta)
             if status.is_error:
                 t = replace(
@@ -228,7 +225,7 @@ class Receiver:
             self._plc = self._plc.invalidated(reading)
             t = replace(t, e2e_errors=t.e2e_errors + 1, last_e2e_error=reading.reason)
         self._plc_traffic = t
-        return False
+        return out_of_order
 
     def _plc_window_count(self, until: float) -> int:
         """PLC command frames received within the rate window ending at ``until`` (loop
@@ -325,7 +322,7 @@ def _apply(slot: Slot[Any], reading: object, kind: type, now: float) -> tuple[Sl
     if isinstance(reading, Invalid):
         return slot.invalidated(reading), False
     if isinstance(reading, kind):
-        if slot.rx_s is not None and now < slot.rx_s:
+        if slot.holds_later(now):
             return slot, True
         return slot.updated(reading, now), False
     return slot, False

@@ -23,6 +23,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from operator import attrgetter
 from pathlib import Path
 from typing import TypeVar
 
@@ -75,14 +76,6 @@ class Frame:
     data: bytes
 
 
-def _stamp_us(f: Frame) -> int:
-    return f.us
-
-
-def _stamp_s(f: Frame) -> float:
-    return f.t
-
-
 def _candump(text: str) -> list[Frame]:
     """Frames of ``candump -L`` lines: ``(SEC.USEC) IFACE ID#DATA``."""
     out = []
@@ -127,12 +120,12 @@ class Monitor:
         self._partial = lines.pop()
         new = _candump(b"\n".join(lines).decode(errors="replace"))
         for f in new:  # nearly always at the end: stable, equal stamps keep candump's order
-            bisect.insort_right(self.frames, f, key=_stamp_us)
+            bisect.insort_right(self.frames, f, key=attrgetter("us"))
 
     def since(self, t: float = 0.0) -> list[Frame]:
         """Frames stamped at or after ``t`` (s, wall clock), in order."""
         self.poll()
-        return self.frames[bisect.bisect_left(self.frames, t, key=_stamp_s) :]
+        return self.frames[bisect.bisect_left(self.frames, t, key=attrgetter("t")) :]
 
     def _decoded(
         self, frame_id: int, decode: Callable[[can.Message], object], since: float
