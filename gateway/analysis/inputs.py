@@ -79,7 +79,9 @@ class Recording:
     """The signals of one file, each on its own time stamps (s from the file's first sample).
 
     ``commanding`` is 1.0 while the gateway was in AUTO or MANUAL, else 0.0 (None for a CSV,
-    which has no state: every row counts). ``config`` is the config in force (None if the file
+    which has no state: every row counts). ``applied_current_ma`` is the current the valve
+    amplifier reports it applied (mA, from its status frames; None where not recorded) and
+    ``valve_enabled`` 1.0 while the amplifier reports its output stage enabled, else 0.0. ``config`` is the config in force (None if the file
     does not carry one). ``warnings`` are problems that did not stop the analysis.
     """
 
@@ -90,6 +92,8 @@ class Recording:
     rate_t_h: Channel
     commanding: Channel | None = None
     belt_load_kg_m: Channel | None = None
+    applied_current_ma: Channel | None = None
+    valve_enabled: Channel | None = None
     segments: tuple[Segment, ...] = ()
     config: GatewayConfig | None = None
     config_yaml: str | None = None
