@@ -20,8 +20,9 @@ Every segment is marked on ``/gateway/experiment`` (``active`` true at its start
 its end), read back by :mod:`gateway.analysis.inputs`.
 
 With ``--sim`` it runs against the simulated reclaimer in simulated time
-(:mod:`gateway.cosim`): the simulated operator holds a slow slew (``base_ma``) and reverses
-it before each soft limit.
+(:mod:`gateway.cosim`) as one continuous loop: the simulated operator holds a slow slew
+(``base_ma``) and reverses it before each soft limit, by actions on the simulated clock, so the
+valve stays enabled from the start of MANUAL to the end of the run.
 """
 
 from __future__ import annotations
@@ -243,6 +244,14 @@ def sim_config(
     return parse_sim_config(data, base_dir=base.base_dir)
 
 
+OPERATOR_CHECK_S = 1.0
+"""``--sim``: how often (simulated s) the simulated operator looks at the boom (and reverses the
+slow slew before a soft limit) and the run checks its progress, its end and a trip."""
+
+MANUAL_AT_S = 2.0
+"""``--sim``: the simulated operator requests MANUAL this long (s) after the start."""
+
+
 def run_sim(
     cfg: SimGatewayConfig,
     excitation: Excitation,
@@ -254,10 +263,18 @@ def run_sim(
     seed: int | None = None,
 ) -> ExperimentResult:
     """Run the experiment for ``duration_s`` s of excitation against the simulator
-    (simulated time), recording into ``out_dir``."""
+    (simulated time), recording into ``out_dir``; ``base_ma`` is the simulated operator's
+    slow-slew current (mA), ``progress`` gets the excited fraction (0..1).
+
+    The gateway loop runs once, from the start to the end: the simulated operator's
+    reversals and the progress, end and trip checks are actions on the simulated clock
+    every :data:`OPERATOR_CHECK_S`, so the valve stays enabled through the whole excitation
+    and the gateway's safe stop (MANUAL -> STANDBY) comes once, at the end.
+    """
     from drivers.plc import PlcMode
     from gateway.cosim import cosim
     from gateway.recording.recorder import open_recorder
+    from gateway.safety import State
 
     out_dir.mkdir(parents=True, exist_ok=True)
     before = set(out_dir.glob("*.mcap"))
@@ -282,16 +299,16 @@ def run_sim(
             )
             gw.controller = exc  # type: ignore[assignment]
             panel = cs.panel
-            cs.clock.at(cs.plant.t_s + 2.0, lambda: panel.set_mode(PlcMode.MANUAL))
+            clock = cs.clock
+            start_s = clock.now_ns() * 1e-9
+            clock.at(start_s + MANUAL_AT_S, lambda: panel.set_mode(PlcMode.MANUAL))
             # The simulated operator reverses the slow slew well before each soft limit.
             turn = 2.0 * zone
             direction = 1.0
-            chunk = 5.0
-            elapsed = 0.0
-            limit_s = 3.0 * duration_s + 120.0
-            while not exc.done and elapsed < limit_s:
-                cs.run_for(chunk)
-                elapsed += chunk
+            ended: list[str] = []
+
+            def check() -> None:
+                nonlocal direction
                 theta = cs.plant.state.theta_deg
                 if direction > 0 and theta > s.soft_limit_max_deg - turn:
                     direction = -1.0
@@ -300,12 +317,19 @@ def run_sim(
                 panel.set_manual_current(direction * base_ma)
                 if progress is not None:
                     progress(min(1.0, exc.excited_s / duration_s))
-                if gw.safety.state.name in ("TRIPPED", "ESTOP"):
-                    reason = f"gateway {gw.safety.state.name}"
-                    break
-            else:
-                if not exc.done:
-                    reason = "time limit: the gateway was not in MANUAL long enough"
+                if gw.safety.state in (State.TRIPPED, State.ESTOP):
+                    ended.append(f"gateway {gw.safety.state.name}")
+                if exc.done or ended:
+                    gw.request_stop()  # the loop ends before its next tick: one safe stop
+                    return
+                clock.at(clock.now_ns() * 1e-9 + OPERATOR_CHECK_S, check)
+
+            clock.at(start_s + OPERATOR_CHECK_S, check)
+            cs.run_for(3.0 * duration_s + 120.0)  # the time limit; check() ends it sooner
+            if ended:
+                reason = ended[0]
+            elif not exc.done:
+                reason = "time limit: the gateway was not in MANUAL long enough"
             exc._close(gw.clock.now_ns() * 1e-9, reason)
             trips = gw.counters.trips
             excited, segments = exc.excited_s, exc.segments
@@ -378,6 +402,8 @@ def run_bus(
 __all__ = [
     "EXPERIMENT_SCHEMA",
     "EXPERIMENT_TOPIC",
+    "MANUAL_AT_S",
+    "OPERATOR_CHECK_S",
     "PAPER_BAND_HZ",
     "Excitation",
     "ExcitingController",
