@@ -4,17 +4,29 @@ Convention (the config's ``plant.arx``): ``omega(k) = -a1 omega(k-1) - a0 omega(
 with ``i`` in mA and ``omega`` in deg/s at ``sample_rate_hz``; ``theta = [a1, a0, b0]`` and the
 regressor ``phi(k-1) = [-omega(k-1), -omega(k-2), i(k-1)]`` (Eq 7).
 
-- :func:`arx_ls`: least squares (Eq 7) with standard errors ``sqrt(diag(s^2 (Phi^T Phi)^-1))``.
+``i(k-1)`` is the current that drove the boom over the grid interval ``[t_{k-1}, t_k)``: a
+row of a file already on the grid, or the exact intersample input of
+:func:`gateway.analysis.intersample.effective_input` (see :mod:`gateway.analysis.boom`).
+
+- :func:`arx_ls`: least squares (Eq 7).
 - :func:`arx_rls`: recursive least squares with forgetting factor ``lam`` (1 = none): with
   ``lam = 1`` it equals :func:`arx_ls` on the same rows to rounding (it is started from the
   batch solution of the first rows, so no prior biases it).
 - :func:`arx_iv`: instrumental variables with instruments from the simulated LS model (the
-  fix for output-error noise, which biases LS); standard errors from the IV covariance.
-- :func:`arx_oe`: output-error fit (simulation error minimised), standard errors from its
-  Jacobian.
+  fix for output-error noise, which biases LS).
+- :func:`arx_oe`: output-error fit (simulation error minimised).
+- Covariances are sandwich (heteroscedasticity- and autocorrelation-consistent) estimates,
+  ``B S B^T`` with ``B`` the estimator's bread and ``S`` the long-run covariance of its scores
+  (``phi e`` for LS, ``z e`` for IV, ``J e`` for OE): Newey-West with the Bartlett kernel
+  (:func:`hac_covariance`; prewhitening was tried and rejected: with regressors that have a
+  mean the scores share a component and the fitted VAR misstates S). The lag window
+  is twice Andrews' (1991) AR(1) plug-in (:func:`hac_lags`, :data:`BANDWIDTH_FACTOR`): it
+  widens as the residuals grow coloured and shrinks to a few lags when they are white, where
+  the result is close to the classical ``s^2 (Phi^T Phi)^-1`` (kept as ``cov_iid``).
 - :func:`residual_tests`: like MATLAB's ``resid``: auto-correlation of the residuals
-  (lags 1..25) and cross-correlation with the input (lags -25..25) against 99 % bands
-  ``2.576/sqrt(N)``.
+  (lags 1..L) and cross-correlation with the input (lags -L..L) against 99 % bands
+  ``2.576/sqrt(N)``, with ``L`` chosen by the caller to reach past the delay and the
+  excitation period (:func:`residual_lags`); computed by FFT.
 - :func:`fit_percent`: ``100 (1 - |y - yhat| / |y - mean y|)`` for one-step and simulation.
 
 Rows use only samples where ``usable`` holds for k, k-1 and k-2; simulations restart at each
@@ -25,6 +37,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -37,6 +50,13 @@ BoolArray = npt.NDArray[np.bool_]
 PARAMS = ("a1", "a0", "b0")
 Z99 = 2.5758293035489
 """Two-sided 99 % normal quantile."""
+BANDWIDTH_FACTOR = 2.0
+"""The Bartlett window is this multiple of Andrews' MSE-optimal plug-in: intervals need a longer
+window than the best estimate of S does (the coverage error falls as the window grows, Kiefer &
+Vogelsang 2005); twice keeps 95 % intervals at >= 90 % coverage with strongly coloured residuals
+and costs nothing with white ones (Monte Carlo in tests/analysis/test_validation.py)."""
+RHO_MAX = 0.97
+"""Largest AR(1) coefficient the HAC plug-in takes (Andrews 1991 truncates below 1)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,8 +64,10 @@ class ArxEstimate:
     """An ARX estimate in the config's convention.
 
     ``theta = [a1, a0, b0]`` (a1, a0 dimensionless; b0 in deg/s per mA); ``cov`` its 3x3
-    covariance; ``sigma`` the residual std (deg/s); ``n`` the rows used; ``method`` one of
-    ``ls``, ``rls``, ``iv``, ``oe``; ``sample_rate_hz`` the rate (Hz).
+    covariance (HAC sandwich, see the module doc), ``cov_iid`` the classical one that assumes
+    white residuals; ``sigma`` the residual std (deg/s); ``n`` the rows used; ``method`` one of
+    ``ls``, ``rls``, ``iv``, ``oe``; ``sample_rate_hz`` the rate (Hz); ``hac_lags`` the
+    Bartlett window's lags.
     """
 
     theta: FloatArray
@@ -55,6 +77,8 @@ class ArxEstimate:
     method: str
     sample_rate_hz: float
     notes: tuple[str, ...] = field(default=())
+    cov_iid: FloatArray | None = None
+    hac_lags: int = 0
 
     @property
     def a1(self) -> float:
@@ -105,8 +129,14 @@ class ArxEstimate:
         return {"available": True, "num_s": num, "den_s": den}
 
     def as_dict(self) -> dict[str, object]:
-        """JSON-ready: coefficients, standard errors, sigma, rows, method, rate."""
+        """JSON-ready: coefficients, standard errors, full covariance, sigma, rows, method,
+        rate."""
         se = self.std_errors
+        iid = (
+            np.sqrt(np.maximum(np.diag(self.cov_iid), 0.0))
+            if self.cov_iid is not None
+            else np.full(3, math.nan)
+        )
         return {
             "method": self.method,
             "a1": self.a1,
@@ -115,6 +145,10 @@ class ArxEstimate:
             "a1_std": float(se[0]),
             "a0_std": float(se[1]),
             "b0_std": float(se[2]),
+            "covariance": [[float(v) for v in r] for r in self.cov],
+            "covariance_params": list(PARAMS),
+            "covariance_kind": f"HAC sandwich (Bartlett, {self.hac_lags} lags)",
+            "std_white_residuals": {k: float(v) for k, v in zip(PARAMS, iid, strict=True)},
             "sigma_deg_s": self.sigma,
             "rows": self.n,
             "sample_rate_hz": self.sample_rate_hz,
@@ -160,9 +194,9 @@ def _check_excitation(phi: FloatArray, u: FloatArray, usable: BoolArray) -> None
     if not np.std(uu) > 1e-9 * max(1.0, float(np.max(np.abs(uu)))):
         raise NotIdentifiableError("the current is constant: nothing excites the boom")
     scale = np.sqrt(np.sum(phi**2, axis=0))
-    if np.any(scale == 0):
+    if np.any(scale[:3] == 0):
         raise NotIdentifiableError("a regressor is identically zero (no motion recorded)")
-    s = np.linalg.svd(phi / scale, compute_uv=False)
+    s = np.linalg.svd(phi[:, :3] / scale[:3], compute_uv=False)
     if not s[-1] > 1e-6 * s[0]:
         raise NotIdentifiableError(
             f"the regressors are collinear (condition {s[0] / max(s[-1], 1e-300):.3g}): the "
@@ -170,12 +204,80 @@ def _check_excitation(phi: FloatArray, u: FloatArray, usable: BoolArray) -> None
         )
 
 
+# ----------------------------------------------------------------------------- covariance
+
+
+def _grid_scores(scores: FloatArray, index: npt.NDArray[np.int64]) -> FloatArray:
+    """The rows of ``scores`` placed at their sample ``index`` (zeros in the gaps)."""
+    k = np.asarray(index, dtype=np.int64)
+    out = np.zeros((int(k.max() - k.min()) + 1, scores.shape[1]))
+    out[k - k.min()] = scores
+    return out
+
+
+def _autocov(x: FloatArray, max_lag: int) -> FloatArray:
+    """``G[l, i, j] = sum_k x[k + l, i] x[k, j]`` for ``l = 0..max_lag`` (by FFT)."""
+    n = x.shape[0]
+    nfft = 1 << math.ceil(math.log2(max(2 * n, 2)))
+    f = np.fft.rfft(x, nfft, axis=0)
+    cross = f[:, :, None] * np.conj(f[:, None, :])
+    g = np.fft.irfft(cross, nfft, axis=0)[: max_lag + 1]
+    return np.asarray(g, dtype=float)
+
+
+def hac_lags(scores: FloatArray, index: npt.NDArray[np.int64]) -> int:
+    """Bartlett lag window by Andrews' (1991) AR(1) plug-in: each (standardised) score column
+    is fitted an AR(1) ``rho_j``, ``alpha = sum 4 rho^2 / ((1-rho)^6 (1+rho)^2) / sum
+    1/(1-rho)^4`` (unit innovation variances) and the bandwidth is
+    ``BANDWIDTH_FACTOR * 1.1447 (alpha N)^(1/3)`` (:data:`BANDWIDTH_FACTOR`); returned as whole
+    lags, at least 1, at most N/4."""
+    x = _grid_scores(scores / np.maximum(np.std(scores, axis=0), 1e-300), index)
+    n = scores.shape[0]
+    num = den = 0.0
+    for j in range(x.shape[1]):
+        c = x[:, j]
+        g0 = float(c @ c)
+        rho = float(c[1:] @ c[:-1]) / g0 if g0 > 0 else 0.0
+        rho = min(max(rho, -RHO_MAX), RHO_MAX)
+        s2 = max(1.0 - rho * rho, 1e-12)  # innovation variance of a unit-variance AR(1)
+        num += 4.0 * rho**2 * s2**2 / ((1.0 - rho) ** 6 * (1.0 + rho) ** 2)
+        den += s2**2 / (1.0 - rho) ** 4
+    alpha = num / den if den > 0 else 0.0
+    bw = BANDWIDTH_FACTOR * 1.1447 * (alpha * n) ** (1.0 / 3.0)
+    return int(min(max(1, math.ceil(bw)), max(1, n // 4)))
+
+
+def hac_covariance(
+    scores: FloatArray,
+    bread: FloatArray,
+    index: npt.NDArray[np.int64],
+    lags: int | None = None,
+) -> tuple[FloatArray, int]:
+    """Sandwich ``B S B^T`` with ``S`` the Newey-West (Bartlett) long-run sum of the score
+    rows ``scores`` (N x p, at sample ``index``: pairs are taken at their distance on the grid,
+    so a gap is not bridged as if adjacent), and the lag window used (:func:`hac_lags`)."""
+    lags = hac_lags(scores, index) if lags is None else lags
+    x = _grid_scores(scores, index)
+    g = _autocov(x, min(lags, x.shape[0] - 1))
+    s = g[0].copy()
+    for lag in range(1, g.shape[0]):
+        w = 1.0 - lag / (lags + 1.0)
+        s += w * (g[lag] + g[lag].T)
+    n, p = scores.shape
+    s *= n / max(n - p, 1)  # the usual small-sample degrees-of-freedom correction
+    cov = bread @ s @ bread.T
+    return np.asarray(0.5 * (cov + cov.T), dtype=float), lags
+
+
+# ----------------------------------------------------------------------------- simulation
+
+
 def simulate(theta: FloatArray, y: FloatArray, u: FloatArray, usable: BoolArray) -> FloatArray:
     """Simulated output of the ARX model driven by ``u``, restarted from the measured
     outputs at the start of each usable run (NaN outside runs)."""
     import scipy.signal
 
-    a1, a0, b0 = (float(v) for v in theta)
+    a1, a0, b0 = (float(v) for v in theta[:3])
     out = np.full(y.shape, np.nan)
     for s, e in runs(usable):
         if e - s < 3:
@@ -206,7 +308,8 @@ def fit_percent(y: FloatArray, yhat: FloatArray) -> float:
 
 
 def arx_ls(y: FloatArray, u: FloatArray, usable: BoolArray, rate_hz: float) -> ArxEstimate:
-    """Least squares (Eq 7) over the usable rows.
+    """Least squares (Eq 7) over the usable rows (``rate_hz`` in Hz), with the HAC covariance
+    (see the module doc).
 
     Raises:
         NotIdentifiableError: too few rows, constant input or collinear regressors.
@@ -217,14 +320,25 @@ def arx_ls(y: FloatArray, u: FloatArray, usable: BoolArray, rate_hz: float) -> A
     r = yy - phi @ theta
     n, p = phi.shape
     s2 = float(r @ r) / max(n - p, 1)
-    cov = s2 * np.linalg.inv(phi.T @ phi)
-    return ArxEstimate(np.asarray(theta, float), cov, math.sqrt(s2), n, "ls", rate_hz)
+    bread = np.asarray(np.linalg.inv(phi.T @ phi), dtype=float)
+    k = np.nonzero(rows_mask(usable))[0]
+    cov, lags = hac_covariance(phi * r[:, None], bread, k)
+    return ArxEstimate(
+        np.asarray(theta, float),
+        cov,
+        math.sqrt(s2),
+        n,
+        "ls",
+        rate_hz,
+        cov_iid=s2 * bread,
+        hac_lags=lags,
+    )
 
 
 @dataclass(frozen=True, eq=False)
 class RlsResult:
     """Recursive least squares: ``history`` (rows x 3) of theta after each row, ``time_index``
-    (the sample index of each row), the final ``estimate`` (covariance ``s^2 P``)."""
+    (the sample index of each row), the final ``estimate``."""
 
     history: FloatArray
     time_index: npt.NDArray[np.int64]
@@ -242,7 +356,8 @@ def arx_rls(
     """RLS with forgetting factor ``forgetting`` in (0, 1] over the usable rows.
 
     Started from the batch LS solution of the first 10 rows (P = (Phi_0^T Phi_0)^-1), so with
-    ``forgetting = 1`` the final estimate equals :func:`arx_ls` to rounding.
+    ``forgetting = 1`` the final estimate equals :func:`arx_ls` to rounding (its covariance is
+    the same HAC sandwich around the final estimate; ``cov_iid`` is ``s^2 P``).
 
     Raises:
         NotIdentifiableError: as :func:`arx_ls`, or the first rows are not informative.
@@ -277,11 +392,26 @@ def arx_rls(
         hist[k] = theta
     r = yy - phi @ theta
     s2 = float(r @ r) / max(n - p, 1)
-    est = ArxEstimate(np.asarray(theta, float), s2 * P, math.sqrt(s2), n, "rls", rate_hz)
+    bread = np.asarray(np.linalg.inv(phi.T @ phi), dtype=float)
+    cov, lags = hac_covariance(phi * r[:, None], bread, idx)
+    est = ArxEstimate(
+        np.asarray(theta, float),
+        cov,
+        math.sqrt(s2),
+        n,
+        "rls",
+        rate_hz,
+        cov_iid=s2 * P,
+        hac_lags=lags,
+    )
     return RlsResult(hist, idx.astype(np.int64), est, forgetting)
 
 
 # ----------------------------------------------------------------------------- IV / OE
+
+
+def _stable(theta: FloatArray) -> bool:
+    return bool(abs(theta[1]) < 1.0 and abs(theta[0]) < 1.0 + theta[1])
 
 
 def arx_iv(
@@ -289,17 +419,24 @@ def arx_iv(
 ) -> ArxEstimate:
     """Instrumental variables: instruments ``[-x(k-1), -x(k-2), u(k-1)]`` with ``x`` the
     output simulated by the previous estimate (LS first), iterated ``iterations`` times.
+    Covariance: the HAC sandwich ``(Z^T Phi)^-1 S (Phi^T Z)^-1`` of the scores ``z e``.
 
-    Covariance ``s^2 (Z^T Phi)^-1 Z^T Z (Phi^T Z)^-1``.
+    Raises:
+        NotIdentifiableError: as :func:`arx_ls`, the instrument matrix is singular, or the
+            LS model that would make the first instruments is unstable.
     """
     est = arx_ls(y, u, usable, rate_hz)
     phi, yy = regressors(y, u, usable)
-    ok = rows_mask(usable)
-    k = np.nonzero(ok)[0]
+    k = np.nonzero(rows_mask(usable))[0]
     theta = est.theta
     notes: list[str] = []
+    z: FloatArray | None = None
     for _ in range(iterations):
-        if not (abs(theta[1]) < 1.0 and abs(theta[0]) < 1.0 + theta[1]):
+        if not _stable(theta):
+            if z is None:
+                raise NotIdentifiableError(
+                    "the LS model that would make the instruments is unstable"
+                )
             notes.append("instrument model unstable; stopped iterating")
             break
         x = _simulate_free(theta, u, usable)
@@ -308,19 +445,30 @@ def arx_iv(
             theta = np.asarray(np.linalg.solve(z.T @ phi, z.T @ yy), dtype=float)
         except np.linalg.LinAlgError as e:
             raise NotIdentifiableError(f"instrument matrix is singular ({e})") from e
+    assert z is not None
     r = yy - phi @ theta
     n, p = phi.shape
     s2 = float(r @ r) / max(n - p, 1)
-    zp = np.linalg.inv(z.T @ phi)
-    cov = s2 * zp @ (z.T @ z) @ zp.T
-    return ArxEstimate(np.asarray(theta, float), cov, math.sqrt(s2), n, "iv", rate_hz, tuple(notes))
+    zp = np.asarray(np.linalg.inv(z.T @ phi), dtype=float)
+    cov, lags = hac_covariance(z * r[:, None], zp, k)
+    return ArxEstimate(
+        np.asarray(theta, float),
+        cov,
+        math.sqrt(s2),
+        n,
+        "iv",
+        rate_hz,
+        tuple(notes),
+        cov_iid=s2 * zp @ (z.T @ z) @ zp.T,
+        hac_lags=lags,
+    )
 
 
 def _simulate_free(theta: FloatArray, u: FloatArray, usable: BoolArray) -> FloatArray:
     """Noise-free simulated output from rest at the start of each run (0 outside runs)."""
     import scipy.signal
 
-    a1, a0, b0 = (float(v) for v in theta)
+    a1, a0, b0 = (float(v) for v in theta[:3])
     out = np.zeros(u.shape)
     for s, e in runs(usable):
         out[s:e] = scipy.signal.lfilter([0.0, b0], [1.0, a1, a0], u[s:e])
@@ -331,7 +479,12 @@ def arx_oe(
     y: FloatArray, u: FloatArray, usable: BoolArray, rate_hz: float, start: ArxEstimate
 ) -> ArxEstimate:
     """Output-error fit: minimise the simulation error (from rest at each run, the first 2 s
-    of each run discarded) starting from ``start``; covariance from the Jacobian."""
+    of each run discarded) starting from ``start``; covariance: the HAC sandwich of the
+    Jacobian scores ``(J^T J)^-1 S (J^T J)^-1``.
+
+    Raises:
+        NotIdentifiableError: too few samples, or the start is unstable.
+    """
     import scipy.optimize
 
     ok = rows_mask(usable)
@@ -342,8 +495,10 @@ def arx_oe(
     keep &= ok
     if keep.sum() < 30:
         raise NotIdentifiableError("too few samples for an output-error fit")
+    if not _stable(start.theta):
+        raise NotIdentifiableError("the start of the output-error fit is unstable")
     yk = y[keep]
-    # Remove the initial-condition transient by fitting y - mean offset via the model itself.
+    kidx = np.nonzero(keep)[0]
 
     def resid(th: FloatArray) -> FloatArray:
         if not (abs(th[1]) < 0.999 and abs(th[0]) < 0.999 + th[1]):
@@ -356,29 +511,40 @@ def arx_oe(
     s2 = float(r @ r) / max(n - p, 1)
     j = sol.jac
     try:
-        cov = s2 * np.linalg.inv(j.T @ j)
+        bread = np.asarray(np.linalg.inv(j.T @ j), dtype=float)
+        cov, lags = hac_covariance(j * r[:, None], bread, kidx)
+        iid = s2 * bread
     except np.linalg.LinAlgError:
-        cov = np.full((3, 3), np.nan)
+        cov, iid, lags = np.full((3, 3), np.nan), np.full((3, 3), np.nan), 0
     notes = () if sol.success else (f"optimiser: {sol.message}",)
-    return ArxEstimate(np.asarray(sol.x, float), cov, math.sqrt(s2), n, "oe", rate_hz, notes)
+    return ArxEstimate(
+        np.asarray(sol.x, float),
+        cov,
+        math.sqrt(s2),
+        n,
+        "oe",
+        rate_hz,
+        notes,
+        cov_iid=iid,
+        hac_lags=lags,
+    )
 
 
 # ----------------------------------------------------------------------------- residuals
 
 
 def _xcorr(a: FloatArray, b: FloatArray, lags: range) -> FloatArray:
-    """Normalised cross-correlation ``E[a(k) b(k - lag)]`` for each lag."""
+    """Normalised cross-correlation ``E[a(k) b(k - lag)]`` for each lag (by FFT)."""
     a = a - a.mean()
     b = b - b.mean()
     den = math.sqrt(float(a @ a) * float(b @ b))
     n = a.size
-    out = np.empty(len(lags))
-    for i, lag in enumerate(lags):
-        if lag >= 0:
-            out[i] = float(a[lag:] @ b[: n - lag]) if lag < n else 0.0
-        else:
-            out[i] = float(a[: n + lag] @ b[-lag:]) if -lag < n else 0.0
-    return out / den if den > 0 else np.zeros(len(lags))
+    if den == 0 or n == 0:
+        return np.zeros(len(lags))
+    nfft = 1 << math.ceil(math.log2(max(2 * n, 2)))
+    c = np.fft.irfft(np.fft.rfft(a, nfft) * np.conj(np.fft.rfft(b, nfft)), nfft)
+    out = np.array([c[lag % nfft] if abs(lag) < n else 0.0 for lag in lags], dtype=float)
+    return np.asarray(out / den, dtype=float)
 
 
 @dataclass(frozen=True, eq=False)
@@ -390,26 +556,74 @@ class ResidualTests:
     cross_lags: list[int]
     cross: FloatArray
     bound: float
+    max_lag_s: float = math.nan
+    lag_reason: str = ""
+
+    @staticmethod
+    def _allowed(count: int) -> int:
+        """Lags allowed outside a 99 % band by chance: the binomial(count, 0.01) 99 % point."""
+        import scipy.stats
+
+        return int(scipy.stats.binom.ppf(0.99, count, 0.01))
+
+    @property
+    def n(self) -> int:
+        """Residuals the correlations were computed from."""
+        return max(1, round((Z99 / self.bound) ** 2))
+
+    def _portmanteau_p(self, r: FloatArray, lags: list[int]) -> float:
+        """p-value of the Ljung-Box statistic ``N (N+2) sum r_l^2 / (N - |l|)`` against
+        chi-square with one degree of freedom per lag (valid for the cross-correlation too
+        when the residuals are white, whatever the input's colour)."""
+        import scipy.stats
+
+        n = self.n
+        la = np.abs(np.asarray(lags, dtype=float))
+        q = float(n * (n + 2) * np.sum(r**2 / np.maximum(n - la, 1.0)))
+        return float(scipy.stats.chi2.sf(q, len(lags)))
+
+    @property
+    def auto_p_value(self) -> float:
+        """Ljung-Box p-value of the auto-correlation (small: not white)."""
+        return self._portmanteau_p(self.auto, self.auto_lags)
+
+    @property
+    def cross_p_value(self) -> float:
+        """Portmanteau p-value of the cross-correlation with the input."""
+        return self._portmanteau_p(self.cross, self.cross_lags)
 
     @property
     def white(self) -> bool:
-        """Auto-correlation within the band at every lag >= 1 (allowing 1 % of lags out)."""
-        return int(np.sum(np.abs(self.auto) > self.bound)) <= max(0, len(self.auto) // 100)
+        """White at the 1 % level: the Ljung-Box test passes and no more lags than chance
+        leaves outside the 99 % band (:meth:`_allowed`)."""
+        out = int(np.sum(np.abs(self.auto) > self.bound))
+        return self.auto_p_value >= 0.01 and out <= self._allowed(len(self.auto))
 
     @property
     def independent(self) -> bool:
-        """Cross-correlation with the input within the band at every lag."""
-        return int(np.sum(np.abs(self.cross) > self.bound)) <= max(0, len(self.cross) // 100)
+        """Independent of the input at the 1 % level (likewise, over lags -L..L)."""
+        out = int(np.sum(np.abs(self.cross) > self.bound))
+        return self.cross_p_value >= 0.01 and out <= self._allowed(len(self.cross))
 
-    def as_dict(self) -> dict[str, object]:
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready: the correlations, their bands and lags, and the verdicts."""
         return {
             "bound_99": self.bound,
+            "max_lag": len(self.auto_lags),
+            "max_lag_s": self.max_lag_s,
+            "lag_reason": self.lag_reason,
             "auto_lags": self.auto_lags,
             "auto_correlation": [float(v) for v in self.auto],
             "cross_lags": self.cross_lags,
             "cross_correlation": [float(v) for v in self.cross],
+            "auto_outside_band": int(np.sum(np.abs(self.auto) > self.bound)),
+            "cross_outside_band": int(np.sum(np.abs(self.cross) > self.bound)),
+            "allowed_outside_band": self._allowed(len(self.auto)),
+            "auto_p_value": self.auto_p_value,
+            "cross_p_value": self.cross_p_value,
             "white": self.white,
             "independent_of_input": self.independent,
+            "passed": self.white and self.independent,
             "auto_max_abs": float(np.max(np.abs(self.auto))),
             "cross_max_abs": float(np.max(np.abs(self.cross))),
         }
@@ -421,13 +635,54 @@ def residuals(est: ArxEstimate, y: FloatArray, u: FloatArray, usable: BoolArray)
     return np.asarray(yy - phi @ est.theta, dtype=float)
 
 
+def residual_lags(
+    rate_hz: float, rows: int, *, delay_s: float = 0.0, period_s: float = 0.0
+) -> tuple[int, str]:
+    """Lags (samples at ``rate_hz`` Hz) the residual tests cover: 25, or 1.25 times the longer
+    of the delay ``delay_s`` (s) and the excitation period ``period_s`` (s) when that is
+    more, at most a quarter of the ``rows``; and why."""
+    want = math.ceil(1.25 * max(delay_s, period_s, 0.0) * rate_hz)
+    cap = max(1, rows // 4)
+    lags = min(max(25, want), cap)
+    why = (
+        f"1.25 x max(delay {delay_s:.3g} s, excitation period {period_s:.3g} s)"
+        if want > 25
+        else "25 lags (more than 1.25 x the delay and the excitation period)"
+    )
+    if lags < max(25, want):
+        why += f", capped at a quarter of the {rows} rows"
+    return lags, why
+
+
+def excitation_period_s(u: FloatArray, usable: BoolArray, rate_hz: float) -> float:
+    """The input's period (s): the lag of the highest peak of its auto-correlation after the
+    first zero crossing when that peak exceeds 0.5 (a periodic excitation), else 0."""
+    x = np.asarray(u[np.asarray(usable, dtype=bool)], dtype=float)
+    if x.size < 8:
+        return 0.0
+    r = _xcorr(x, x, range(0, x.size // 2))
+    neg = np.nonzero(r <= 0)[0]
+    if neg.size == 0:
+        return 0.0
+    tail = r[neg[0] :]
+    i = int(np.argmax(tail))
+    return float((neg[0] + i) / rate_hz) if tail[i] > 0.5 else 0.0
+
+
 def residual_tests(
-    est: ArxEstimate, y: FloatArray, u: FloatArray, usable: BoolArray, max_lag: int = 25
+    est: ArxEstimate,
+    y: FloatArray,
+    u: FloatArray,
+    usable: BoolArray,
+    max_lag: int = 25,
+    lag_reason: str = "",
 ) -> ResidualTests:
-    """Whiteness and input-independence of the one-step residuals (99 % bands)."""
+    """Whiteness and input-independence of the one-step residuals (99 % bands) over lags
+    ``1..max_lag`` (auto) and ``-max_lag..max_lag`` (cross)."""
     e = residuals(est, y, u, usable)
     k = np.nonzero(rows_mask(usable))[0]
     uu = u[k - 1]
+    max_lag = max(1, min(max_lag, e.size - 1))
     lags_a = list(range(1, max_lag + 1))
     lags_c = list(range(-max_lag, max_lag + 1))
     return ResidualTests(
@@ -436,6 +691,8 @@ def residual_tests(
         cross_lags=lags_c,
         cross=_xcorr(e, uu, range(-max_lag, max_lag + 1)),
         bound=Z99 / math.sqrt(e.size),
+        max_lag_s=max_lag / est.sample_rate_hz,
+        lag_reason=lag_reason,
     )
 
 
@@ -474,10 +731,14 @@ __all__ = [
     "arx_ls",
     "arx_oe",
     "arx_rls",
+    "excitation_period_s",
     "fit_percent",
+    "hac_covariance",
+    "hac_lags",
     "oe_bias_check",
     "one_step",
     "regressors",
+    "residual_lags",
     "residual_tests",
     "residuals",
     "rows_mask",

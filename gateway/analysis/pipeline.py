@@ -5,8 +5,20 @@ lag, output gain, boom ARX model, Laguerre form and stochastic-embedding bound, 
 for the controller in use and re-tunes. It returns plain JSON-ready data (the ``result.json``
 row, keys in the README) plus, under ``"_arrays"``, the series the report plots (dropped by
 :func:`gateway.analysis.result.json_ready`). It never raises for bad data: the row carries
-``"status": "ok" | "not_identifiable" | "error"`` and a ``"reason"``; stages that could not be
-computed are absent, never faked.
+``"status": "ok" | "not_identifiable" | "no_stable_model" | "error"`` and a ``"reason"``;
+stages that could not be computed are absent, never faked.
+
+The boom model (:func:`_boom`): the data of :func:`gateway.analysis.boom.boom_data` (the same
+model whatever the grid's offset; the applied current where recorded), LS, IV and OE fitted on
+the first 2/3 of the usable samples and judged by their simulation fit on the last 1/3 (MATLAB's
+``compare``); the best stable one (LS on a tie) is refitted on all of them. An estimator that
+raises or is unstable is reported under ``arx.estimator_failures`` and the others go on;
+``not_identifiable`` means no excitation (constant input, collinear regressors, too few
+samples), nothing else; ``no_stable_model`` that every estimator failed or is unstable (the
+row still carries the embedding bound around the config's model). The row also carries the
+order/delay search (``arx.structure``), the Welch frequency response with its 95 % band beside
+the model's (``arx.frequency_response``), the full HAC covariances and residual tests over lags
+past the delay and the excitation period (``arx.residual_tests``, with ``passed``).
 """
 
 from __future__ import annotations
@@ -21,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from gateway.analysis import arx as arxmod
-from gateway.analysis import embedding, laguerre
+from gateway.analysis import boom, embedding, laguerre, spectral, structure
 from gateway.analysis.delay import estimate_delay
 from gateway.analysis.gain import estimate_gain, nominal_gain
 from gateway.analysis.inputs import Recording, read_any, uniform
@@ -57,12 +69,13 @@ def _stage(times: dict[str, float], name: str, t0: float) -> float:
 
 def identification_mask(rec: Recording, t: np.ndarray[Any, Any], usable: Any) -> Any:
     """Usable samples, restricted to the experiment's segments when the file marks any."""
-    if not rec.segments:
-        return usable
-    inside = np.zeros(t.shape, dtype=bool)
-    for s in rec.segments:
-        inside |= (t >= s.start_s) & (t <= s.end_s)
-    return usable & inside
+    return boom.segment_mask(rec, t, usable)
+
+
+identify_boom = boom.identify_boom
+"""``identify_boom(rec, cfg, rate_hz, offset_s=0.0, *, input_current="auto") -> (ArxEstimate,
+BoomData)``: the LS boom model with the grid shifted by ``offset_s`` (see
+:func:`gateway.analysis.boom.identify_boom`), for the grid-shift benchmark."""
 
 
 def analyze_file(
@@ -77,7 +90,7 @@ def analyze_file(
     row: dict[str, Any] = {"source": str(path), "status": "ok", "warnings": []}
     t0 = time.perf_counter()
     try:
-        rec = read_any(path)
+        rec = read_any(path, config)
     except AnalysisError as e:
         return {**row, "status": "error", "reason": str(e), "stage_times_s": times}
     t0 = _stage(times, "read", t0)
@@ -170,71 +183,23 @@ def _analyze(
     # ---- boom model at the identification rate
     note("arx")
     rate = float(cfg.plant.arx.sample_rate_hz)
-    ident = uniform(rec, rate)
-    mask = identification_mask(rec, ident.time_s, ident.usable)
-    y, u = ident.speed_deg_s, ident.current_ma
-    arrays["ident"] = ident
-    arrays["ident_mask"] = mask
-    ls = arxmod.arx_ls(y, u, mask, rate)
-    rls1 = arxmod.arx_rls(y, u, mask, rate, 1.0)
-    rlsf = arxmod.arx_rls(y, u, mask, rate, opts.forgetting)
-    iv = arxmod.arx_iv(y, u, mask, rate)
-    bias = arxmod.oe_bias_check(ls, iv)
-    estimates = {"ls": ls, "iv": iv}
-    oe = None
-    try:
-        oe = arxmod.arx_oe(y, u, mask, rate, iv)
-        estimates["oe"] = oe
-    except NotIdentifiableError as e:
-        bias["oe_reason"] = str(e)
-    chosen_name = "ls"
-    if bias["suspected"]:
-        chosen_name = "oe" if oe is not None and oe.stable else "iv"
-    chosen = estimates[chosen_name]
-    if not chosen.stable:
-        raise NotIdentifiableError(
-            f"the {chosen_name.upper()} model is unstable (poles {chosen.poles()})"
-        )
-    fits: dict[str, dict[str, float]] = {}
-    for name, est in estimates.items():
-        fits[name] = {
-            "one_step_fit_percent": arxmod.fit_percent(y, arxmod.one_step(est, y, u, mask)),
-            "simulation_fit_percent": arxmod.fit_percent(y, arxmod.simulate(est.theta, y, u, mask))
-            if est.stable
-            else math.nan,
-        }
-    resid = arxmod.residual_tests(chosen, y, u, mask)
-    arx_row = chosen.as_dict()
-    arx_row.update(
-        {
-            "chosen": chosen_name,
-            "estimates": {k: v.as_dict() for k, v in estimates.items()},
-            "fits": fits,
-            "one_step_fit_percent": fits[chosen_name]["one_step_fit_percent"],
-            "simulation_fit_percent": fits[chosen_name]["simulation_fit_percent"],
-            "rls_forgetting_1": rls1.estimate.as_dict(),
-            "rls_forgetting": {
-                **rlsf.estimate.as_dict(),
-                "forgetting": opts.forgetting,
-                "a1_range": [float(rlsf.history[:, 0].min()), float(rlsf.history[:, 0].max())],
-            },
-            "ls_rls_max_abs_difference": float(np.max(np.abs(ls.theta - rls1.estimate.theta))),
-            "output_error_check": bias,
-            "residual_tests": resid.as_dict(),
-            "continuous": chosen.continuous(),
-            "nominal": {"a1": nominal.a1, "a0": nominal.a0, "b0": nominal.b0},
-            "usable_samples": int(mask.sum()),
-        }
-    )
-    row["arx"] = arx_row
-    arrays["arx"] = {"chosen": chosen, "ls": ls, "rls": rlsf, "resid": resid, "y": y, "u": u}
+    chosen, y, u, mask = _boom(rec, cfg, opts, row, arrays, nominal)
     t0 = _stage(times, "arx", t0)
 
     # ---- Laguerre form (Step 2)
     note("laguerre")
-    xi = laguerre.dominant_pole_xi(chosen.a1, chosen.a0)
-    num, den = chosen.polynomials()
-    lag_row: dict[str, Any] = {"xi": xi, "p": opts.p}
+    base = chosen
+    a1_l, a0_l = (base.a1, base.a0) if base is not None else (nominal.a1, nominal.a0)
+    xi = laguerre.dominant_pole_xi(a1_l, a0_l)
+    if base is not None:
+        num, den = base.polynomials()
+    else:
+        num, den = np.array([0.0, nominal.b0]), np.array([1.0, nominal.a1, nominal.a0])
+    lag_row: dict[str, Any] = {
+        "xi": xi,
+        "p": opts.p,
+        "model": "identified" if base is not None else "config (no stable identified model)",
+    }
     for basis in laguerre.BASES:
         lag_row[f"g_{basis}"] = [float(v) for v in laguerre.project(num, den, xi, opts.p, basis)]
         lag_row[f"truncation_error_{basis}"] = laguerre.truncation_error(
@@ -263,10 +228,16 @@ def _analyze(
     from gateway.analysis import recheck
 
     omega = recheck.frequency_grid(cfg, rate)
-    g_id = recheck.arx_response(chosen.a1, chosen.a0, chosen.b0, rate, omega)
     g_cfg = recheck.arx_response(nominal.a1, nominal.a0, nominal.b0, rate, omega)
-    b_id = fit.bound(omega, g_id, opts.k_sigma)
     b_cfg = fit.bound(omega, g_cfg, opts.k_sigma)
+    db_id: dict[str, Any] = {}
+    if chosen is not None:
+        g_id = recheck.arx_response(chosen.a1, chosen.a0, chosen.b0, rate, omega)
+        b_id = fit.bound(omega, g_id, opts.k_sigma)
+        db_id = {
+            "additive_bound_identified": [float(v) for v in b_id],
+            "delta_identified": [float(v) for v in b_id / np.abs(g_id)],
+        }
     b_ls = fit.bound(omega, None, opts.k_sigma)
     lags, ir_bound = fit.impulse_bound(opts.k_sigma)
     row["embedding"] = {
@@ -278,9 +249,8 @@ def _analyze(
     row["delta_bound"] = {
         "omega_rad_s": [float(v) for v in omega],
         "additive_bound_ls": [float(v) for v in b_ls],
-        "additive_bound_identified": [float(v) for v in b_id],
+        **db_id,
         "additive_bound_config": [float(v) for v in b_cfg],
-        "delta_identified": [float(v) for v in b_id / np.abs(g_id)],
         "delta_config": [float(v) for v in b_cfg / np.abs(g_cfg)],
         "k_sigma": opts.k_sigma,
         "note": (
@@ -292,6 +262,13 @@ def _analyze(
     arrays["omega"] = omega
     t0 = _stage(times, "bound", t0)
 
+    if chosen is None:
+        # Said so, with the bound the data give around the config's model; nothing to re-tune.
+        row["status"] = "no_stable_model"
+        row["reason"] = "; ".join(row["arx"]["warnings"][:1])
+        row["recheck"] = {"status": "skipped", "reason": "no stable identified boom model"}
+        return
+
     # ---- Eq 18 re-check and re-tune
     note("recheck")
     rc = recheck.recheck(cfg, row, opts)
@@ -299,4 +276,235 @@ def _analyze(
     _stage(times, "recheck", t0)
 
 
-__all__ = ["AnalysisOptions", "analyze_file", "identification_mask"]
+VALIDATION_FRACTION = 1.0 / 3.0
+"""The last third of the usable samples validates; the first two thirds estimate."""
+
+
+def split_estimation_validation(mask: Any) -> tuple[Any, Any]:
+    """``(estimation, validation)`` masks: the first 2/3 and the last 1/3 of the usable
+    samples (in time order, as MATLAB users split with ``z(1:2N/3)`` / ``z(2N/3+1:end)``)."""
+    m = np.asarray(mask, dtype=bool)
+    idx = np.nonzero(m)[0]
+    cut = idx[int(len(idx) * (1.0 - VALIDATION_FRACTION))] if len(idx) else 0
+    est = m.copy()
+    est[cut:] = False
+    val = m.copy()
+    val[:cut] = False
+    return est, val
+
+
+FIT_TIE_PERCENT = 0.5
+"""Validation fits closer than this (percentage points) to LS's are a tie, resolved to LS
+(unless LS and IV disagree, the sign of output-error noise that biases LS)."""
+
+_ESTIMATOR_ERRORS = (NotIdentifiableError, np.linalg.LinAlgError, ValueError, FloatingPointError)
+
+
+def _boom(
+    rec: Recording,
+    cfg: GatewayConfig,
+    opts: AnalysisOptions,
+    row: dict[str, Any],
+    arrays: dict[str, Any],
+    nominal: Any,
+) -> tuple[arxmod.ArxEstimate | None, Any, Any, Any]:
+    """The boom model section of :func:`_analyze`: data (:func:`boom.boom_data`), LS, IV and OE
+    on the estimation part, each judged by its simulation fit on the validation part, the best
+    stable one refitted on all usable samples; a failing or unstable estimator is reported and
+    the others go on. Fills ``row["arx"]`` and ``arrays``; returns ``(chosen or None, y, u,
+    mask)``.
+
+    Raises:
+        NotIdentifiableError: no excitation (constant input, collinear regressors, too few
+            samples): the only reason the boom model is not identifiable.
+    """
+    rate = float(cfg.plant.arx.sample_rate_hz)
+    data = boom.boom_data(rec, cfg, rate)
+    y, u, mask = data.y, data.u, data.mask
+    arrays["ident"] = data.grid
+    arrays["ident_mask"] = mask
+    ls_all = arxmod.arx_ls(y, u, mask, rate)  # raises NotIdentifiableError: no excitation
+    est_mask, val_mask = split_estimation_validation(mask)
+    estimates: dict[str, arxmod.ArxEstimate] = {}
+    failures: dict[str, str] = {}
+
+    def attempt(name: str, make: Callable[[], arxmod.ArxEstimate]) -> arxmod.ArxEstimate | None:
+        try:
+            est = make()
+        except _ESTIMATOR_ERRORS as e:
+            failures[name] = str(e)
+            return None
+        if not np.all(np.isfinite(est.theta)):
+            failures[name] = "the estimate is not finite"
+            return None
+        estimates[name] = est
+        if not est.stable:
+            failures[name] = f"unstable (poles {np.round(est.poles(), 4).tolist()})"
+        return est
+
+    ls_e = attempt("ls", lambda: arxmod.arx_ls(y, u, est_mask, rate))
+    iv_e = attempt("iv", lambda: arxmod.arx_iv(y, u, est_mask, rate))
+    start = next((e for e in (iv_e, ls_e) if e is not None and e.stable), None)
+    if start is not None:
+        attempt("oe", lambda: arxmod.arx_oe(y, u, est_mask, rate, start))
+    else:
+        failures["oe"] = "no stable LS or IV estimate to start the output-error fit from"
+    validation: dict[str, dict[str, float]] = {}
+    for name, est in estimates.items():
+        if not est.stable:
+            continue
+        validation[name] = {
+            "estimation_simulation_fit_percent": arxmod.fit_percent(
+                np.where(est_mask, y, np.nan), arxmod.simulate(est.theta, y, u, est_mask)
+            ),
+            "validation_simulation_fit_percent": arxmod.fit_percent(
+                np.where(val_mask, y, np.nan), arxmod.simulate(est.theta, y, u, val_mask)
+            ),
+            "validation_one_step_fit_percent": arxmod.fit_percent(
+                np.where(val_mask, y, np.nan), arxmod.one_step(est, y, u, val_mask)
+            ),
+        }
+    iv_est = estimates.get("iv")
+    bias: dict[str, Any] = (
+        arxmod.oe_bias_check(estimates["ls"], iv_est)
+        if "ls" in estimates and iv_est is not None
+        else {"suspected": False, "reason": "IV failed: no LS/IV comparison"}
+    )
+    ranked = sorted(
+        (n for n, v in validation.items() if math.isfinite(v["validation_simulation_fit_percent"])),
+        key=lambda n: -validation[n]["validation_simulation_fit_percent"],
+    )
+    chosen_name = ranked[0] if ranked else None
+    if chosen_name is None and "ls" in validation:
+        chosen_name = "ls"  # stable, but the validation part has no variation to judge by
+    if (
+        chosen_name not in (None, "ls")
+        and "ls" in validation
+        and not bias.get("suspected", False)
+        and validation[chosen_name]["validation_simulation_fit_percent"]
+        - validation["ls"]["validation_simulation_fit_percent"]
+        < FIT_TIE_PERCENT
+    ):
+        chosen_name = "ls"  # a tie: the simplest estimator, consistent under equation error
+    chosen: arxmod.ArxEstimate | None = None
+    if chosen_name is not None:
+        pick = chosen_name
+
+        def refit() -> arxmod.ArxEstimate:
+            if pick == "ls":
+                return ls_all
+            if pick == "iv":
+                return arxmod.arx_iv(y, u, mask, rate)
+            return arxmod.arx_oe(y, u, mask, rate, estimates[pick])
+
+        try:
+            chosen = refit()
+        except _ESTIMATOR_ERRORS as e:
+            failures[f"{chosen_name}_all_data"] = str(e)
+        if chosen is None or not chosen.stable:
+            if chosen is not None:
+                failures[f"{chosen_name}_all_data"] = "unstable on all the data"
+            chosen = estimates[chosen_name]  # the estimation-part fit, which validated
+    rls1 = arxmod.arx_rls(y, u, mask, rate, 1.0)
+    rlsf = arxmod.arx_rls(y, u, mask, rate, opts.forgetting)
+    fits: dict[str, dict[str, float]] = {}
+    for name, est in {**estimates, "ls_all_data": ls_all}.items():
+        fits[name] = {
+            "one_step_fit_percent": arxmod.fit_percent(y, arxmod.one_step(est, y, u, mask)),
+            "simulation_fit_percent": arxmod.fit_percent(y, arxmod.simulate(est.theta, y, u, mask))
+            if est.stable
+            else math.nan,
+        }
+    d = row.get("delay", {})
+    delay_s = float(d.get("delay_s", cfg.plant.delay_s))
+    period_s = arxmod.excitation_period_s(u, mask, rate)
+    n_rows = int(arxmod.rows_mask(mask).sum())
+    max_lag, why = arxmod.residual_lags(rate, n_rows, delay_s=delay_s, period_s=period_s)
+    judged = chosen if chosen is not None else ls_all
+    resid = arxmod.residual_tests(judged, y, u, mask, max_lag, lag_reason=why)
+    struct = structure.search(y, u, est_mask, val_mask)
+    freq: dict[str, Any]
+    try:
+        fr = spectral.etfe(y, u, mask, rate)
+        g_model = spectral.arx_frequency_response(judged.theta, rate, fr.freq_hz)
+        freq = {"status": "ok", **fr.as_dict(g_model)}
+        arrays["frequency_response"] = fr
+    except NotIdentifiableError as e:
+        freq = {"status": "not_computed", "reason": str(e)}
+    warnings: list[str] = []
+    if chosen is None:
+        warnings.append(
+            "every estimator failed or is unstable: "
+            + "; ".join(f"{k.upper()}: {v}" for k, v in failures.items())
+        )
+    if struct.get("warning"):
+        warnings.append(str(struct["warning"]))
+    if not resid.white or not resid.independent:
+        warnings.append(
+            f"the residual tests fail over {max_lag} lags ({why}): white {resid.white}, "
+            f"independent of the input {resid.independent}"
+        )
+    arx_row: dict[str, Any] = judged.as_dict() if chosen is not None else {}
+    arx_row.update(
+        {
+            "chosen": chosen_name,
+            "chosen_by": "validation simulation fit among the stable estimators",
+            "input": data.as_dict(),
+            "estimates": {k: v.as_dict() for k, v in estimates.items()},
+            "estimator_failures": failures,
+            "ls_all_data": ls_all.as_dict(),
+            "validation": {
+                "split": "first 2/3 of the usable samples estimate, the last 1/3 validates",
+                "estimation_samples": int(est_mask.sum()),
+                "validation_samples": int(val_mask.sum()),
+                "fits": validation,
+            },
+            "fits": fits,
+            "one_step_fit_percent": arxmod.fit_percent(y, arxmod.one_step(judged, y, u, mask))
+            if chosen is not None
+            else math.nan,
+            "simulation_fit_percent": arxmod.fit_percent(
+                y, arxmod.simulate(chosen.theta, y, u, mask)
+            )
+            if chosen is not None
+            else math.nan,
+            "rls_forgetting_1": rls1.estimate.as_dict(),
+            "rls_forgetting": {
+                **rlsf.estimate.as_dict(),
+                "forgetting": opts.forgetting,
+                "a1_range": [float(rlsf.history[:, 0].min()), float(rlsf.history[:, 0].max())],
+            },
+            "ls_rls_max_abs_difference": float(np.max(np.abs(ls_all.theta - rls1.estimate.theta))),
+            "output_error_check": bias,
+            "residual_tests": resid.as_dict(),
+            "structure": struct,
+            "frequency_response": freq,
+            "continuous": chosen.continuous()
+            if chosen is not None
+            else {"available": False, "reason": "no stable model"},
+            "nominal": {"a1": nominal.a1, "a0": nominal.a0, "b0": nominal.b0},
+            "usable_samples": int(mask.sum()),
+            "warnings": warnings,
+        }
+    )
+    row["arx"] = arx_row
+    row["warnings"].extend(warnings)
+    arrays["arx"] = {
+        "chosen": judged,
+        "ls": ls_all,
+        "rls": rlsf,
+        "resid": resid,
+        "y": y,
+        "u": u,
+        "data": data,
+    }
+    return chosen, y, u, mask
+
+
+__all__ = [
+    "AnalysisOptions",
+    "analyze_file",
+    "identification_mask",
+    "identify_boom",
+    "split_estimation_validation",
+]
