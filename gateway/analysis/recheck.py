@@ -1,4 +1,5 @@
-"""Eq 18 re-check of the controller in use against the uncertainty found from data, re-tune,
+"""Eq 18 re-check of the controller in use against the uncertainty in force and the one found
+from data, a re-tune that is never less robust, the closed loop of the controller that runs,
 and the proposed config. Uses :mod:`gateway.control.design` (Eq 18, the loop algebra, the
 tuner); it writes no second one.
 
@@ -16,15 +17,39 @@ The supremum over the *whole* interval is exact: ``|R e^{-j phi} - 1|`` is large
 at ``phi = arg R + pi (mod 2 pi)``; if the interval of ``phi = omega dT`` contains such a
 point that is the value, else the larger end.
 
-Step responses: the linear Smith predictor (Eq 14: ``y_fb = q + P_o u - L z^-d P_o u``, the PID
-of :mod:`gateway.control.pid` without limits) around the *identified* plant, for the old
-(config model, config gains) and the new (identified model, tuned gains) designs.
+Three uncertainties, each around the nominal of the design it checks (the config's for the
+old gains, the identified one for the new):
+
+* **in force**: Eq 32 (``1 + Delta = e^{-j omega dT} (1 + Delta_G32) L_*/L``) for every delay
+  mismatch in ``+-controller.design_delay_mismatch_s`` and the splits of the nominal lag
+  (``design.default_true_lags``): what ``tune`` designs and checks against
+  (``design.robust_check_pid``);
+* **data**: the bound above with the data's delay interval, lags, gain ratio and
+  stochastic-embedding bound;
+* **wider**: every delay mismatch in ``+-D``, the smallest symmetric interval that holds both
+  (:func:`wider_interval`), every lag case of both,
+  and at each frequency the larger of the Eq 32 and the data's bound
+  (:func:`wider_uncertainty`).
+
+The re-tune designs over the wider one with ``margin = min(design_margin, old gains' max|T_o
+Delta| in force)``, so it is never less robust than the config in force; its design delay
+mismatch is the wider interval's half-width, never below the one in force. Every check is
+the linear Eq 18 of the *fixed* part (Smith predictor with fixed gain and delay, no limits),
+reported as ``eq18_fixed_linear_part`` (``in_force``, ``data``, ``wider``) for the old and the
+new gains side by side (``side_by_side``); ``eq18`` keeps the data-bound check with its curves.
+
+The controller that runs (adaptation, distance-based line, limits) is checked in closed loop
+on the identified plant (:mod:`gateway.analysis.closedloop_check`) for a set-point step, at the
+identified delay and the ends of the wider delay interval, for the old and the new gains
+(``closed_loop``; ``step_on_identified`` is its run at the identified delay).
+:func:`smith_step` (the linear Smith-predictor step) is kept for comparison.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -286,89 +311,346 @@ def _sig_down(x: float, digits: int = 4) -> float:
     return float(f"{math.floor(x / scale * (1 + 1e-12)) * scale:.{digits}g}")
 
 
+def sup_delay_term_arg(
+    r: ComplexArray, omega: FloatArray, dt_lo: float, dt_hi: float
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`sup_delay_term` and the delay mismatch (s) where the supremum is reached."""
+    w = np.asarray(omega, dtype=float)
+    r = np.asarray(r, dtype=np.complex128)
+    lo, hi = min(dt_lo, dt_hi), max(dt_lo, dt_hi)
+    v_lo = np.abs(r * np.exp(-1j * w * lo) - 1.0)
+    v_hi = np.abs(r * np.exp(-1j * w * hi) - 1.0)
+    target = np.angle(r) + math.pi
+    k = np.ceil((w * lo - target) / (2 * math.pi))
+    phi = target + 2 * math.pi * k
+    hit = phi <= w * hi + 1e-15
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dt_hit = np.where(w > 0, phi / np.where(w > 0, w, 1.0), lo)
+    value = np.where(hit, np.abs(r) + 1.0, np.maximum(v_lo, v_hi))
+    dt = np.where(hit, dt_hit, np.where(v_hi >= v_lo, hi, lo))
+    return np.asarray(value, dtype=float), np.asarray(dt, dtype=float)
+
+
+@dataclass(frozen=True, eq=False)
+class Uncertainty:
+    """A set of true plants around one nominal, as |Delta| per frequency.
+
+    ``delta_mag`` (dimensionless) on ``omega_rad_s`` (rad/s); ``delay_s`` the delay mismatch
+    (true minus nominal, s) and ``true_lags_s`` the lag structure (s) where each frequency's
+    bound is reached; ``dt_interval_s`` the delay-mismatch interval covered (s).
+    """
+
+    omega_rad_s: FloatArray
+    delta_mag: FloatArray
+    delay_s: FloatArray
+    true_lags_s: tuple[tuple[float, ...], ...]
+    dt_interval_s: tuple[float, float]
+
+    def check(self, t: ComplexArray) -> dict[str, Any]:
+        """Eq 18 of the complementary sensitivity ``t`` (on this grid) against this bound."""
+        c = design.robust_check(t, self.delta_mag, self.omega_rad_s)
+        i = int(np.argmax(c.t_delta))
+        return {
+            "worst_t_delta": c.worst,
+            "worst_at_rad_s": c.omega_worst_rad_s,
+            "worst_at_delay_mismatch_s": float(self.delay_s[i]),
+            "worst_at_true_lags_s": [float(v) for v in self.true_lags_s[i]],
+            "satisfied": c.satisfied,
+            "delay_mismatch_interval_s": list(self.dt_interval_s),
+        }
+
+
+def _lag_cases(
+    nominal_lag_s: float, data_lags_s: tuple[float, ...] | None
+) -> tuple[tuple[float, ...], ...]:
+    cases = list(design.default_true_lags(nominal_lag_s))
+    if data_lags_s is not None and tuple(data_lags_s) not in cases:
+        cases.append(tuple(data_lags_s))
+    return tuple(cases)
+
+
+def wider_uncertainty(
+    model: NominalModel,
+    nominal_lag_s: float,
+    omega: FloatArray,
+    dt_interval_s: tuple[float, float],
+    lag_cases_s: tuple[tuple[float, ...], ...],
+    additive_over_g: FloatArray | None,
+    gain_ratio: float,
+) -> Uncertainty:
+    """|Delta| around ``model`` (its lag ``nominal_lag_s``, s) for every delay mismatch in
+    ``dt_interval_s`` (s) and every lag structure of ``lag_cases_s`` (s), the larger of the
+    Eq 32 uncertainty in force (``(1 + Delta_G32) L_*/L``) and the data's (``R L_*/L`` with the
+    gain ratio ``gain_ratio`` and the additive bound ``additive_over_g`` = b/|G_o| on
+    ``omega``; None: no data bound). Each supremum over the delay interval is exact."""
+    w = np.asarray(omega, dtype=float)
+    one_plus = 1.0 + design.eq32_multiplicative_uncertainty(model, w)
+    l_nom = lag_response((nominal_lag_s,) if nominal_lag_s > 0 else (), w)
+    best = np.full(w.shape, -1.0)
+    best_dt = np.zeros(w.shape)
+    best_case = np.zeros(w.shape, dtype=int)
+    lo, hi = dt_interval_s
+    for i, case in enumerate(lag_cases_s):
+        ratio = lag_response(case, w) / l_nom
+        parts = [sup_delay_term_arg(one_plus * ratio, w, lo, hi)]
+        if additive_over_g is not None:
+            r = gain_ratio * ratio
+            v, dt = sup_delay_term_arg(r, w, lo, hi)
+            parts.append((v + np.abs(r) * additive_over_g, dt))
+        for v, dt in parts:
+            better = v > best
+            best = np.where(better, v, best)
+            best_dt = np.where(better, dt, best_dt)
+            best_case = np.where(better, i, best_case)
+    return Uncertainty(
+        omega_rad_s=w,
+        delta_mag=np.asarray(best, dtype=float),
+        delay_s=np.asarray(best_dt, dtype=float),
+        true_lags_s=tuple(lag_cases_s[int(i)] for i in best_case),
+        dt_interval_s=(float(lo), float(hi)),
+    )
+
+
+def data_terms(cfg: GatewayConfig, row: dict[str, Any], which: str) -> dict[str, Any]:
+    """What the data say about the plant, around the nominal ``which`` (``config`` or
+    ``identified``): the true-delay interval (s, None without a delay estimate), the identified
+    lags (s, None without), the gain ratio true/nominal and the nominal's delay and lag (s)."""
+    d = row.get("delay", {})
+    has = "delay_interval_s" in d
+    lags = tuple(float(v) for v in d["lag_time_constants_s"]) if has else None
+    ratio = float(d.get("gain_ratio", 1.0)) if has else 1.0
+    if which == "config":
+        t_nom, lag_nom = float(cfg.plant.delay_s), float(cfg.plant.measurement_lag_s)
+    else:
+        t_nom = float(d.get("delay_s", cfg.plant.delay_s))
+        lag_nom = float(sum(lags)) if lags else float(cfg.plant.measurement_lag_s)
+        g = row.get("gain", {})
+        if "ratio_measured_to_nominal" in g:
+            ratio = ratio / float(g["ratio_measured_to_nominal"])
+    interval = tuple(float(v) for v in d["delay_interval_s"]) if has else None
+    return {
+        "true_delay_interval_s": interval,
+        "lags_s": lags,
+        "gain_ratio": ratio,
+        "nominal_delay_s": t_nom,
+        "nominal_lag_s": lag_nom,
+    }
+
+
+def wider_interval(
+    force_mismatch_s: float, nominal_delay_s: float, true_interval_s: tuple[float, ...] | None
+) -> tuple[float, float]:
+    """The delay-mismatch interval ``(-D, D)`` (s) around ``nominal_delay_s`` that holds both
+    the one in force (``+-force_mismatch_s``) and the data's true-delay interval (absolute, s).
+
+    Symmetric, as ``controller.design_delay_mismatch_s`` is: the proposal's ``D`` is then the
+    interval its gains were designed over, and the next re-check's "in force".
+    """
+    d = abs(force_mismatch_s)
+    if true_interval_s is not None:
+        d = max(
+            d, abs(true_interval_s[0] - nominal_delay_s), abs(true_interval_s[1] - nominal_delay_s)
+        )
+    return -float(d), float(d)
+
+
+def _gains_dict(p: PidParams) -> dict[str, float]:
+    return {
+        "kp_ma_per_t_h": p.gains.kp_ma_per_t_h,
+        "ki_ma_per_t_h_s": p.gains.ki_ma_per_t_h_s,
+        "kd_ma_s_per_t_h": p.gains.kd_ma_s_per_t_h,
+        "derivative_filter_s": p.gains.derivative_filter_s,
+    }
+
+
+def _force_check(check: design.RobustCheck) -> dict[str, Any]:
+    return {
+        "worst_t_delta": check.worst,
+        "worst_at_rad_s": check.omega_worst_rad_s,
+        "worst_at_delay_mismatch_s": check.delay_worst_s,
+        "worst_at_true_lags_s": [float(v) for v in check.true_lags_worst_s],
+        "satisfied": check.satisfied,
+        "delay_mismatch_interval_s": [-check.delay_mismatch_s, check.delay_mismatch_s],
+    }
+
+
+def _rounded(g: PidGains, digits: int, template: PidParams, tracking_s: float) -> PidParams:
+    return replace(
+        template,
+        gains=PidGains(
+            kp_ma_per_t_h=_sig_down(g.kp_ma_per_t_h, digits),
+            ki_ma_per_t_h_s=_sig_down(g.ki_ma_per_t_h_s, digits),
+            kd_ma_s_per_t_h=_sig_down(g.kd_ma_s_per_t_h, digits),
+            derivative_filter_s=float(f"{g.derivative_filter_s:.{digits}g}"),
+        ),
+        antiwindup_tracking_s=float(f"{tracking_s:.4g}"),
+    )
+
+
+ROUNDING_DIGITS = (4, 5, 6)
+"""Significant digits tried for the proposed gains (rounded down): the fewest that keep the
+design's bounds."""
+
+
 def recheck(cfg: GatewayConfig, row: dict[str, Any], opts: AnalysisOptions) -> dict[str, Any]:
-    """Eq 18 for the controller in use, the re-tune, old/new step responses (see module doc)."""
+    """Eq 18 of the fixed linear part for the controller in use and the re-tune over the
+    uncertainty in force, the data's and the wider of the two; the controller that runs in
+    closed loop on the identified plant (see the module doc)."""
+    from gateway.analysis import closedloop_check as clc
+
     params = PidParams.from_config(cfg)
     model_cfg = NominalModel.from_config(cfg)
-    w = design.design_frequencies(cfg.loop.rate_hz)
-    w = w[w < float(np.max(row["delta_bound"]["omega_rad_s"])) * 1.0000001]
-    delta_old, dt_old = delta_for(cfg, row, "config", w)
+    margin = float(cfg.controller.design_margin)
+    force_dt = float(cfg.controller.design_delay_mismatch_s)
+    w_data = design.design_frequencies(cfg.loop.rate_hz)
+    w_data = w_data[w_data < float(np.max(row["delta_bound"]["omega_rad_s"])) * 1.0000001]
+    w = design.design_frequencies(cfg.loop.rate_hz, design.CHECK_POINTS)
+    db = row["delta_bound"]
+    w0 = np.asarray(db["omega_rad_s"], dtype=float)
+
+    def additive(which: str, grid: FloatArray) -> FloatArray:
+        top = np.minimum(grid, float(np.max(w0)))
+        return np.asarray(
+            np.interp(np.log(top), np.log(w0), np.asarray(db[f"delta_{which}"], dtype=float)),
+            dtype=float,
+        )
+
+    def wider(which: str, model: NominalModel, grid: FloatArray) -> Uncertainty:
+        t = data_terms(cfg, row, which)
+        dt = wider_interval(force_dt, t["nominal_delay_s"], t["true_delay_interval_s"])
+        cases = _lag_cases(t["nominal_lag_s"], t["lags_s"])
+        return wider_uncertainty(
+            model, t["nominal_lag_s"], grid, dt, cases, additive(which, grid), t["gain_ratio"]
+        )
+
+    terms_cfg = data_terms(cfg, row, "config")
+    terms_new = data_terms(cfg, row, "identified")
+    model_new = identified_model(cfg, row)
+    lag_new = float(terms_new["nominal_lag_s"])
+    dt_new = wider_interval(force_dt, model_new.delay_s, terms_new["true_delay_interval_s"])
+    new_mismatch = max(abs(dt_new[0]), abs(dt_new[1]))
+
+    # The plant the closed loops run on, at the identified delay and the wider interval's ends.
+    plant_lags = terms_new["lags_s"] or (float(cfg.plant.measurement_lag_s),)
+    spec = clc.PlantSpec(
+        model=model_new,
+        delay_s=model_new.delay_s,
+        lags_s=tuple(plant_lags),
+        belt_speed_m_s=float(cfg.plant.belt_speed_m_s),
+        loadcell_rate_hz=clc.loadcell_rate_hz(
+            row.get("_arrays", {}).get("recording"), _default_loadcell_rate_hz()
+        ),
+    )
+    delays = [
+        ("identified_delay", model_new.delay_s),
+        ("delay_interval_low", model_new.delay_s + dt_new[0]),
+        ("delay_interval_high", model_new.delay_s + dt_new[1]),
+    ]
+
+    delta_old_data, dt_old = delta_for(cfg, row, "config", w_data)
     loop_old = design.nominal_loop(params, model_cfg, THETA_OP_DEG)
-    check_old = design.robust_check(loop_old.complementary_sensitivity(w), delta_old, w)
+    check_old_data = design.robust_check(
+        loop_old.complementary_sensitivity(w_data), delta_old_data, w_data
+    )
+    old_force = design.robust_check_pid(
+        params,
+        model_cfg,
+        THETA_OP_DEG,
+        force_dt,
+        measurement_lag_s=float(cfg.plant.measurement_lag_s),
+    )
+    unc_old = wider("config", model_cfg, w)
+    old_wide = unc_old.check(loop_old.complementary_sensitivity(w))
+    old_closed = clc.closed_loop_set(
+        cfg,
+        clc.controller_for(cfg, model_cfg, float(cfg.plant.measurement_lag_s), params),
+        spec,
+        delays,
+        THETA_OP_DEG,
+    )
     out: dict[str, Any] = {
         "theta_op_deg": THETA_OP_DEG,
+        "design_margin": margin,
+        "uncertainty": {
+            "in_force": {
+                "design_delay_mismatch_s": force_dt,
+                "lag_cases": "the splits of each nominal's lag (design.default_true_lags)",
+                "delta_g": "Eq 32 (z^+k) around the nominal",
+            },
+            "data": {
+                "true_delay_interval_s": terms_new["true_delay_interval_s"],
+                "lag_time_constants_s": terms_new["lags_s"],
+                "gain_ratio_to_config": terms_cfg["gain_ratio"],
+                "delta_g": f"stochastic-embedding bound ({db.get('k_sigma', '?')} sigma)",
+            },
+            "wider": {
+                "delay_mismatch_interval_s": list(dt_new),
+                "design_delay_mismatch_s": new_mismatch,
+                "lag_cases_s": [list(c) for c in _lag_cases(lag_new, terms_new["lags_s"])],
+            },
+            "note": (
+                "wider = every delay mismatch in +-D, the smallest interval that holds "
+                "+-design_delay_mismatch_s and the data's delay interval, every lag case of "
+                "both, and the larger of Eq 32 "
+                "and the data's bound at each frequency; each design is checked around its "
+                "own nominal. eq18_fixed_linear_part is the linear Smith predictor with fixed "
+                "gain and delay: the adaptation and limits are in closed_loop."
+            ),
+        },
         "old": {
             "gains": {
-                "kp_ma_per_t_h": params.gains.kp_ma_per_t_h,
-                "ki_ma_per_t_h_s": params.gains.ki_ma_per_t_h_s,
-                "kd_ma_s_per_t_h": params.gains.kd_ma_s_per_t_h,
-                "derivative_filter_s": params.gains.derivative_filter_s,
+                **_gains_dict(params),
             },
             "delay_mismatch_interval_s": list(dt_old),
-            "eq18": _jsonable_check(check_old),
+            "eq18": _jsonable_check(check_old_data),
+            "eq18_fixed_linear_part": {
+                "in_force": _force_check(old_force),
+                "data": _short(check_old_data, dt_old),
+                "wider": old_wide,
+            },
+            "closed_loop": old_closed,
+            "step_on_identified": old_closed["identified_delay"],
         },
     }
-    model_new = identified_model(cfg, row)
-    d = row.get("delay", {})
-    lags = tuple(float(v) for v in d.get("lag_time_constants_s", [cfg.plant.measurement_lag_s]))
-    plant_gain = model_new.output_gain(THETA_OP_DEG)
-    out["old"]["step_on_identified"] = _step_summary(
-        smith_step(
-            params,
-            model_new,
-            plant_gain,
-            lags,
-            model_new.delay_s,
-            model_cfg,
-            cfg.plant.measurement_lag_s,
-        )
-    )
     if not opts.retune:
         return out
-    delta_new, dt_new = delta_for(cfg, row, "identified", w)
-
-    def unc(grid: FloatArray) -> FloatArray:
-        return np.asarray(np.interp(np.log(grid), np.log(w), delta_new), dtype=float)
-
+    target = min(margin, old_force.worst)
+    delta_new_data, dt_new_data = delta_for(cfg, row, "identified", w_data)
     try:
+        unc_new = wider("identified", model_new, w)
         res = design.tune(
             model_new,
             params,
             theta_op_deg=THETA_OP_DEG,
-            margin=cfg.controller.design_margin,
-            delay_mismatch_s=max(abs(dt_new[0]), abs(dt_new[1])),
+            margin=target,
+            delay_mismatch_s=new_mismatch,
             seed=opts.seed,
             maxiter=opts.tune_maxiter,
-            uncertainty=unc,
+            measurement_lag_s=lag_new,
+            uncertainty=lambda grid: wider("identified", model_new, grid).delta_mag,
         )
+        for digits in ROUNDING_DIGITS:
+            rounded = _rounded(res.gains, digits, params, res.recommended_tracking_s)
+            loop_new = design.nominal_loop(rounded, model_new, THETA_OP_DEG)
+            new_force = design.robust_check_pid(
+                rounded, model_new, THETA_OP_DEG, force_dt, measurement_lag_s=lag_new
+            )
+            new_wide = unc_new.check(loop_new.complementary_sensitivity(w))
+            if new_force.worst <= target and new_wide["worst_t_delta"] <= target:
+                break
     except ControlError as e:
         out["new"] = {"status": "failed", "reason": str(e)}
         return out
-    g = res.gains
-    rounded = PidParams(
-        gains=PidGains(
-            kp_ma_per_t_h=_sig_down(g.kp_ma_per_t_h),
-            ki_ma_per_t_h_s=_sig_down(g.ki_ma_per_t_h_s),
-            kd_ma_s_per_t_h=_sig_down(g.kd_ma_s_per_t_h),
-            derivative_filter_s=float(f"{g.derivative_filter_s:.4g}"),
-        ),
-        period_s=params.period_s,
-        setpoint_weight=params.setpoint_weight,
-        antiwindup_tracking_s=float(f"{res.recommended_tracking_s:.4g}"),
-        setpoint_ramp_t_h_s=params.setpoint_ramp_t_h_s,
-        current_limit_ma=params.current_limit_ma,
-        current_slew_ma_s=params.current_slew_ma_s,
+    check_new_data = design.robust_check(
+        loop_new.complementary_sensitivity(w_data), delta_new_data, w_data
     )
-    loop_new = design.nominal_loop(rounded, model_new, THETA_OP_DEG)
-    check_new = design.robust_check(loop_new.complementary_sensitivity(w), delta_new, w)
-    lag_new = float(sum(lags))
+    new_closed = clc.closed_loop_set(
+        cfg, clc.controller_for(cfg, model_new, lag_new, rounded), spec, delays, THETA_OP_DEG
+    )
     out["new"] = {
         "status": "ok",
         "gains": {
-            "kp_ma_per_t_h": rounded.gains.kp_ma_per_t_h,
-            "ki_ma_per_t_h_s": rounded.gains.ki_ma_per_t_h_s,
-            "kd_ma_s_per_t_h": rounded.gains.kd_ma_s_per_t_h,
-            "derivative_filter_s": rounded.gains.derivative_filter_s,
+            **_gains_dict(rounded),
             "antiwindup_tracking_s": rounded.antiwindup_tracking_s,
         },
         "model": {
@@ -380,29 +662,49 @@ def recheck(cfg: GatewayConfig, row: dict[str, Any], opts: AnalysisOptions) -> d
             "measurement_lag_s": lag_new,
             "density_t_m3": model_new.density_t_m3,
         },
-        "delay_mismatch_interval_s": list(dt_new),
-        "design_margin": cfg.controller.design_margin,
-        "eq18": _jsonable_check(check_new),
-        "step_on_identified": _step_summary(
-            smith_step(rounded, model_new, plant_gain, lags, model_new.delay_s, model_new, lag_new)
-        ),
+        "delay_mismatch_interval_s": list(dt_new_data),
+        "design_delay_mismatch_s": new_mismatch,
+        "design_margin": margin,
+        "design_target": target,
+        "eq18": _jsonable_check(check_new_data),
+        "eq18_fixed_linear_part": {
+            "in_force": _force_check(new_force),
+            "data": _short(check_new_data, dt_new_data),
+            "wider": new_wide,
+        },
+        "closed_loop": new_closed,
+        "step_on_identified": new_closed["identified_delay"],
+    }
+    out["side_by_side"] = {
+        k: {
+            "old": out["old"]["eq18_fixed_linear_part"][k]["worst_t_delta"],
+            "new": out["new"]["eq18_fixed_linear_part"][k]["worst_t_delta"],
+        }
+        for k in ("in_force", "data", "wider")
     }
     return out
 
 
-def _step_summary(s: dict[str, Any]) -> dict[str, Any]:
-    keep = ("settling_2pct_s", "overshoot_percent", "rise_10_90_s", "peak_current_ma")
-    out: dict[str, Any] = {k: (s[k] if math.isfinite(s[k]) else None) for k in keep}
-    out["bounded"] = s["bounded"]
-    out["step_t_h"] = s["step_t_h"]
-    stride = max(1, len(s["time_s"]) // 600)
-    out["time_s"] = [float(v) for v in s["time_s"][::stride]]
-    out["rate_t_h"] = [float(v) for v in s["rate_t_h"][::stride]]
-    return out
+def _default_loadcell_rate_hz() -> float:
+    """The simulated load cell's default frame rate (Hz), for a recording without a rate."""
+    from gateway.sim.config import DeviceRatesConfig
+
+    return float(DeviceRatesConfig().loadcell_rate_hz)
+
+
+def _short(check: design.RobustCheck, dt: tuple[float, float]) -> dict[str, Any]:
+    return {
+        "worst_t_delta": check.worst,
+        "worst_at_rad_s": check.omega_worst_rad_s,
+        "satisfied": check.satisfied,
+        "delay_mismatch_interval_s": list(dt),
+    }
 
 
 def proposed_config(cfg: GatewayConfig, row: dict[str, Any]) -> dict[str, Any]:
-    """The config in use with the new model, delay, lag, density and gains (a plain dict).
+    """The config in use with the new model, delay, lag, density, gains and design delay
+    mismatch (a plain dict of every section the config has, ``sim:`` included when the
+    recorded config text or ``cfg`` carries one).
 
     Raises:
         ControlError: the re-tune failed, so there is nothing to propose.
@@ -412,7 +714,7 @@ def proposed_config(cfg: GatewayConfig, row: dict[str, Any]) -> dict[str, Any]:
     if not new or new.get("status") != "ok":
         reason = new.get("reason", "no re-tune") if new else "no re-tune"
         raise ControlError(f"no proposal: {reason}")
-    data = cfg.model_dump(mode="json")
+    data = base_document(cfg, row)
     m, g = new["model"], new["gains"]
     data["plant"]["arx"].update(
         {
@@ -427,9 +729,40 @@ def proposed_config(cfg: GatewayConfig, row: dict[str, Any]) -> dict[str, Any]:
     data["plant"]["density_t_m3"] = _r(m["density_t_m3"])
     for k, v in g.items():
         data["controller"][k] = v
-    lo, hi = new["delay_mismatch_interval_s"]
-    data["controller"]["design_delay_mismatch_s"] = _r(max(abs(lo), abs(hi)))
+    # Never below the mismatch in force (rounded up, so the rounding does not narrow it).
+    data["controller"]["design_delay_mismatch_s"] = _r_up(
+        max(new["design_delay_mismatch_s"], cfg.controller.design_delay_mismatch_s)
+    )
     return data
+
+
+def base_document(cfg: GatewayConfig, row: dict[str, Any]) -> dict[str, Any]:
+    """Every value of the config in use as a plain dict: ``cfg``'s sections, plus any section
+    the recorded config text holds that ``cfg``'s schema left out (the ``sim:`` of a simulated
+    run), so a proposal keeps them."""
+    data = cfg.model_dump(mode="json")
+    rec = row.get("_arrays", {}).get("recording")
+    text = getattr(rec, "config_yaml", None) if row.get("config_source") == "recording" else None
+    if text:
+        import yaml
+
+        try:
+            raw = yaml.safe_load(text)
+        except yaml.YAMLError:
+            raw = None
+        if isinstance(raw, dict):
+            for k, v in raw.items():
+                if k not in data:
+                    data[k] = v
+    return data
+
+
+def _r_up(x: float) -> float:
+    """``x`` > 0 rounded *up* to 5 significant digits."""
+    if x <= 0.0:
+        return 0.0
+    scale = 10.0 ** (math.floor(math.log10(x)) - 4)
+    return float(f"{math.ceil(x / scale * (1 - 1e-12)) * scale:.5g}")
 
 
 def _r(x: float) -> float:
@@ -449,6 +782,44 @@ def config_diff(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> l
     return lines
 
 
+def uncertainty_from_result(
+    result: dict[str, Any], cfg: GatewayConfig, force_mismatch_s: float
+) -> Callable[[FloatArray], Uncertainty]:
+    """The wider uncertainty (see :func:`recheck`) around the nominal of ``cfg`` from a
+    ``result.json`` (its pooled row, else its first ok file): every delay mismatch in the
+    smallest symmetric interval that holds ``+-force_mismatch_s`` (s) and the data's delay
+    interval (:func:`wider_interval`), every lag case of both,
+    the larger of Eq 32 and the data's bound. For ``tune --delta-from``.
+
+    Raises:
+        ControlError: the result holds no usable bound.
+    """
+    row = _result_row(result)
+    model = NominalModel.from_config(cfg)
+    t = data_terms(cfg, row, "config")
+    dt = wider_interval(force_mismatch_s, t["nominal_delay_s"], t["true_delay_interval_s"])
+    cases = _lag_cases(t["nominal_lag_s"], t["lags_s"])
+    db = row["delta_bound"]
+    w0 = np.asarray(db["omega_rad_s"], dtype=float)
+    add0 = np.asarray(db["delta_config"], dtype=float)
+
+    def f(w: FloatArray) -> Uncertainty:
+        grid = np.asarray(w, dtype=float)
+        inside = np.minimum(grid, float(np.max(w0)))
+        add = np.asarray(np.interp(np.log(inside), np.log(w0), add0), dtype=float)
+        return wider_uncertainty(model, t["nominal_lag_s"], grid, dt, cases, add, t["gain_ratio"])
+
+    return f
+
+
+def _result_row(result: dict[str, Any]) -> dict[str, Any]:
+    rows: list[dict[str, Any] | None] = [result.get("pooled"), *list(result.get("files", []))]
+    for r in rows:
+        if isinstance(r, dict) and r.get("status") == "ok" and "delta_bound" in r:
+            return r
+    raise ControlError("result.json holds no file with a delta bound")
+
+
 def delta_from_result(
     result: dict[str, Any], cfg: GatewayConfig
 ) -> Callable[[FloatArray], FloatArray]:
@@ -458,10 +829,7 @@ def delta_from_result(
     Raises:
         ControlError: the result holds no usable bound.
     """
-    rows = [result.get("pooled"), *list(result.get("files", []))]
-    row = next((r for r in rows if r and r.get("status") == "ok" and "delta_bound" in r), None)
-    if row is None:
-        raise ControlError("result.json holds no file with a delta bound")
+    row = _result_row(result)
 
     def f(w: FloatArray) -> FloatArray:
         top = float(np.max(row["delta_bound"]["omega_rad_s"]))
@@ -472,8 +840,11 @@ def delta_from_result(
 
 
 __all__ = [
+    "Uncertainty",
     "arx_response",
+    "base_document",
     "config_diff",
+    "data_terms",
     "delta_bound",
     "delta_for",
     "delta_from_result",
@@ -484,4 +855,8 @@ __all__ = [
     "recheck",
     "smith_step",
     "sup_delay_term",
+    "sup_delay_term_arg",
+    "uncertainty_from_result",
+    "wider_interval",
+    "wider_uncertainty",
 ]

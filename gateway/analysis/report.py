@@ -3,7 +3,10 @@
 Per analysed file: the time series with the segments used; the identification fit; the
 residual tests; the Fig 5 analogue (impulse response of the model error with its bounds); the
 Fig 6 analogue (1/|Delta| against |T_o| for the old and the new tuning); the delay estimate
-(delayest loss curve); k(theta); the old and new step responses on the identified plant.
+(delayest loss curve); k(theta); the old and new gains' set-point steps with the controller
+that runs, in closed loop on the identified plant (at the identified delay and the ends of the
+delay interval); and the decision on the proposal with its figures (accepted, or REFUSED and
+why).
 """
 
 from __future__ import annotations
@@ -129,6 +132,8 @@ def _figures(row: dict[str, Any]) -> list[str]:
         ax.legend()
         out.append(_img(_png(fig), "Fig 5 analogue"))
     rc = row.get("recheck")
+    if rc is not None and "old" not in rc:
+        rc = None
     if rc is not None:
         fig, ax = plt.subplots(figsize=(8, 3.6))
         old = rc["old"]["eq18"]
@@ -171,18 +176,31 @@ def _figures(row: dict[str, Any]) -> list[str]:
         out.append(_img(_png(fig), "k(theta)"))
     if rc is not None:
         fig, ax = plt.subplots(figsize=(8, 3.2))
-        s_old = rc["old"]["step_on_identified"]
-        ax.plot(s_old["time_s"], s_old["rate_t_h"], label="old gains + config model")
-        new = rc.get("new", {})
-        if new.get("status") == "ok":
-            s_new = new["step_on_identified"]
-            ax.plot(s_new["time_s"], s_new["rate_t_h"], label="new gains + identified model")
-        ax.axhline(s_old["step_t_h"], color="k", lw=0.5)
-        ax.set_xlabel("time s")
-        ax.set_ylabel("rate t/h")
-        ax.set_title("Set-point step on the identified plant (linear Smith predictor)")
-        ax.legend()
-        out.append(_img(_png(fig), "old and new step responses"))
+        styles = {"identified_delay": "-", "delay_interval_low": ":", "delay_interval_high": "--"}
+        step = None
+        for which, colour in (("old", "tab:blue"), ("new", "tab:orange")):
+            part = rc.get(which, {})
+            for name, run in part.get("closed_loop", {}).items():
+                if run.get("status") != "ok":
+                    continue
+                step = run
+                ax.plot(
+                    run["time_s"],
+                    run["rate_t_h"],
+                    styles.get(name, "-"),
+                    color=colour,
+                    lw=1.0,
+                    label=f"{which} gains, delay {run['plant_delay_s']:.2f} s",
+                )
+        if step is not None:
+            ax.axhline(step["setpoint_before_t_h"] + step["step_t_h"], color="k", lw=0.5)
+        ax.set_xlabel("time from the step s")
+        ax.set_ylabel("delivered rate t/h")
+        ax.set_title(
+            "Set-point step: the controller that runs, closed loop on the identified plant"
+        )
+        ax.legend(fontsize=7)
+        out.append(_img(_png(fig), "old and new closed-loop steps"))
     return out
 
 
@@ -227,41 +245,70 @@ def _summary(row: dict[str, Any]) -> str:
     if "M" in e:
         items.append(("M, zeta, sigma_v", f"{e['M']:.4g}, {e['zeta']:.4g}, {e['sigma_v']:.4g}"))
     rc = row.get("recheck", {})
-    if rc:
+    if rc and "old" not in rc:
+        items.append(("re-check", f"{rc.get('status', '?')}: {rc.get('reason', '')}"))
+    elif rc:
         o = rc["old"]
+        n = rc.get("new", {})
         items.append(
             (
-                "Eq 18 old: max |T_o Delta|",
+                "eq18_fixed_linear_part old over the data bound: max |T_o Delta|",
                 f"{o['eq18']['worst_t_delta']:.3f} "
                 f"({'holds' if o['eq18']['satisfied'] else 'VIOLATED'})",
             )
         )
-        so = o["step_on_identified"]
-        items.append(
-            (
-                "old step: settling s / overshoot %",
-                f"{_fmt(so['settling_2pct_s'])} / {_fmt(so['overshoot_percent'])}",
-            )
-        )
-        n = rc.get("new", {})
-        if n.get("status") == "ok":
-            items.append(("Eq 18 new: max |T_o Delta|", f"{n['eq18']['worst_t_delta']:.3f}"))
-            sn = n["step_on_identified"]
+        for k, v in (rc.get("side_by_side") or {}).items():
             items.append(
                 (
-                    "new step: settling s / overshoot %",
-                    f"{_fmt(sn['settling_2pct_s'])} / {_fmt(sn['overshoot_percent'])}",
+                    f"eq18_fixed_linear_part over the uncertainty {k}: old / new",
+                    f"{v['old']:.4f} / {v['new']:.4f}",
                 )
             )
-        elif n:
+        for which, part in (("old", o), ("new", n)):
+            for name, run in part.get("closed_loop", {}).items():
+                if run.get("status") != "ok":
+                    items.append((f"{which} closed loop {name}", run.get("reason")))
+                    continue
+                items.append(
+                    (
+                        f"{which} closed loop, delay {run['plant_delay_s']:.3f} s: "
+                        "settling s / overshoot % / IAE t/h s / peak mA / stable",
+                        f"{_fmt(run['settling_2pct_s'])} / {_fmt(run['overshoot_percent'])} / "
+                        f"{_fmt(run['iae_t_h_s'])} / {_fmt(run['peak_current_ma'])} / "
+                        f"{run['stable']}" + (" OVERSPEED" if run["overspeed"] else ""),
+                    )
+                )
+        if n and n.get("status") != "ok":
             items.append(("re-tune", n.get("reason")))
     for w in row.get("warnings", []):
         items.append(("warning", w))
     return _table(items)
 
 
-def write_report(rows: list[dict[str, Any]], out_dir: Path) -> Path:
-    """Write ``report.html`` into ``out_dir``; returns its path."""
+def _proposal(decision: dict[str, Any]) -> str:
+    refused = decision.get("refused_because") or []
+    if not refused:
+        head = "Proposal ACCEPTED: every check holds; proposed.yaml written"
+    elif decision.get("forced"):
+        head = "Proposal REFUSED but FORCED (analyze --force): proposed.yaml written anyway"
+    else:
+        head = "Proposal REFUSED: no proposed.yaml (see refused.diff)"
+    parts = [f"<h2>{html.escape(head)}</h2>"]
+    if refused:
+        parts.append("<ul>" + "".join(f"<li>{html.escape(r)}</li>" for r in refused) + "</ul>")
+    rows: list[tuple[str, Any]] = []
+    for name, c in decision.get("checks", {}).items():
+        figs = ", ".join(f"{k}={_fmt(v)}" for k, v in c.items() if k not in ("ok", "reason"))
+        rows.append((name, ("ok" if c["ok"] else "FAILED") + (f" ({figs})" if figs else "")))
+    parts.append(_table(rows))
+    return "\n".join(parts)
+
+
+def write_report(
+    rows: list[dict[str, Any]], out_dir: Path, proposal: dict[str, Any] | None = None
+) -> Path:
+    """Write ``report.html`` into ``out_dir`` (``proposal``: the decision on the proposal,
+    :func:`gateway.analysis.proposal.decide`); returns its path."""
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'><title>reclaimer-gateway analysis"
         "</title><style>body{font-family:sans-serif;max-width:1000px;margin:auto}"
@@ -271,6 +318,8 @@ def write_report(rows: list[dict[str, Any]], out_dir: Path) -> Path:
         "<p>Paper Sections 2 and 4 on this machine's data. Numbers: result.json "
         "(keys in the README). Bounds are 2-sigma stochastic-embedding bounds.</p>",
     ]
+    if proposal is not None:
+        parts.append(_proposal(proposal))
     for row in rows:
         parts.append(f"<h2>{html.escape(str(row.get('source')))}</h2>")
         parts.append(_summary(row))

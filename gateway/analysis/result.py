@@ -3,7 +3,13 @@
 Layout::
 
     {"schema": "reclaimer-gateway/analysis/1", "files": [row, ...], "pooled": row | null,
-     "proposed_config": "proposed.yaml" | null, "config_diff": [...]}
+     "proposed_config": "proposed.yaml" | null, "config_diff": [...],
+     "proposal": {"written": bool, "forced": bool, "refused_because": [...],
+                  "checks": {...}, "side_by_side": {...}, "diff": "proposed.diff" |
+                  "refused.diff", "source": ...} | null}
+
+``proposal`` is :func:`gateway.analysis.proposal.decide` (null without a re-tune); a refused
+proposal has ``proposed_config: null`` and its diff in ``refused.diff``.
 
 Each row is :func:`gateway.analysis.pipeline.analyze_file`'s output without ``_arrays``.
 Non-finite numbers are written as ``null`` (JSON has no NaN or infinity).
@@ -113,8 +119,10 @@ def write_result(
     pooled: dict[str, Any] | None,
     proposed: str | None = None,
     diff: list[str] | None = None,
+    proposal: dict[str, Any] | None = None,
 ) -> Path:
-    """Write ``result.json`` into ``out_dir``; returns its path."""
+    """Write ``result.json`` into ``out_dir`` (``proposal``: the decision on the proposal);
+    returns its path."""
     out_dir.mkdir(parents=True, exist_ok=True)
     doc = {
         "schema": SCHEMA,
@@ -122,6 +130,7 @@ def write_result(
         "pooled": json_ready(pooled) if pooled is not None else None,
         "proposed_config": proposed,
         "config_diff": diff or [],
+        "proposal": json_ready(proposal) if proposal is not None else None,
     }
     path = out_dir / "result.json"
     tmp = path.with_suffix(".json.tmp")

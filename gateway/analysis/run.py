@@ -57,7 +57,8 @@ class Progress:
 
 @dataclass
 class RunOutcome:
-    """Paths written, per-file rows, problems (one line each) and the exit code."""
+    """Paths written, per-file rows, problems (one line each), the decision on the proposal
+    and the exit code (2 when anything went wrong, a refused proposal included)."""
 
     rows: list[dict[str, Any]]
     result_path: Path | None = None
@@ -66,6 +67,9 @@ class RunOutcome:
     report_path: Path | None = None
     problems: list[str] = field(default_factory=list)
     stage_times_s: dict[str, float] = field(default_factory=dict)
+    proposal: dict[str, Any] | None = None
+    """The decision on the proposal (:func:`gateway.analysis.proposal.decide`), None if
+    there was no re-tune."""
 
     @property
     def exit_code(self) -> int:
@@ -84,25 +88,46 @@ def _free_path(path: Path) -> Path:
         n += 1
 
 
-def write_proposal(
-    cfg: GatewayConfig, row: dict[str, Any], out_dir: Path
-) -> tuple[Path, Path, list[str]]:
-    """Write ``proposed.yaml`` (validated like ``check-config``) and ``proposed.diff``.
+def _schema_for(cfg: GatewayConfig, data: dict[str, Any]) -> type[GatewayConfig]:
+    """The schema that loads ``data``: ``cfg``'s, or the simulator's when ``data`` carries a
+    ``sim:`` section that ``cfg``'s schema does not know (a recorded simulated run)."""
+    schema = type(cfg)
+    if "sim" in data and "sim" not in schema.model_fields:
+        from gateway.sim.composed import SimGatewayConfig
 
-    Relative paths of the config in use are made absolute so the proposal resolves them the
-    same wherever it is. The proposal is checked as ``check-config`` checks it (the schema,
-    then the DBC file and the recording directory against this machine), so a written
-    proposal is one ``run`` starts with. Never overwrites: an existing name gets a ``.N``
-    suffix.
+        return SimGatewayConfig
+    return schema
+
+
+def write_proposal(
+    cfg: GatewayConfig,
+    row: dict[str, Any],
+    out_dir: Path,
+    decision: dict[str, Any] | None = None,
+) -> tuple[Path | None, Path, list[str]]:
+    """Write ``proposed.yaml`` (validated like ``check-config``) and ``proposed.diff``; or,
+    for a refused ``decision`` (:func:`gateway.analysis.proposal.decide`), only
+    ``refused.diff``, headed REFUSED with the reasons.
+
+    The proposal keeps every section of the config in use (``sim:`` included, from the
+    recorded config text when the recording's schema left it out) and loads with the schema
+    that section needs. Relative paths of the config in use are made absolute so the proposal
+    resolves them the same wherever it is. The proposal is checked as ``check-config`` checks
+    it (the schema, then the DBC file and the recording directory against this machine), so a
+    written proposal is one ``run`` starts with. Never overwrites: an existing name gets a
+    ``.N`` suffix. Each diff starts with the decision and its figures (``# ...`` lines).
+
+    Returns ``(proposed.yaml or None, the diff, the diff lines)``.
 
     Raises:
         ControlError: nothing to propose; ConfigError: the proposal does not validate.
     """
-    from gateway.analysis.recheck import config_diff, proposed_config
+    from gateway.analysis.proposal import figures_lines
+    from gateway.analysis.recheck import base_document, config_diff, proposed_config
     from gateway.config import load_config
     from gateway.preflight import dbc_problems, recording_problems
 
-    old = cfg.model_dump(mode="json")
+    old = base_document(cfg, row)
     new = proposed_config(cfg, row)
     new["dbc"]["path"] = str(cfg.dbc_path)
     new["recording"]["directory"] = str(cfg.recording_dir)
@@ -110,18 +135,42 @@ def write_proposal(
     old_cmp["dbc"] = {**old["dbc"], "path": str(cfg.dbc_path)}
     old_cmp["recording"] = {**old["recording"], "directory": str(cfg.recording_dir)}
     diff = config_diff(old_cmp, new)
+    head_lines = figures_lines(decision) if decision is not None else []
     out_dir.mkdir(parents=True, exist_ok=True)
+    if decision is not None and not decision["written"]:
+        diff_path = _free_path(out_dir / "refused.diff")
+        diff_path.write_text(
+            "\n".join(
+                [
+                    "# REFUSED proposal: NOT written as proposed.yaml; do not apply "
+                    "(analyze --force writes it anyway)",
+                    f"# against the config in use ({row.get('config_source', '?')})",
+                    *head_lines,
+                    *diff,
+                ]
+            )
+            + "\n",
+            encoding="utf-8",
+        )
+        return None, diff_path, diff
     path = _free_path(out_dir / "proposed.yaml")
+    forced = decision is not None and decision["forced"]
     head = (
         "# reclaimer-gateway config proposed by `reclaimer-gateway analyze` from "
-        f"{row['source']}\n# Review the diff ({path.stem}.diff) before use. "
+        f"{row['source']}\n"
+        + (
+            f"# FORCED past its refusal (analyze --force): read the reasons in {path.stem}.diff\n"
+            if forced
+            else ""
+        )
+        + f"# Review the diff ({path.stem}.diff) before use. "
         "Validate: reclaimer-gateway check-config " + path.name + "\n"
     )
     text = head + yaml.safe_dump(new, sort_keys=False, default_flow_style=False)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     try:
-        checked = load_config(tmp, schema=type(cfg))
+        checked = load_config(tmp, schema=_schema_for(cfg, new))
         problems = dbc_problems(checked)[0] + recording_problems(checked)
         if problems:
             raise ConfigError(problems)
@@ -131,8 +180,14 @@ def write_proposal(
     tmp.replace(path)
     diff_path = _free_path(out_dir / f"{path.stem}.diff")
     diff_path.write_text(
-        f"# {path.name} against the config in use ({row.get('config_source', '?')})\n"
-        + "".join(f"{line}\n" for line in diff),
+        "\n".join(
+            [
+                f"# {path.name} against the config in use ({row.get('config_source', '?')})",
+                *head_lines,
+                *diff,
+            ]
+        )
+        + "\n",
         encoding="utf-8",
     )
     return path, diff_path, diff
@@ -146,19 +201,25 @@ def run(
     *,
     report: bool = True,
     stream: TextIO | None = None,
+    force: bool = False,
 ) -> RunOutcome:
-    """Analyse every input, pool, propose, write result.json (and report.html)."""
+    """Analyse every input, pool, decide on the proposal (:mod:`gateway.analysis.proposal`),
+    write result.json (and report.html), and ``proposed.yaml`` when the proposal holds or
+    ``force``; a refused proposal counts as a problem (exit 2) unless ``force``."""
+    from gateway.analysis.proposal import decide
+
     files = expand_inputs(inputs)
     bar = Progress(len(files), stream)
     rows: list[dict[str, Any]] = []
     outcome = RunOutcome(rows)
+    opts = options or AnalysisOptions()
     for f in files:
 
         def stage(s: str, _f: Path = f) -> None:
             bar.update(f"{_f.name}: {s}")
 
         bar.update(f"{f.name}: read")
-        row = analyze_file(f, config, options, progress=stage)
+        row = analyze_file(f, config, opts, progress=stage)
         rows.append(row)
         for k, v in row.get("stage_times_s", {}).items():
             outcome.stage_times_s[k] = outcome.stage_times_s.get(k, 0.0) + v
@@ -170,7 +231,7 @@ def run(
     pooled = pool(rows)
     proposed_name, diff = None, None
     ok = [r for r in rows if r.get("status") == "ok"]
-    if ok and (options is None or options.retune):
+    if ok and opts.retune:
         row = ok[0]
         cfg = row.get("_arrays", {}).get("config")
         if cfg is not None and config is not None and row.get("config_source") == "recording":
@@ -178,15 +239,36 @@ def run(
             # paths (the DBC, the recording directory) resolve against the folder of the config
             # given to the analysis (--config, else the shipped one), not the recording's.
             cfg = cfg.with_base_dir(config.base_dir)
+        decision = decide(row, opts, force=force)
+        decision["source"] = row["source"]
+        outcome.proposal = decision
         if cfg is not None:
             try:
-                p, dp, diff = write_proposal(cfg, row, out_dir)
+                p, dp, diff = write_proposal(cfg, row, out_dir, decision)
                 outcome.proposed_path, outcome.diff_path = p, dp
-                proposed_name = p.name
+                proposed_name = p.name if p is not None else None
+                decision["diff"] = dp.name
             except (ControlError, ConfigError) as e:
                 outcome.problems.append(f"no proposed config: {e}")
+                decision["written"] = False
+        decision["proposed_config"] = proposed_name
+        if decision["refused_because"] and not force:
+            outcome.problems.append(
+                "proposal refused (no proposed.yaml; --force writes it): "
+                + "; ".join(decision["refused_because"])
+            )
+        elif decision["refused_because"]:
+            row["warnings"].append(
+                "proposal FORCED past its refusal (--force): "
+                + "; ".join(decision["refused_because"])
+            )
     outcome.result_path = write_result(
-        rows, out_dir, pooled=pooled, proposed=proposed_name, diff=diff
+        rows,
+        out_dir,
+        pooled=pooled,
+        proposed=proposed_name,
+        diff=diff,
+        proposal=outcome.proposal,
     )
     outcome.stage_times_s["write"] = time.perf_counter() - t0
     if report and ok:
@@ -194,7 +276,7 @@ def run(
         try:
             from gateway.analysis.report import write_report
 
-            outcome.report_path = write_report(rows, out_dir)
+            outcome.report_path = write_report(rows, out_dir, proposal=outcome.proposal)
         except ImportError as e:
             outcome.problems.append(f"no report.html: {e} (install the 'analysis' extra)")
         outcome.stage_times_s["report"] = time.perf_counter() - t0

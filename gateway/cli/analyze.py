@@ -3,8 +3,15 @@
 Estimates the delay, lag, output gain, boom ARX model, Laguerre form and the stochastic-
 embedding bound on |Delta|; re-checks Eq 18 for the controller in use and re-tunes; writes
 ``result.json``, ``proposed.yaml`` (+ ``proposed.diff``) and ``report.html`` into DIR.
-Exit 0 when every file was analysed, 2 for a bad input or a file that is not identifiable
-(the others are still analysed and written).
+
+A proposal that would be less robust than the config in force, whose model fails the residual
+tests, that comes from too little data, or whose gains are unstable in closed loop where the
+old ones are not is refused (:mod:`gateway.analysis.proposal`): no ``proposed.yaml``, its diff
+in ``refused.diff`` headed REFUSED, the figures printed either way; ``--force`` writes it.
+
+Exit 0 when every file was analysed and the proposal (if any) holds or is forced; 2 for a bad
+input, a file that is not identifiable (the others are still analysed and written) or a
+refused proposal.
 """
 
 from __future__ import annotations
@@ -22,7 +29,7 @@ HELP = (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments: inputs, --config, --out, --no-retune, --no-report, -p, -m, --seed."""
+    """Arguments: inputs, --config, --out, --no-retune, --no-report, -p, -m, --seed, --force."""
     parser.add_argument("inputs", nargs="+", help="MCAP/CSV files or folders of them")
     parser.add_argument(
         "--config",
@@ -36,10 +43,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-p", type=int, default=5, help="Laguerre order p (5)")
     parser.add_argument("-m", type=int, default=30, help="embedding length m (30)")
     parser.add_argument("--seed", type=int, default=0, help="optimiser seed (0)")
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="write proposed.yaml even when the proposal is refused (less robust, failed "
+        "residual tests, too little data); the refusal is still reported",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    """Analyse; 0 if every file was analysed, 2 otherwise."""
+    """Analyse; 0 if every file was analysed and no proposal was refused (or --force), 2
+    otherwise."""
     from gateway.analysis.pipeline import AnalysisOptions
     from gateway.analysis.run import run as run_analysis
     from gateway.cli.common import load_or_report
@@ -59,19 +73,31 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     opts = AnalysisOptions(p=args.p, m=args.m, retune=not args.no_retune, seed=args.seed)
     try:
-        outcome = run_analysis(args.inputs, cfg, Path(args.out), opts, report=not args.no_report)
+        outcome = run_analysis(
+            args.inputs, cfg, Path(args.out), opts, report=not args.no_report, force=args.force
+        )
     except AnalysisError as e:
         print(f"analyze: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     for row in outcome.rows:
         for w in row.get("warnings", []):
             print(f"warning: {w}", file=sys.stderr)
+    if outcome.proposal is not None:
+        from gateway.analysis.proposal import figures_lines
+
+        for line in figures_lines(outcome.proposal):
+            print(line.removeprefix("# "))
     for p in outcome.problems:
         print(f"analyze: {p}", file=sys.stderr)
     for label, path in (
         ("result", outcome.result_path),
         ("proposed config", outcome.proposed_path),
-        ("diff", outcome.diff_path),
+        (
+            "diff (REFUSED)"
+            if outcome.proposal is not None and outcome.proposed_path is None
+            else "diff",
+            outcome.diff_path,
+        ),
         ("report", outcome.report_path),
     ):
         if path is not None:

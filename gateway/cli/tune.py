@@ -5,14 +5,22 @@ robust value max|T_o Delta| of the rounded gains over the whole delay-mismatch i
 lag mismatch around ``plant.measurement_lag_s``, with the frequency, delay mismatch and true lag
 structure where it occurs, the ITAE of
 the nominal step response and its step metrics, and a ``controller:`` snippet for the config.
+With ``--delta-from result.json`` the design is against the wider of the data's bound (its
+delay interval and lags) and the uncertainty in force, and the worst case printed is that of
+the data: the true delay mismatch and lag structure where max|T_o Delta| is reached.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
+
+if TYPE_CHECKING:
+    from gateway.analysis.recheck import FloatArray, Uncertainty
 
 HELP = (
     "tune the Smith predictor's PID (K_o) for the config's nominal model: min ITAE subject "
@@ -46,8 +54,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--delta-from",
         default=None,
         metavar="RESULT_JSON",
-        help="design against the |Delta| bound found from data (analyze's result.json) "
-        "instead of Eq 32",
+        help="design against the wider of the |Delta| bound found from data (analyze's "
+        "result.json: its delay interval and lags) and Eq 32 with --delay-mismatch-s",
     )
 
 
@@ -66,11 +74,23 @@ def _sig_down(x: float, digits: int = 4) -> float:
     return float(f"{math.floor(x / scale * (1 + 1e-12)) * scale:.{digits}g}")
 
 
+def _magnitude(f: Callable[[FloatArray], Uncertainty]) -> Callable[[FloatArray], FloatArray]:
+    """|Delta| per frequency of the uncertainty ``f`` gives on a grid (rad/s)."""
+
+    def g(w: FloatArray) -> FloatArray:
+        return f(w).delta_mag
+
+    return g
+
+
 def run(args: argparse.Namespace) -> int:
     """Tune and print; 0 on success, 2 for a bad config or infeasible constraints."""
     from dataclasses import replace
 
+    import numpy as np
+
     from gateway.control.design import (
+        CHECK_POINTS,
         design_frequencies,
         nominal_loop,
         robust_check,
@@ -99,12 +119,13 @@ def run(args: argparse.Namespace) -> int:
     if args.delta_from is not None:
         import json
 
-        from gateway.analysis.recheck import delta_from_result
+        from gateway.analysis.recheck import uncertainty_from_result
 
         try:
             with open(args.delta_from, encoding="utf-8") as fh:
                 doc = json.load(fh)
-            uncertainty = delta_from_result(doc, cfg)
+            wider = uncertainty_from_result(doc, cfg, args.delay_mismatch_s)
+            uncertainty = _magnitude(wider)
         except (OSError, ValueError, ControlError, KeyError, TypeError) as e:
             print(f"--delta-from: {args.delta_from}: {e}", file=sys.stderr)
             return EXIT_BAD_INPUT
@@ -142,14 +163,28 @@ def run(args: argparse.Namespace) -> int:
                 measurement_lag_s=result.measurement_lag_s,
             )
         else:
-            w = design_frequencies(1.0 / rounded.period_s)
+            w = design_frequencies(1.0 / rounded.period_s, CHECK_POINTS)
             loop = nominal_loop(rounded, model, result.theta_op_deg)
-            check = robust_check(loop.complementary_sensitivity(w), uncertainty(w), w)
+            bound = wider(w)
+            check = robust_check(loop.complementary_sensitivity(w), bound.delta_mag, w)
+            i = int(np.argmax(check.t_delta))
+            lo, hi = bound.dt_interval_s
+            check = replace(
+                check,
+                delay_worst_s=float(bound.delay_s[i]),
+                true_lags_worst_s=bound.true_lags_s[i],
+                delay_mismatch_s=max(abs(lo), abs(hi)),
+            )
     except ControlError as e:
         print(f"tune: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
     step = step_metrics(nominal_loop(rounded, model, result.theta_op_deg), args.step_t_h)
+    wider_interval = (
+        wider(design_frequencies(1.0 / rounded.period_s, 2)).dt_interval_s
+        if uncertainty is not None
+        else (-result.delay_mismatch_s, result.delay_mismatch_s)
+    )
     rg = rounded.gains
     out = sys.stdout
     out.write(
@@ -163,7 +198,9 @@ def run(args: argparse.Namespace) -> int:
             f"Eq 32 (z^+k) with a delay mismatch anywhere in +-{result.delay_mismatch_s:.4g} s, "
             f"modelled lag {result.measurement_lag_s:g} s against its split into two lags"
             if uncertainty is None
-            else f"the data bound of {args.delta_from} (delay interval included)"
+            else f"the wider of the data bound of {args.delta_from} (its delay interval and "
+            f"lags) and Eq 32 with +-{args.delay_mismatch_s:g} s and the lag splits: every "
+            f"delay mismatch in [{wider_interval[0]:.4g}, {wider_interval[1]:.4g}] s"
         )
         + "; current limit "
         f"{rounded.current_limit_ma:g} mA for a {args.step_t_h:g} t/h step\n"
