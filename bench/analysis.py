@@ -16,7 +16,19 @@
    file is cached in logs/bench/ (generation time reported when it is made). Baseline for the
    read stage: the per-message reader (:class:`gateway.recording.reader.RecordingReader`).
 
-Run: ``python -m bench.analysis [--quick]`` (--quick: a 10-minute recording).
+4. **Coverage** over Monte-Carlo data sets with known truth (:mod:`bench._known_truth`: the
+   boom an ARX(2,1), the load cell the nominal output map delayed and lagged; delay, lags,
+   density, noise colour, excitation and time-stamp rounding drawn per set): how often the
+   stated 95 % intervals of a1, a0, b0 and the delay interval hold the truth (target >= 90 %
+   each), and how often the delay is within 0.1 s, the lag sum within 10 % and the DC gain
+   within 3 % (the issue's accuracy bounds). Baseline in the same run: the plain
+   least-squares intervals on the same resampled rows (white-residual standard errors).
+5. **Grid-shift sensitivity** on the simulated recording of 3.: the ARX coefficients
+   identified on grids shifted by 0..1 sample, their spread (max - min) in units of the
+   reported standard error (target <= 1). Baseline in the same run: the resampling of the
+   previous release (current held at the grid times, speed interpolated), same fit.
+
+Run: ``python -m bench.analysis [--quick]`` (--quick: a 10-minute recording, 12 data sets).
 """
 
 from __future__ import annotations
@@ -266,6 +278,196 @@ def bench_end_to_end(duration_s: float) -> dict[str, Any]:
     }
 
 
+def draw_truth(i: int) -> Any:
+    """The i-th Monte-Carlo plant: delay +-20 %, lags x0.7..1.4, density and drive gain
+    x0.85..1.15 / x0.75..1.25, and one of three noise classes (white equation error; plus
+    coloured AR(1) output noise; rounded time stamps with a multisine)."""
+    from bench._known_truth import EQ28, Truth
+
+    rng = np.random.default_rng(1000 + i)
+    kind = i % 3
+    return Truth(
+        b0=EQ28[2] * float(rng.uniform(0.75, 1.25)),
+        delay_s=7.8 * float(rng.uniform(0.8, 1.2)),
+        lag1_s=0.5 * float(rng.uniform(0.7, 1.4)),
+        lag2_s=0.2 * float(rng.uniform(0.7, 1.4)),
+        density_ratio=float(rng.uniform(0.85, 1.15)),
+        duration_s=float(rng.choice([600.0, 900.0])),
+        signal="multisine" if kind == 2 else "prbs",
+        equation_noise_deg_s=0.02,
+        output_noise_deg_s=0.03 if kind == 1 else 0.0,
+        output_noise_ar=0.8 if kind == 1 else 0.0,
+        round_s=0.001 if kind == 2 else 0.0,
+        seed=i,
+    )
+
+
+def _coverage_one(i: int) -> dict[str, Any]:
+    from bench._known_truth import make, write_csv
+    from gateway.analysis import arx as arxmod
+    from gateway.analysis.pipeline import AnalysisOptions, analyze_file
+    from gateway.control.model import NominalModel
+    from gateway.sim.composed import load_sim_config
+
+    cfg = load_sim_config()
+    tr = draw_truth(i)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-coverage-"))
+    try:
+        path = write_csv(make(tr, NominalModel.from_config(cfg)), tmp / f"set{i}.csv")
+        t0 = time.perf_counter()
+        row = analyze_file(path, cfg, AnalysisOptions(retune=False))
+        wall = time.perf_counter() - t0
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    out: dict[str, Any] = {"set": i, "truth": tr.as_dict(), "status": row["status"], "wall_s": wall}
+    if row["status"] != "ok":
+        out["reason"] = row.get("reason")
+        return out
+    a, d = row["arx"], row.get("delay", {})
+    truth = {"a1": tr.a1, "a0": tr.a0, "b0": tr.b0}
+    out["chosen"] = a.get("chosen")
+    out["covered"] = {
+        k: bool(abs(float(a[k]) - v) <= 1.96 * float(a[f"{k}_std"])) for k, v in truth.items()
+    }
+    out["z"] = {k: (float(a[k]) - v) / float(a[f"{k}_std"]) for k, v in truth.items()}
+    if "delay_interval_s" in d:
+        lo, hi = (float(v) for v in d["delay_interval_s"])
+        out["covered"]["delay"] = bool(lo <= tr.delay_s <= hi)
+        out["delay_interval_width_s"] = hi - lo
+        out["delay_error_s"] = float(d["delay_s"]) - tr.delay_s
+        out["lag_rel_error"] = float(d["lag_s"]) / tr.lag_s - 1.0
+    dc = float(a["b0"]) / (1.0 + float(a["a1"]) + float(a["a0"]))
+    out["dc_gain_rel_error"] = dc / tr.dc_gain_deg_s_per_ma - 1.0
+    # Baseline: plain LS with white-residual standard errors on the same resampled rows.
+    arrays = row.get("_arrays", {}).get("arx", {})
+    mask = row.get("_arrays", {}).get("ident_mask")
+    if "y" in arrays and "u" in arrays and mask is not None:
+        ls = arxmod.arx_ls(arrays["y"], arrays["u"], mask, float(a["sample_rate_hz"]))
+        iid = ls.cov_iid if ls.cov_iid is not None else ls.cov
+        se = np.sqrt(np.maximum(np.diag(iid), 0.0))
+        out["baseline_ls_covered"] = {
+            k: bool(abs(float(ls.theta[j]) - v) <= 1.96 * float(se[j]))
+            for j, (k, v) in enumerate(truth.items())
+        }
+    return out
+
+
+def bench_coverage(n_sets: int) -> dict[str, Any]:
+    """Coverage of the stated 95 % intervals over ``n_sets`` data sets (see the module doc)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        sets = list(pool.map(_coverage_one, range(n_sets)))
+    wall = time.perf_counter() - t0
+    ok = [s for s in sets if s["status"] == "ok"]
+    target = 0.90
+
+    def rate(key: str, field: str = "covered") -> float | None:
+        vals = [s[field][key] for s in ok if key in s.get(field, {})]
+        return sum(vals) / len(vals) if vals else None
+
+    coverage = {k: rate(k) for k in ("a1", "a0", "b0", "delay")}
+    baseline = {k: rate(k, "baseline_ls_covered") for k in ("a1", "a0", "b0")}
+
+    def within(key: str, bound: float) -> float | None:
+        vals = [abs(s[key]) <= bound for s in ok if key in s]
+        return sum(vals) / len(vals) if vals else None
+
+    accuracy = {
+        "delay_within_0p1_s": within("delay_error_s", 0.1),
+        "lag_within_10_percent": within("lag_rel_error", 0.10),
+        "dc_gain_within_3_percent": within("dc_gain_rel_error", 0.03),
+    }
+    failed = [k for k, v in coverage.items() if v is None or v < target]
+    failed += [k for k, v in accuracy.items() if v is None or v < 1.0]
+    not_ok = [s["set"] for s in sets if s["status"] != "ok"]
+    return {
+        "data_sets": n_sets,
+        "analysed_ok": len(ok),
+        "not_ok_sets": not_ok,
+        "coverage_95": coverage,
+        "coverage_target": target,
+        "baseline_plain_ls_white_se_coverage_95": baseline,
+        "accuracy_fraction": accuracy,
+        "passed": not failed and not not_ok,
+        "failed_parts": failed + ([f"{len(not_ok)} set(s) not analysed"] if not_ok else []),
+        "wall_s": wall,
+        "sets": sets,
+    }
+
+
+def _previous_release_rows(rec: Any, rate_hz: float, offset_s: float) -> tuple[Any, Any, Any]:
+    """The baseline: the previous release's resampling (the current held at the grid times
+    with ``searchsorted(side="right")``, the speed interpolated), same grid, same mask rule."""
+    from gateway.analysis.pipeline import identification_mask
+
+    h = 1.0 / rate_hz
+    t0 = rec.start_s + offset_s
+    n = int((rec.end_s - t0) * rate_hz + 1e-9) + 1
+    t = t0 + np.arange(n) * h
+    ch = rec.current_ma
+    idx = np.clip(np.searchsorted(ch.time_s, t, side="right") - 1, 0, len(ch) - 1)
+    u = np.asarray(ch.value[idx], dtype=float)
+    y = np.interp(t, rec.speed_deg_s.time_s, rec.speed_deg_s.value)
+    usable = np.ones(n, dtype=bool)
+    if rec.commanding is not None:
+        c = rec.commanding
+        ci = np.clip(np.searchsorted(c.time_s, t, side="right") - 1, 0, len(c) - 1)
+        usable &= c.value[ci] > 0.5
+    return y, u, identification_mask(rec, t, usable)
+
+
+def bench_grid_shift(path: Path, shifts: int = 8) -> dict[str, Any]:
+    """ARX coefficients on grids shifted by ``j / shifts`` of a sample (j = 0..shifts-1): their
+    spread (max - min) over the shifts in units of the largest reported standard error."""
+    from gateway.analysis import arx as arxmod
+    from gateway.analysis.inputs import read_any
+    from gateway.analysis.pipeline import identify_boom
+    from gateway.sim.composed import load_sim_config
+
+    cfg = load_sim_config()
+    rate = float(cfg.plant.arx.sample_rate_hz)
+    rec = read_any(path)
+    offsets = [j / shifts / rate for j in range(shifts)]
+    new, old = [], []
+    t0 = time.perf_counter()
+    for off in offsets:
+        new.append(identify_boom(rec, cfg, rate, off)[0])
+    wall = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for off in offsets:
+        y, u, m = _previous_release_rows(rec, rate, off)
+        old.append(arxmod.arx_ls(y, u, m, rate))
+    wall_old = time.perf_counter() - t0
+
+    def spread(ests: list[Any]) -> dict[str, Any]:
+        th = np.array([e.theta for e in ests])
+        se = np.max(np.array([e.std_errors for e in ests]), axis=0)
+        rng = th.max(axis=0) - th.min(axis=0)
+        return {
+            "coefficients": {k: [float(v) for v in th[:, j]] for j, k in enumerate(arxmod.PARAMS)},
+            "std_error_max": {k: float(se[j]) for j, k in enumerate(arxmod.PARAMS)},
+            "spread_in_std_errors": {k: float(rng[j] / se[j]) for j, k in enumerate(arxmod.PARAMS)},
+            "worst_spread_in_std_errors": float(np.max(rng / se)),
+        }
+
+    target = 1.0
+    out_new, out_old = spread(new), spread(old)
+    return {
+        "recording": str(path),
+        "rate_hz": rate,
+        "offsets_s": offsets,
+        "estimator": "ls",
+        "system": out_new,
+        "baseline_previous_resampling": out_old,
+        "target_spread_in_std_errors": target,
+        "passed": out_new["worst_spread_in_std_errors"] <= target,
+        "wall_s": wall,
+        "baseline_wall_s": wall_old,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a 10-minute recording")
@@ -279,6 +481,11 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(result["ml_fit"]), file=sys.stderr)
     result["end_to_end"] = bench_end_to_end(600.0 if args.quick else 3600.0)
     print(json.dumps(result["end_to_end"]), file=sys.stderr)
+    sim_path = CACHE / f"analysis-sim-{round(600.0 if args.quick else 3600.0)}s.mcap"
+    result["grid_shift"] = bench_grid_shift(sim_path)
+    print(json.dumps({k: v for k, v in result["grid_shift"].items()}), file=sys.stderr)
+    result["coverage"] = bench_coverage(12 if args.quick else 50)
+    print(json.dumps({k: v for k, v in result["coverage"].items() if k != "sets"}), file=sys.stderr)
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(json.dumps(result, indent=1))
     print(f"wrote {OUT}")
