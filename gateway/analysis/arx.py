@@ -558,6 +558,9 @@ class ResidualTests:
     bound: float
     max_lag_s: float = math.nan
     lag_reason: str = ""
+    cross_bound: float | None = None
+    """99 % band of the cross-correlation when the residuals are not white (Bartlett's
+    variance ``sum_j rho_e(j) rho_u(j) / N`` under independence); None: ``bound``."""
 
     @staticmethod
     def _allowed(count: int) -> int:
@@ -601,7 +604,12 @@ class ResidualTests:
 
     @property
     def independent(self) -> bool:
-        """Independent of the input at the 1 % level (likewise, over lags -L..L)."""
+        """Independent of the input at the 1 % level (likewise, over lags -L..L). With a
+        Bartlett band (:attr:`cross_bound`, coloured residuals) the band count alone decides:
+        the portmanteau statistic assumes white residuals."""
+        if self.cross_bound is not None:
+            out = int(np.sum(np.abs(self.cross) > self.cross_bound))
+            return out <= self._allowed(len(self.cross))
         out = int(np.sum(np.abs(self.cross) > self.bound))
         return self.cross_p_value >= 0.01 and out <= self._allowed(len(self.cross))
 
@@ -617,7 +625,13 @@ class ResidualTests:
             "cross_lags": self.cross_lags,
             "cross_correlation": [float(v) for v in self.cross],
             "auto_outside_band": int(np.sum(np.abs(self.auto) > self.bound)),
-            "cross_outside_band": int(np.sum(np.abs(self.cross) > self.bound)),
+            "cross_bound_99": self.bound if self.cross_bound is None else self.cross_bound,
+            "cross_outside_band": int(
+                np.sum(
+                    np.abs(self.cross)
+                    > (self.bound if self.cross_bound is None else self.cross_bound)
+                )
+            ),
             "allowed_outside_band": self._allowed(len(self.auto)),
             "auto_p_value": self.auto_p_value,
             "cross_p_value": self.cross_p_value,
@@ -693,6 +707,38 @@ def residual_tests(
         bound=Z99 / math.sqrt(e.size),
         max_lag_s=max_lag / est.sample_rate_hz,
         lag_reason=lag_reason,
+    )
+
+
+def correlation_tests(
+    e: FloatArray, u: FloatArray, rate_hz: float, max_lag: int, lag_reason: str = ""
+) -> ResidualTests:
+    """Whiteness of residuals ``e`` and their independence of the aligned input ``u`` (same
+    rows, mA) over lags ``1..max_lag`` / ``-max_lag..max_lag`` (samples at ``rate_hz`` Hz).
+
+    The cross-correlation's band is Bartlett's for two autocorrelated series that are
+    independent, ``z99 sqrt(sum_|j|<=L rho_e(j) rho_u(j) / N)`` (never below the white band), so
+    coloured noise is not taken for a dependence on the input; the whiteness test is the
+    usual one and says whether the noise is white.
+    """
+    e = np.asarray(e, dtype=float)
+    u = np.asarray(u, dtype=float)
+    max_lag = max(1, min(max_lag, e.size - 1))
+    n = e.size
+    auto = _xcorr(e, e, range(1, max_lag + 1))
+    white_band = Z99 / math.sqrt(n)
+    rho_e = _xcorr(e, e, range(-max_lag, max_lag + 1))
+    rho_u = _xcorr(u, u, range(-max_lag, max_lag + 1))
+    var = max(1.0, float(np.sum(rho_e * rho_u))) / n
+    return ResidualTests(
+        auto_lags=list(range(1, max_lag + 1)),
+        auto=auto,
+        cross_lags=list(range(-max_lag, max_lag + 1)),
+        cross=_xcorr(e, u, range(-max_lag, max_lag + 1)),
+        bound=white_band,
+        max_lag_s=max_lag / rate_hz,
+        lag_reason=lag_reason,
+        cross_bound=Z99 * math.sqrt(var),
     )
 
 

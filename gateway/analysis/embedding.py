@@ -30,13 +30,16 @@ Lambda^*``. For another nominal G_o (the config's, or the ARX fit) the known off
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from gateway.analysis import laguerre
+from gateway.analysis.arx import hac_covariance
 from gateway.errors import NotIdentifiableError
 
 FloatArray = npt.NDArray[np.float64]
@@ -193,6 +196,10 @@ class EmbeddingFit:
     xi: float
     basis: str
     rate_hz: float
+    theta_noise_cov: FloatArray | None = None
+    """Covariance (p x p) of the LS Laguerre coefficients from noise that need not be white
+    (a HAC sandwich, :func:`with_noise_covariance`); None: ``sigma_v^2 (Phi^T Phi)^-1``. The
+    bound's noise term is the larger of the two at each frequency."""
 
     @property
     def c_eta(self) -> FloatArray:
@@ -214,10 +221,18 @@ class EmbeddingFit:
         pi = q[:, None] ** np.arange(m)[None, :]
         v = pi - lam @ self.data.q_psi
         bias = np.sum(np.abs(v) ** 2 * self.c_eta[None, :], axis=1)
-        # Lambda (Phi^T Phi)^-1 Lambda^* = |Lambda R^-1|^2 (row-wise).
+        return np.asarray(np.real(bias + self._noise_variance(lam)), dtype=float)
+
+    def _noise_variance(self, lam: npt.NDArray[Any]) -> FloatArray:
+        """The noise part of Eq 27 for the rows of ``lam`` (frequencies or lags): ``sigma_v^2
+        Lambda (Phi^T Phi)^-1 Lambda^*`` (``|Lambda R^-1|^2`` row-wise), or the coloured-noise
+        ``Lambda C Lambda^*`` when :attr:`theta_noise_cov` is set and larger."""
         lr = np.linalg.solve(self.data.r_phi.T, lam.T).T
-        noise = self.sigma_v**2 * np.sum(np.abs(lr) ** 2, axis=1)
-        return np.asarray(np.real(bias + noise), dtype=float)
+        white = self.sigma_v**2 * np.sum(np.abs(lr) ** 2, axis=1)
+        if self.theta_noise_cov is None:
+            return np.asarray(white, dtype=float)
+        hac = np.real(np.einsum("ij,jk,ik->i", lam, self.theta_noise_cov, np.conj(lam)))
+        return np.asarray(np.maximum(white, hac), dtype=float)
 
     def bound(
         self,
@@ -242,8 +257,7 @@ class EmbeddingFit:
         lam_ir = laguerre.impulse_responses(self.xi, self.data.p, m, self.basis).T  # m x p
         v = np.eye(m) - lam_ir @ self.data.q_psi
         bias = np.sum(v**2 * self.c_eta[None, :], axis=1)
-        lr = np.linalg.solve(self.data.r_phi.T, lam_ir.T).T
-        noise = self.sigma_v**2 * np.sum(lr**2, axis=1)
+        noise = self._noise_variance(lam_ir)
         return np.arange(m, dtype=float), np.asarray(k_sigma * np.sqrt(bias + noise), dtype=float)
 
     def as_dict(self) -> dict[str, object]:
@@ -260,6 +274,18 @@ class EmbeddingFit:
             "rows": int(self.data.y.size),
             "laguerre_g_ls": [float(v) for v in self.data.theta_g],
         }
+
+
+def with_noise_covariance(fit: EmbeddingFit, residuals: FloatArray) -> EmbeddingFit:
+    """``fit`` whose bound also holds for coloured noise: the HAC (Newey-West) covariance of
+    the LS Laguerre coefficients from ``residuals`` (the rows' errors once the nominal model
+    *and* the undermodelling FIR are fitted, so the undermodelling is not counted as noise)."""
+    d = fit.data
+    e = np.asarray(residuals, dtype=float)
+    r_inv = np.linalg.inv(d.r_phi)
+    bread = r_inv @ r_inv.T  # (Phi^T Phi)^-1
+    cov, _ = hac_covariance(d.phi * e[:, None], bread, np.arange(e.size, dtype=np.int64))
+    return dataclasses.replace(fit, theta_noise_cov=cov)
 
 
 def fit(
@@ -365,4 +391,5 @@ __all__ = [
     "loglik_batch",
     "naive_loglik",
     "prepare",
+    "with_noise_covariance",
 ]

@@ -224,6 +224,8 @@ def _analyze(
         u_rms=float(np.sqrt(np.mean(u_all**2))),
         seed=opts.seed,
     )
+    e_unc = uncertainty_model_residuals(data)
+    fit = embedding.with_noise_covariance(fit, e_unc)
     t0 = _stage(times, "embedding", t0)
     from gateway.analysis import recheck
 
@@ -245,6 +247,10 @@ def _analyze(
         "k_sigma": opts.k_sigma,
         "impulse_bound_lags": [int(v) for v in lags],
         "impulse_bound": [float(v) for v in ir_bound],
+        "noise_term": "the larger of sigma_v^2 (Phi^T Phi)^-1 and the HAC covariance",
+        "residual_tests": uncertainty_model_residual_tests(
+            e_unc, u_runs, opts.m, rate, row["arx"].get("residual_tests", {})
+        ).as_dict(),
     }
     row["delta_bound"] = {
         "omega_rad_s": [float(v) for v in omega],
@@ -278,6 +284,38 @@ def _analyze(
 
 VALIDATION_FRACTION = 1.0 / 3.0
 """The last third of the usable samples validates; the first two thirds estimate."""
+
+
+def uncertainty_model_residuals(data: embedding.EmbeddingData) -> Any:
+    """The rows' errors once the nominal Laguerre model (Eq 24) *and* the embedding's
+    undermodelling FIR (``Psi eta``) are fitted by least squares (deg/s)."""
+    x = np.hstack([data.phi, data.psi])
+    theta, *_ = np.linalg.lstsq(x, data.y, rcond=None)
+    return np.asarray(data.y - x @ theta, dtype=float)
+
+
+def uncertainty_model_residual_tests(
+    e: Any,
+    u_runs: list[Any],
+    m: int,
+    rate_hz: float,
+    nominal_tests: dict[str, Any],
+) -> arxmod.ResidualTests:
+    """Residual tests of the model the robust design relies on: the nominal Laguerre model
+    plus the embedding's undermodelling FIR (Eq 24 plus ``Psi eta``, both fitted by least
+    squares on the embedding's rows), over the lags of the nominal model's tests.
+
+    Its independence of the input says whether the nominal model plus Delta explain how the
+    current moves the boom; that, not the whiteness of the ARX(2,1) residuals, decides whether
+    the bound can be trusted. Its whiteness says whether the noise is white (coloured noise:
+    the bound's noise term and the standard errors are the HAC ones, and the
+    cross-correlation band is Bartlett's). ``e``: :func:`uncertainty_model_residuals`.
+    """
+    # The rows of embedding.build: each run longer than 2 m, its first m rows dropped.
+    uu = np.concatenate([r[m:] for r in u_runs if r.size > 2 * m])
+    max_lag = int(nominal_tests.get("max_lag", 25))
+    reason = str(nominal_tests.get("lag_reason", ""))
+    return arxmod.correlation_tests(e, uu, rate_hz, max_lag, reason)
 
 
 def split_estimation_validation(mask: Any) -> tuple[Any, Any]:
@@ -507,4 +545,6 @@ __all__ = [
     "identification_mask",
     "identify_boom",
     "split_estimation_validation",
+    "uncertainty_model_residual_tests",
+    "uncertainty_model_residuals",
 ]

@@ -16,7 +16,9 @@ A proposal (``proposed.yaml``) is written only when every check below holds, unl
     ``controller.design_margin``.
 ``residual_tests``
     The chosen ARX model's residuals pass the whiteness and the input-independence tests
-    (``arx.residual_tests.passed`` when the pipeline states it, else both booleans).
+    (``arx.residual_tests.passed``), or else the residuals of that model plus the embedding's
+    undermodelling FIR are independent of the input (``embedding.residual_tests``): see
+    :func:`residuals_passed`.
 ``data_length``
     Enough usable identification data. Sample correlations are trustworthy up to lags of a
     quarter of the record (Box and Jenkins, *Time Series Analysis*, Sec 2.1.6), and the
@@ -73,14 +75,34 @@ def usable_length_s(row: dict[str, Any]) -> float | None:
 
 
 def residuals_passed(row: dict[str, Any]) -> tuple[bool, dict[str, Any]]:
-    """Whether the residual tests passed, and their booleans."""
+    """Whether the residual tests that decide passed, and their booleans.
+
+    The robust design relies on the nominal model *plus* the bound on Delta, not on the
+    nominal ARX(2,1) alone: a plant the ARX(2,1) undermodels (the paper's premise) fails the
+    nominal model's tests, and that is what the embedding's bound is for. So the check passes
+    when the nominal model's residuals pass both tests, or else when the residuals of the
+    nominal model plus the embedding's undermodelling FIR are independent of the input
+    (``embedding.residual_tests``, Bartlett band): then the bound describes how the current
+    moves the boom. Coloured noise alone (their whiteness failing) does not refuse: the
+    standard errors and the bound's noise term are the HAC ones.
+    """
     rt = row.get("arx", {}).get("residual_tests", {})
     white = rt.get("white")
     indep = rt.get("independent_of_input")
-    passed = rt.get("passed")
-    if passed is None:
-        passed = bool(white) and bool(indep)
-    return bool(passed), {"white": white, "independent_of_input": indep, "passed": passed}
+    nominal = rt.get("passed")
+    if nominal is None:
+        nominal = bool(white) and bool(indep)
+    ut = row.get("embedding", {}).get("residual_tests", {})
+    unc_indep = ut.get("independent_of_input")
+    passed = bool(nominal) or bool(unc_indep)
+    return passed, {
+        "white": white,
+        "independent_of_input": indep,
+        "nominal_passed": bool(nominal),
+        "with_delta_independent_of_input": unc_indep,
+        "with_delta_white": ut.get("white"),
+        "passed": passed,
+    }
 
 
 def decide(row: dict[str, Any], options: AnalysisOptions, *, force: bool = False) -> dict[str, Any]:
@@ -134,8 +156,10 @@ def decide(row: dict[str, Any], options: AnalysisOptions, *, force: bool = False
     passed, tests = residuals_passed(row)
     checks["residual_tests"] = _check(
         passed,
-        "the residual tests fail (white: {white}, independent of the input: "
-        "{independent_of_input}): the model does not explain the data".format(**tests),
+        "the residual tests fail (nominal model: white {white}, independent of the input "
+        "{independent_of_input}; with the undermodelling FIR: independent of the input "
+        "{with_delta_independent_of_input}): the model and its bound do not explain how the "
+        "current moves the boom".format(**tests),
         **tests,
     )
     usable = usable_length_s(row)
