@@ -25,8 +25,11 @@
    least-squares intervals on the same resampled rows (white-residual standard errors).
 5. **Grid-shift sensitivity** on the simulated recording of 3.: the ARX coefficients
    identified on grids shifted by 0..1 sample, their spread (max - min) in units of the
-   reported standard error (target <= 1). Baseline in the same run: the resampling of the
-   previous release (current held at the grid times, speed interpolated), same fit.
+   reported standard error (target <= 1), for the native-rate fit ``analyze`` chooses on such
+   a file (:mod:`gateway.analysis.native`, its fine grid shifted by the same offsets) and,
+   beside it, for least squares on the 15 Hz grid with the intersample input. Baseline in
+   the same run: the resampling of the previous release (current held at the grid times,
+   speed interpolated), least squares.
 
 Run: ``python -m bench.analysis [--quick]`` (--quick: a 10-minute recording, 12 data sets).
 """
@@ -422,6 +425,7 @@ def bench_grid_shift(path: Path, shifts: int = 8) -> dict[str, Any]:
     """ARX coefficients on grids shifted by ``j / shifts`` of a sample (j = 0..shifts-1): their
     spread (max - min) over the shifts in units of the largest reported standard error."""
     from gateway.analysis import arx as arxmod
+    from gateway.analysis import native
     from gateway.analysis.inputs import read_any
     from gateway.analysis.pipeline import identify_boom
     from gateway.sim.composed import load_sim_config
@@ -430,11 +434,17 @@ def bench_grid_shift(path: Path, shifts: int = 8) -> dict[str, Any]:
     rate = float(cfg.plant.arx.sample_rate_hz)
     rec = read_any(path)
     offsets = [j / shifts / rate for j in range(shifts)]
-    new, old = [], []
+    fine = native.native_rate_hz(rec, rate)
+    if fine is None:
+        raise SystemExit(f"{path}: no native-rate data")
+    start = np.array([cfg.plant.arx.a1, cfg.plant.arx.a0, cfg.plant.arx.b0])
+    new, grid15, old = [], [], []
     t0 = time.perf_counter()
     for off in offsets:
-        new.append(identify_boom(rec, cfg, rate, off)[0])
+        new.append(native.fit_native(native.native_data(rec, fine, offset_s=off), rate, start))
     wall = time.perf_counter() - t0
+    for off in offsets:
+        grid15.append(identify_boom(rec, cfg, rate, off)[0])
     t0 = time.perf_counter()
     for off in offsets:
         y, u, m = _previous_release_rows(rec, rate, off)
@@ -458,8 +468,9 @@ def bench_grid_shift(path: Path, shifts: int = 8) -> dict[str, Any]:
         "recording": str(path),
         "rate_hz": rate,
         "offsets_s": offsets,
-        "estimator": "ls",
+        "estimator": f"native: output error at {fine:g} Hz, its fine grid shifted too",
         "system": out_new,
+        "intersample_ls_on_the_15_hz_grid": spread(grid15),
         "baseline_previous_resampling": out_old,
         "target_spread_in_std_errors": target,
         "passed": out_new["worst_spread_in_std_errors"] <= target,

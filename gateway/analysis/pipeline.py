@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from gateway.analysis import arx as arxmod
-from gateway.analysis import boom, embedding, laguerre, spectral, structure
+from gateway.analysis import boom, embedding, laguerre, native, spectral, structure
 from gateway.analysis.delay import estimate_delay
 from gateway.analysis.gain import estimate_gain, nominal_gain
 from gateway.analysis.inputs import Recording, read_any, uniform
@@ -387,6 +387,25 @@ def _boom(
         attempt("oe", lambda: arxmod.arx_oe(y, u, est_mask, rate, start))
     else:
         failures["oe"] = "no stable LS or IV estimate to start the output-error fit from"
+    # The native-rate fit (no identification grid in it), where the file has faster samples.
+    nd_all = nd_est = nd_val = None
+    fine_hz = None if data.sampling == "rows" else native.native_rate_hz(rec, rate)
+    if fine_hz is not None:
+        try:
+            nd_all = native.native_data(rec, fine_hz)
+            t_val = float(data.grid.time_s[np.nonzero(val_mask)[0][0]])
+            nd_est = native.restrict(nd_all, nd_all.grid.time_s < t_val)
+            nd_val = native.restrict(nd_all, nd_all.grid.time_s >= t_val)
+        except (NotIdentifiableError, IndexError) as e:
+            failures["native"] = f"no native-rate data: {e}"
+            nd_all = nd_est = nd_val = None
+    if nd_est is not None:
+        first = next((e for e in (start, ls_e) if e is not None and e.stable), None)
+        theta0 = (
+            first.theta if first is not None else np.array([nominal.a1, nominal.a0, nominal.b0])
+        )
+        fit_est = nd_est
+        attempt("native", lambda: native.fit_native(fit_est, rate, theta0))
     validation: dict[str, dict[str, float]] = {}
     for name, est in estimates.items():
         if not est.stable:
@@ -402,6 +421,16 @@ def _boom(
                 np.where(val_mask, y, np.nan), arxmod.one_step(est, y, u, val_mask)
             ),
         }
+        if nd_val is not None:
+            validation[name]["validation_native_simulation_fit_percent"] = native.fine_fit_percent(
+                est.theta, rate, nd_val, nd_val.mask
+            )
+    # With native-rate data every candidate is judged there (the judge no grid moves).
+    judge_key = (
+        "validation_native_simulation_fit_percent"
+        if nd_val is not None
+        else "validation_simulation_fit_percent"
+    )
     iv_est = estimates.get("iv")
     bias: dict[str, Any] = (
         arxmod.oe_bias_check(estimates["ls"], iv_est)
@@ -409,8 +438,8 @@ def _boom(
         else {"suspected": False, "reason": "IV failed: no LS/IV comparison"}
     )
     ranked = sorted(
-        (n for n, v in validation.items() if math.isfinite(v["validation_simulation_fit_percent"])),
-        key=lambda n: -validation[n]["validation_simulation_fit_percent"],
+        (n for n, v in validation.items() if math.isfinite(v[judge_key])),
+        key=lambda n: -validation[n][judge_key],
     )
     chosen_name = ranked[0] if ranked else None
     if chosen_name is None and "ls" in validation:
@@ -419,9 +448,8 @@ def _boom(
         chosen_name not in (None, "ls")
         and "ls" in validation
         and not bias.get("suspected", False)
-        and validation[chosen_name]["validation_simulation_fit_percent"]
-        - validation["ls"]["validation_simulation_fit_percent"]
-        < FIT_TIE_PERCENT
+        and chosen_name != "native"
+        and validation[chosen_name][judge_key] - validation["ls"][judge_key] < FIT_TIE_PERCENT
     ):
         chosen_name = "ls"  # a tie: the simplest estimator, consistent under equation error
     chosen: arxmod.ArxEstimate | None = None
@@ -433,6 +461,8 @@ def _boom(
                 return ls_all
             if pick == "iv":
                 return arxmod.arx_iv(y, u, mask, rate)
+            if pick == "native" and nd_all is not None:
+                return native.fit_native(nd_all, rate, estimates[pick].theta)
             return arxmod.arx_oe(y, u, mask, rate, estimates[pick])
 
         try:
@@ -486,7 +516,12 @@ def _boom(
     arx_row.update(
         {
             "chosen": chosen_name,
-            "chosen_by": "validation simulation fit among the stable estimators",
+            "chosen_by": (
+                "validation simulation fit at the native rate "
+                f"({fine_hz:g} Hz) among the stable estimators"
+                if nd_val is not None
+                else "validation simulation fit among the stable estimators"
+            ),
             "input": data.as_dict(),
             "estimates": {k: v.as_dict() for k, v in estimates.items()},
             "estimator_failures": failures,
