@@ -6,7 +6,12 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-quick test-hil lint bench venv clean
+# MF4 (the `mf4` extra) is tested in an overlay venv on top of .venv: python-can imports
+# asammdf on every `import can` when it is installed, which the gateway's start must not pay.
+MF4VENV   := $(VENV)/mf4
+MF4STAMP  := $(MF4VENV)/.installed
+
+.PHONY: demo test test-quick test-hil test-mf4 lint bench venv clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -15,6 +20,13 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 venv: $(STAMP)
+
+$(MF4STAMP): $(STAMP)
+	test -x $(MF4VENV)/bin/python || $(PYTHON) -m venv $(MF4VENV)
+	echo "import site; site.addsitedir('$$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')')" \
+		> "$$($(MF4VENV)/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/reclaimer-main-venv.pth"
+	$(MF4VENV)/bin/python -m pip install --quiet 'asammdf>=7'
+	touch $(MF4STAMP)
 
 demo: $(STAMP)
 	$(PY) -m gateway demo $(DEMO_ARGS)
@@ -25,9 +37,14 @@ XDIST ?= -n auto --dist loadfile
 
 # Everything: the unit/integration suite, then the hil suite on a real kernel vcan bus
 # (natively, or in a QEMU guest, or skipped; the last line says which and why).
-test: $(STAMP)
+test: $(STAMP) $(MF4STAMP)
 	$(PY) -m pytest -q -m "not hil" $(XDIST) $(PYTEST_ARGS)
+	$(MF4VENV)/bin/python -m pytest -q -p no:cacheprovider tests/analysis/test_foreign_inputs.py -k mf4
 	PY=$(PY) tests/hil/run-hil
+
+# The MF4 tests, with asammdf (the overlay venv).
+test-mf4: $(MF4STAMP)
+	$(MF4VENV)/bin/python -m pytest -q -p no:cacheprovider tests/analysis/test_foreign_inputs.py -k mf4
 
 # Everything but hil (for development).
 test-quick: $(STAMP)

@@ -156,7 +156,8 @@ def native_data(
     input_current: str = "auto",
 ) -> NativeData:
     """The fine grid at ``fine_hz`` (Hz, shifted by ``offset_s`` s), its usable samples
-    (intersected with ``segment_mask`` evaluated on it, when the file marks segments) and runs.
+    (intersected with ``segment_mask`` evaluated on it, when the file marks segments) and runs
+    (all of them: :func:`fit_native` fits on at most :data:`MAX_FIT_S` of them).
 
     Raises:
         NotIdentifiableError: too few samples.
@@ -170,17 +171,24 @@ def native_data(
         raise NotIdentifiableError(
             f"no usable run longer than {2.0 * BURN_IN_S:g} s at {fine_hz:g} Hz"
         )
-    # Cap the fitted span (the longest runs first).
-    keep: list[tuple[int, int]] = []
+    return NativeData(grid, mask, runs, *_samples(rec, grid, runs))
+
+
+def capped(data: NativeData, max_s: float = MAX_FIT_S) -> NativeData:
+    """``data`` limited to ``max_s`` (s) of runs, the longest first (what a fit needs: its
+    cost is linear in the length)."""
+    n_max = round(max_s * data.rate_hz)
+    if sum(e - s for s, e in data.runs) <= n_max:
+        return data
+    keep = np.zeros(data.mask.shape, dtype=bool)
     total = 0
-    for s, e in sorted(runs, key=lambda r: r[0] - r[1]):
-        if total >= MAX_FIT_S * fine_hz:
+    for s, e in sorted(data.runs, key=lambda r: r[0] - r[1]):
+        if total >= n_max:
             break
-        e = min(e, s + round(MAX_FIT_S * fine_hz) - total)
-        keep.append((s, e))
+        e = min(e, s + n_max - total)
+        keep[s:e] = True
         total += e - s
-    keep.sort()
-    return NativeData(grid, mask, keep, *_samples(rec, grid, keep))
+    return restrict(data, keep)
 
 
 def restrict(data: NativeData, keep: BoolArray) -> NativeData:
@@ -243,14 +251,15 @@ def simulate_fine(theta: FloatArray, rate_hz: float, data: NativeData) -> FloatA
 def fit_native(
     data: NativeData, rate_hz: float, start: FloatArray, *, method: str = "native"
 ) -> arxmod.ArxEstimate:
-    """Output-error fit of ``[a1, a0, b0]`` (at ``rate_hz`` Hz) on the fine grid from
-    ``start``; covariance HAC (Newey-West) from the Jacobian, white-residual one in
-    ``cov_iid``.
+    """Output-error fit of ``[a1, a0, b0]`` (at ``rate_hz`` Hz) on the fine grid (at most
+    :data:`MAX_FIT_S` of it, :func:`capped`) from ``start``; covariance HAC (Newey-West) from
+    the Jacobian, the white-residual one in ``cov_iid``.
 
     Raises:
         NotIdentifiableError: too few compared samples, or no fit with a real continuous
             equivalent.
     """
+    data = capped(data)
     yk = data.sample_speed_deg_s
     if yk.size < 60:
         raise NotIdentifiableError(f"only {yk.size} encoder samples to compare")
@@ -319,6 +328,7 @@ __all__ = [
     "NATIVE_MAX_HZ",
     "NativeData",
     "at_samples",
+    "capped",
     "continuous_equivalent",
     "fine_filter",
     "fine_fit_percent",

@@ -207,3 +207,31 @@ def test_analyze_file_is_pure_and_picklable(
     row = pickle.loads(pickle.dumps(fn(mcap, cfg, o)))
     assert row["status"] == "ok"
     assert json_ready(row)["arx"]["a1"] == pytest.approx(result["files"][0]["arx"]["a1"])
+
+
+def _static_gain(current_ma: float) -> float:
+    """The simulator's steady slew speed over the current (deg/s per mA) at ``current_ma``."""
+    from gateway.sim.plant import SimulatedReclaimer
+
+    plant = SimulatedReclaimer(load_sim_config().sim)
+    t0, speeds = plant.t_s, []
+    for k in range(1, 801):  # 8 s at 100 Hz, commands within the amplifier's watchdog
+        plant.command_valve(True, False, current_ma)
+        plant.advance_to(t0 + k * 0.01)
+        if k > 400:
+            speeds.append(plant.state.omega_deg_s)
+    return float(np.mean(speeds)) / current_ma
+
+
+def test_the_boom_model_is_the_native_rate_fit_with_the_simulators_static_gain(
+    experiment: tuple[Path, Path, dict[str, Any]],
+) -> None:
+    _, _, result = experiment
+    (row,) = result["files"]
+    a = row["arx"]
+    assert a["chosen"] == "native"
+    fits = a["validation"]["fits"]
+    assert all(np.isfinite(f["validation_native_simulation_fit_percent"]) for f in fits.values())
+    dc = a["b0"] / (1.0 + a["a1"] + a["a0"])
+    # The experiment's base current is 2 mA (the PRBS moves it by +-1.5 mA around that).
+    assert dc == pytest.approx(_static_gain(2.0), rel=0.03)
