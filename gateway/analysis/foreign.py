@@ -64,7 +64,7 @@ from gateway.analysis.inputs import (
     Recording,
     Segment,
 )
-from gateway.errors import AnalysisError, ConfigError, DriverError, RecordingError
+from gateway.errors import AnalysisError, DriverError, RecordingError
 
 if TYPE_CHECKING:
     from drivers.codecs import Codecs
@@ -520,12 +520,11 @@ def read_mcap_frames(
     Raises:
         AnalysisError: not an MCAP, no ``/can/frames``, no config, or too few needed frames.
     """
-    from gateway.analysis.inputs import _parse_config_text
+    from gateway.analysis.inputs import recorded_config
     from gateway.recording.reader import McapScanner, RecordingReader
 
     p = Path(path)
     warnings: list[str] = []
-    own, own_yaml = None, None
     # The config first (attachments are met while scanning): a frame-only file has none.
     try:
         with McapScanner(p) as scan:
@@ -533,17 +532,9 @@ def read_mcap_frames(
                 pass
     except RecordingError as e:
         raise AnalysisError(reason or str(e)) from e
-    for att in scan.attachments:
-        if att.name == "config.yaml":
-            own_yaml = att.data.decode("utf-8", errors="replace")
-            try:
-                own = _parse_config_text(own_yaml, p.parent)
-            except ConfigError as e:
-                warnings.append(
-                    f"{p}: the recorded config does not validate, ignored: "
-                    + "; ".join(e.problems[:3])
-                )
-                own, own_yaml = None, None
+    own, own_yaml = recorded_config(scan.attachments, p, warnings)
+    if own is None:
+        own_yaml = None
     if not any(ch.topic == FRAMES_TOPIC for ch in scan.channels.values()):
         raise AnalysisError(
             reason or f"{p}: no {FRAMES_TOPIC} and no gateway topics: nothing to analyse"

@@ -545,17 +545,7 @@ def read_mcap(path: str | Path) -> Recording:
     config, config_yaml = None, None
     if any(name == "reclaimer_gateway.recovery" for name, _ in scanner.metadata):
         warnings.append(f"{p}: recovered recording (its tail was lost in a crash)")
-    for att in scanner.attachments:
-        if att.name == "config.yaml":
-            config_yaml = att.data.decode("utf-8", errors="replace")
-            try:
-                config = _parse_config_text(config_yaml, p.parent)
-            except ConfigError as e:
-                warnings.append(
-                    f"{p}: the recorded config does not validate, ignored: "
-                    + "; ".join(e.problems[:3])
-                )
-                config = None
+    config, config_yaml = recorded_config(scanner.attachments, p, warnings)
     for topic in (CONTROL_TOPIC, ENCODER_TOPIC, LOADCELL_TOPIC):
         if len(times[topic]) < 2:
             raise AnalysisError(f"{p}: no {topic} data (found {len(times[topic])} messages)")
@@ -598,6 +588,26 @@ def read_mcap(path: str | Path) -> Recording:
         config_yaml=config_yaml,
         warnings=tuple(warnings),
     )
+
+
+def recorded_config(
+    attachments: Iterable[Any], path: Path, warnings: list[str]
+) -> tuple[GatewayConfig | None, str | None]:
+    """The config a recording carries (its ``config.yaml`` attachment) and that text; a text
+    that does not validate is ignored with a warning appended to ``warnings`` (both None)."""
+    config, text = None, None
+    for att in attachments:
+        if att.name == "config.yaml":
+            text = att.data.decode("utf-8", errors="replace")
+            try:
+                config = _parse_config_text(text, path.parent)
+            except ConfigError as e:
+                warnings.append(
+                    f"{path}: the recorded config does not validate, ignored: "
+                    + "; ".join(e.problems[:3])
+                )
+                config = None
+    return config, text
 
 
 def _parse_config_text(text: str, base_dir: Path) -> GatewayConfig:
@@ -723,5 +733,6 @@ __all__ = [
     "read_any",
     "read_csv",
     "read_mcap",
+    "recorded_config",
     "uniform",
 ]

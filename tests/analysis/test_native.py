@@ -9,50 +9,21 @@
 
 from __future__ import annotations
 
-import control
 import numpy as np
-import scipy.signal
 
 from gateway.analysis import inputs, native
 from gateway.analysis.boom import identify_boom
 from gateway.sim.composed import load_sim_config
+from tests.analysis.test_sampling import continuous_recording
 
 EQ28 = np.array([-0.2592, 0.2166, 0.1429])
 RATE = 15.0
 
 
 def recording(duration_s: float, seed: int, lag_s: float) -> inputs.Recording:
-    """Eq 28's continuous equivalent (2.274 s + 75.41)/(s^2 + 22.95 s + 505.2), behind a
-    first-order valve lag ``lag_s`` (s, 0 = none), driven by a 50 Hz command with 2 ms jitter
-    (a 0.2 s PRBS of +-1.5 mA around 2 mA plus 0.3 mA white noise; its times on the 1 ms
-    simulation grid), simulated at 1 kHz; the encoder reports the speed at 100 Hz with
-    0.005 deg/s noise."""
-    rng = np.random.default_rng(seed)
-    fs, n50 = 1000, round(duration_s * 50)
-    t50 = np.sort(np.arange(n50) / 50 + 0.002 * rng.standard_normal(n50))
-    # On the simulation's 1 ms grid, so the recorded command times are the plant's own.
-    t50 = np.round((t50 - t50[0]) * fs) / fs
-    prbs = np.repeat(rng.choice([-1.5, 1.5], n50 // 10 + 1), 10)[:n50]
-    u50 = 2.0 + prbs + 0.3 * rng.standard_normal(n50)
-    tf = np.arange(round(duration_s * fs)) / fs
-    uf = u50[np.clip(np.searchsorted(t50, tf, side="right") - 1, 0, n50 - 1)]
-    plant = control.tf([2.274, 75.41], [1.0, 22.95, 505.2])
-    if lag_s > 0:
-        plant = plant * control.tf([1.0], [lag_s, 1.0])
-    g = control.c2d(plant, 1.0 / fs, "zoh")
-    den = np.squeeze(g.den[0][0])
-    num = np.squeeze(g.num[0][0])
-    num = np.concatenate([np.zeros(den.size - num.size), num])
-    yf = scipy.signal.lfilter(num, den, uf)
-    t100, y100 = tf[::10], yf[::10] + 0.005 * rng.standard_normal(tf[::10].size)
-    ch = inputs.Channel
-    return inputs.Recording(
-        "continuous plant",
-        ch(t50, u50),
-        ch(t100, y100),
-        ch(t100, np.cumsum(y100) / 100.0),
-        ch(t100, np.zeros(t100.size)),
-    )
+    """The continuous plant of the sampling tests behind a valve lag ``lag_s`` (s), its
+    command times on the simulation's grid (so the recorded times are the plant's own)."""
+    return continuous_recording(duration_s, seed, lag_s=lag_s, on_sim_grid=True)
 
 
 def test_the_native_fit_recovers_the_model_it_was_made_from() -> None:

@@ -85,21 +85,31 @@ def test_rounded_timestamps_give_the_rows_least_squares(tmp_path: Path) -> None:
     assert r["passed"] and r["max_lag_s"] >= 1.25 * 20.0  # the 0.05 Hz multisine's period
 
 
-def continuous_recording(duration_s: float, seed: int) -> inputs.Recording:
-    """The shipped boom model as a continuous plant (2.274 s + 75.41)/(s^2 + 22.95 s + 505.2)
-    driven by a 50 Hz command with 2 ms jitter (a 0.2 s PRBS of +-1.5 mA plus 0.3 mA white
-    noise) and an unmeasured 0.3 mA valve disturbance, simulated at 1 kHz; the encoder reports
-    the speed at 100 Hz with 0.005 deg/s noise."""
+def continuous_recording(
+    duration_s: float, seed: int, *, lag_s: float = 0.0, on_sim_grid: bool = False
+) -> inputs.Recording:
+    """The shipped boom model as a continuous plant (2.274 s + 75.41)/(s^2 + 22.95 s + 505.2),
+    behind a first-order valve lag ``lag_s`` (s, 0 = none), driven by a 50 Hz command with 2 ms
+    jitter (a 0.2 s PRBS of +-1.5 mA plus 0.3 mA white noise; its recorded times rounded to the
+    1 ms simulation grid when ``on_sim_grid``, else the plant sees them rounded up) and, without
+    a lag, an unmeasured 0.3 mA valve disturbance, simulated at 1 kHz; the encoder reports the
+    speed at 100 Hz with 0.005 deg/s noise."""
     rng = np.random.default_rng(seed)
     fs, n50 = 1000, round(duration_s * 50)
     t50 = np.sort(np.arange(n50) / 50 + 0.002 * rng.standard_normal(n50))
     t50 -= t50[0]
+    if on_sim_grid:
+        t50 = np.round(t50 * fs) / fs
     prbs = np.repeat(rng.choice([-1.5, 1.5], n50 // 10 + 1), 10)[:n50]
     u50 = 2.0 + prbs + 0.3 * rng.standard_normal(n50)
     tf = np.arange(round(duration_s * fs)) / fs
     uf = u50[np.clip(np.searchsorted(t50, tf, side="right") - 1, 0, n50 - 1)]
     dist = np.repeat(0.3 * rng.standard_normal(n50), fs // 50)[: tf.size]
-    g = control.c2d(control.tf([2.274, 75.41], [1.0, 22.95, 505.2]), 1.0 / fs, "zoh")
+    plant = control.tf([2.274, 75.41], [1.0, 22.95, 505.2])
+    if lag_s > 0:
+        plant = plant * control.tf([1.0], [lag_s, 1.0])
+        dist = np.zeros(tf.size)
+    g = control.c2d(plant, 1.0 / fs, "zoh")
     den = np.squeeze(g.den[0][0])
     num = np.squeeze(g.num[0][0])
     num = np.concatenate([np.zeros(den.size - num.size), num])  # strictly proper: u(k-1)
