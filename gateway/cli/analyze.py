@@ -30,12 +30,19 @@ HELP = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments: inputs, --config, --out, --no-retune, --no-report, -p, -m, --seed, --force."""
-    parser.add_argument("inputs", nargs="+", help="MCAP/CSV files or folders of them")
+    parser.add_argument(
+        "inputs",
+        nargs="+",
+        help="recordings (.mcap), CSV exports, frame logs (.blf .asc .trc .log .mf4) or folders",
+    )
     parser.add_argument(
         "--config",
         "-c",
         default=None,
-        help="config for files that carry none (CSV); a recording's own config wins",
+        help=(
+            "config for files that carry none (CSV, log exports, frame logs: its DBC, node "
+            "ids and encoder counts per turn decode them); a recording's own config wins"
+        ),
     )
     parser.add_argument("--out", required=True, help="output folder (created if missing)")
     parser.add_argument("--no-retune", action="store_true", help="skip the re-tune")
