@@ -47,7 +47,9 @@ if TYPE_CHECKING:
 class AnalysisOptions:
     """Knobs: Laguerre order ``p``, embedding length ``m``, delay search range (s), RLS
     forgetting factor, whether to re-tune, the tuner's effort, the optimiser seed, the bound's
-    ``k_sigma``, and the analysis rate of the delay/gain stage (Hz)."""
+    ``k_sigma``, the analysis rate of the delay/gain stage (Hz), and whether to run the
+    closed-loop recheck (``closed_loop``: most of a file's time; the fleet's trend rows skip
+    it, and without it no proposal passes its ``closed_loop`` check)."""
 
     p: int = 5
     m: int = 30
@@ -59,6 +61,7 @@ class AnalysisOptions:
     seed: int = 0
     k_sigma: float = 2.0
     delay_rate_hz: float = 20.0
+    closed_loop: bool = True
 
 
 def _stage(times: dict[str, float], name: str, t0: float) -> float:

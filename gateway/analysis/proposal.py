@@ -147,11 +147,15 @@ def decide(row: dict[str, Any], options: AnalysisOptions, *, force: bool = False
             n = new.get("closed_loop", {}).get(name, {})
             if o.get("stable") and (not n.get("stable") or n.get("overspeed")):
                 worse.append(f"{name} ({n.get('plant_delay_s', o.get('plant_delay_s')):.3f} s)")
+        skipped = bool(rc.get("closed_loop_skipped"))
         checks["closed_loop"] = _check(
-            not worse,
-            "in closed loop on the identified plant the new gains are unstable or trip where "
-            "the old ones are not: " + ", ".join(worse),
+            not worse and not skipped,
+            "the closed-loop recheck was not run (AnalysisOptions.closed_loop is off)"
+            if skipped
+            else "in closed loop on the identified plant the new gains are unstable or trip "
+            "where the old ones are not: " + ", ".join(worse),
             worse_at=worse,
+            run=not skipped,
         )
     passed, tests = residuals_passed(row)
     checks["residual_tests"] = _check(

@@ -561,12 +561,16 @@ def recheck(cfg: GatewayConfig, row: dict[str, Any], opts: AnalysisOptions) -> d
     )
     unc_old = wider("config", model_cfg, w)
     old_wide = unc_old.check(loop_old.complementary_sensitivity(w))
-    old_closed = clc.closed_loop_set(
-        cfg,
-        clc.controller_for(cfg, model_cfg, float(cfg.plant.measurement_lag_s), params),
-        spec,
-        delays,
-        THETA_OP_DEG,
+    old_closed = (
+        clc.closed_loop_set(
+            cfg,
+            clc.controller_for(cfg, model_cfg, float(cfg.plant.measurement_lag_s), params),
+            spec,
+            delays,
+            THETA_OP_DEG,
+        )
+        if opts.closed_loop
+        else None
     )
     out: dict[str, Any] = {
         "theta_op_deg": THETA_OP_DEG,
@@ -608,10 +612,13 @@ def recheck(cfg: GatewayConfig, row: dict[str, Any], opts: AnalysisOptions) -> d
                 "data": _short(check_old_data, dt_old),
                 "wider": old_wide,
             },
-            "closed_loop": old_closed,
-            "step_on_identified": old_closed["identified_delay"],
         },
     }
+    if old_closed is not None:
+        out["old"]["closed_loop"] = old_closed
+        out["old"]["step_on_identified"] = old_closed["identified_delay"]
+    else:
+        out["closed_loop_skipped"] = True
     if not opts.retune:
         return out
     target = min(margin, old_force.worst)
@@ -644,8 +651,12 @@ def recheck(cfg: GatewayConfig, row: dict[str, Any], opts: AnalysisOptions) -> d
     check_new_data = design.robust_check(
         loop_new.complementary_sensitivity(w_data), delta_new_data, w_data
     )
-    new_closed = clc.closed_loop_set(
-        cfg, clc.controller_for(cfg, model_new, lag_new, rounded), spec, delays, THETA_OP_DEG
+    new_closed = (
+        clc.closed_loop_set(
+            cfg, clc.controller_for(cfg, model_new, lag_new, rounded), spec, delays, THETA_OP_DEG
+        )
+        if opts.closed_loop
+        else None
     )
     out["new"] = {
         "status": "ok",
@@ -672,9 +683,10 @@ def recheck(cfg: GatewayConfig, row: dict[str, Any], opts: AnalysisOptions) -> d
             "data": _short(check_new_data, dt_new_data),
             "wider": new_wide,
         },
-        "closed_loop": new_closed,
-        "step_on_identified": new_closed["identified_delay"],
     }
+    if new_closed is not None:
+        out["new"]["closed_loop"] = new_closed
+        out["new"]["step_on_identified"] = new_closed["identified_delay"]
     out["side_by_side"] = {
         k: {
             "old": out["old"]["eq18_fixed_linear_part"][k]["worst_t_delta"],

@@ -4,6 +4,7 @@ and 5), on crafted analysis rows (no recording needed)."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -197,3 +198,19 @@ def test_less_robust_refuses(collapsed: dict[str, Any]) -> None:
     assert "less robust" in d["checks"]["robust_in_force"]["reason"]
     lines = proposal.figures_lines(d)
     assert lines[0] == "# REFUSED:" and any("in_force" in line for line in lines)
+
+
+def test_without_the_closed_loop_recheck_nothing_is_proposed(
+    cfg: SimGatewayConfig, collapsed: dict[str, Any]
+) -> None:
+    row = copy.deepcopy(collapsed)
+    opts = dataclasses.replace(OPTS, closed_loop=False)
+    row["recheck"] = recheck.recheck(cfg, row, opts)
+    assert row["recheck"]["closed_loop_skipped"]
+    assert "closed_loop" not in row["recheck"]["old"]
+    assert "closed_loop" not in row["recheck"]["new"]
+    d = proposal.decide(row, opts)
+    assert not d["written"] and not d["checks"]["closed_loop"]["ok"]
+    assert "not run" in d["checks"]["closed_loop"]["reason"]
+    # The checks that do not need it are still made.
+    assert d["checks"]["robust_in_force"]["ok"]

@@ -173,7 +173,9 @@ def process_file(path: str, size: int, mtime_ns: int, options: FleetOptions) -> 
     if options.identify:
         from gateway.analysis.pipeline import AnalysisOptions, analyze_file
 
-        opts = options.analysis or AnalysisOptions(retune=False)
+        # Trend rows need the identification, not a closed-loop recheck (most of a file's
+        # time) nor a re-tune.
+        opts = options.analysis or AnalysisOptions(retune=False, closed_loop=False)
         try:
             res = analyze_file(p, options.config, opts)
         except Exception as e:  # a bug in one file's analysis must not stop the fleet
