@@ -103,6 +103,37 @@ def _figures(row: dict[str, Any]) -> list[str]:
         ax.legend()
         ax.set_title("Identification fit (first 120 s of the data used)")
         out.append(_img(_png(fig), "identification fit"))
+    fr = row.get("arx", {}).get("frequency_response", {})
+    if fr.get("status") == "ok" and "model_magnitude" in fr:
+        f = np.asarray(fr["freq_hz"], dtype=float)
+        fig, ax = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
+        ax[0].fill_between(
+            f,
+            fr["magnitude_lo"],
+            fr["magnitude_hi"],
+            color="tab:blue",
+            alpha=0.2,
+            label="Welch estimate, 95 % band",
+        )
+        ax[0].loglog(f, fr["magnitude"], lw=0.8, color="tab:blue")
+        ax[0].loglog(f, fr["model_magnitude"], lw=1.2, color="tab:red", label="chosen model")
+        ax[0].set_ylabel("|G| deg/s per mA")
+        ax[0].legend()
+        ax[1].fill_between(f, fr["phase_lo_deg"], fr["phase_hi_deg"], color="tab:blue", alpha=0.2)
+        ax[1].semilogx(f, fr["phase_deg"], lw=0.8, color="tab:blue")
+        ax[1].semilogx(f, fr["model_phase_deg"], lw=1.2, color="tab:red")
+        ax[1].set_ylabel("phase deg")
+        ax[1].set_xlabel("frequency Hz")
+        outside = fr.get("model_outside_band_fraction")
+        ax[0].set_title(
+            "Boom model against the non-parametric estimate"
+            + (
+                f" (model outside the band at {100 * outside:.0f} % of frequencies)"
+                if outside is not None
+                else ""
+            )
+        )
+        out.append(_img(_png(fig), "frequency response: model and non-parametric estimate"))
         r = a["resid"]
         fig, ax = plt.subplots(1, 2, figsize=(10, 3))
         ax[0].stem(r.auto_lags, r.auto)
