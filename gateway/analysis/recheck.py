@@ -492,6 +492,14 @@ ROUNDING_DIGITS = (4, 5, 6)
 design's bounds."""
 
 
+def _closed_loop_part(closed: dict[str, Any] | None) -> dict[str, Any]:
+    """The closed-loop runs of one gain set and its run at the identified delay (the
+    ``step_on_identified`` figures), or nothing when the recheck was not run."""
+    if closed is None:
+        return {}
+    return {"closed_loop": closed, "step_on_identified": closed["identified_delay"]}
+
+
 def recheck(cfg: GatewayConfig, row: dict[str, Any], opts: AnalysisOptions) -> dict[str, Any]:
     """Eq 18 of the fixed linear part for the controller in use and the re-tune over the
     uncertainty in force, the data's and the wider of the two; the controller that runs in
@@ -614,10 +622,8 @@ def recheck(cfg: GatewayConfig, row: dict[str, Any], opts: AnalysisOptions) -> d
             },
         },
     }
-    if old_closed is not None:
-        out["old"]["closed_loop"] = old_closed
-        out["old"]["step_on_identified"] = old_closed["identified_delay"]
-    else:
+    out["old"].update(_closed_loop_part(old_closed))
+    if old_closed is None:
         out["closed_loop_skipped"] = True
     if not opts.retune:
         return out
@@ -684,9 +690,7 @@ def recheck(cfg: GatewayConfig, row: dict[str, Any], opts: AnalysisOptions) -> d
             "wider": new_wide,
         },
     }
-    if new_closed is not None:
-        out["new"]["closed_loop"] = new_closed
-        out["new"]["step_on_identified"] = new_closed["identified_delay"]
+    out["new"].update(_closed_loop_part(new_closed))
     out["side_by_side"] = {
         k: {
             "old": out["old"]["eq18_fixed_linear_part"][k]["worst_t_delta"],
