@@ -18,6 +18,7 @@ from drivers.common import Invalid, load_dbc
 from drivers.contracts import Device, Node
 from drivers.diag import Diag, GatewayDiagCodec
 from drivers.encoder import EncoderCodec, EncoderReading
+from drivers.errors import DriverError
 from drivers.heartbeat import Heartbeat, HeartbeatCodec
 from drivers.loadcell import LoadCellCodec, LoadCellReading
 from drivers.plc import (
@@ -108,6 +109,14 @@ def build_codecs_from_db(
         heartbeat=heartbeat,
         gateway_diag=GatewayDiagCodec(db, nodes["gateway"]),
     )
+    # E2E masquerading: a command frame on the other command id must fail its CRC.
+    plc_ids, valve_ids = codecs.plc_command.data_id_list, codecs.valve_command.data_id_list
+    same = [i for i in range(len(plc_ids)) if plc_ids[i] == valve_ids[i]]
+    if same:
+        raise DriverError(
+            f"DBC: PLC_COMMAND and VALVE_RPDO1 share E2E data id(s) at counter(s) {same}; "
+            "their E2E_DataIDList must differ at every counter value"
+        )
     routes: dict[int, tuple[Device, _Decoder]] = {
         codecs.encoder.frame_id: (Device.ENCODER, codecs.encoder),
         codecs.loadcell.frame_id: (Device.LOADCELL, codecs.loadcell),

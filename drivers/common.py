@@ -13,7 +13,7 @@ import can
 import cantools.database
 from cantools.database.can import Message as DbcMessage
 
-from drivers.e2e import frame_crc
+from drivers import e2e
 from drivers.errors import DriverError
 
 #: CANopen: the function code occupies the upper four bits of the 11-bit COB-ID.
@@ -58,7 +58,7 @@ class FrameCodec:
         message_name: str,
         node_id: int,
         *,
-        crc_signal: str | None = None,
+        e2e_protected: bool = False,
     ) -> None:
         try:
             self.message: DbcMessage = db.get_message_by_name(message_name)
@@ -77,15 +77,45 @@ class FrameCodec:
             )
             for s in self.message.signals
         ]
-        # E2E: the byte carrying the CRC-8 (see drivers.e2e), None for unprotected frames.
-        self.crc_byte: int | None = None
-        if crc_signal is not None:
-            sig = next((s for s in self.message.signals if s.name == crc_signal), None)
-            if sig is None or sig.length != 8 or sig.start % 8 != 0:
+        # E2E (AUTOSAR Profile 2, drivers.e2e): the DataIDList, None for unprotected frames.
+        self.data_id_list: bytes | None = None
+        if e2e_protected:
+            self.data_id_list = self._profile2_layout()
+
+    def _profile2_layout(self) -> bytes:
+        """The message's DataIDList, after checking it has the Profile 2 layout: Crc at bits
+        0..7, AliveCounter at bits 8..11, nothing else in bits 0..11. Raises DriverError."""
+        where = f"DBC message {self.name} (E2E Profile 2)"
+        sig = {s.name: s for s in self.message.signals}
+        for name, start, length in ((e2e.CRC_SIGNAL, 0, 8), (e2e.COUNTER_SIGNAL, 8, 4)):
+            s = sig.get(name)
+            if (
+                s is None
+                or s.start != start
+                or s.length != length
+                or s.byte_order != "little_endian"
+            ):
                 raise DriverError(
-                    f"DBC message {message_name} needs an 8-bit, byte-aligned {crc_signal} signal"
+                    f"{where} needs signal {name} at bits {start}|{length}, little endian"
                 )
-            self.crc_byte = sig.start // 8
+        for s in self.message.signals:
+            if s.name not in (e2e.CRC_SIGNAL, e2e.COUNTER_SIGNAL) and s.start < 12:
+                raise DriverError(f"{where}: signal {s.name} overlaps the E2E header (bits 0..11)")
+        if self.length < e2e.MIN_LENGTH:
+            raise DriverError(f"{where} is {self.length} bytes, needs at least 2")
+        try:
+            ids = e2e.data_id_list(self.message)
+        except ValueError as e:
+            raise DriverError(f"{where}: {e}") from e
+        if ids is None:
+            raise DriverError(f"{where} has no {e2e.DATA_ID_LIST_ATTRIBUTE} attribute")
+        weak = e2e.undetected_counter_changes(ids, self.length)
+        if weak:
+            raise DriverError(
+                f"{where}: its {e2e.DATA_ID_LIST_ATTRIBUTE} lets the CRC miss {len(weak)} "
+                f"counter change(s), e.g. {weak[0][0]} -> {weak[0][1]}; choose another list"
+            )
+        return ids
 
     def require_signals(self, *names: str) -> None:
         """Raise DriverError unless the message carries every named signal."""
@@ -117,15 +147,14 @@ class FrameCodec:
                 f"{self.name}: DLC {msg.dlc} with {len(msg.data)} data bytes, "
                 f"expected {self.length}",
             )
-        if self.crc_byte is not None:
-            want = frame_crc(self.frame_id, bytes(msg.data), self.crc_byte)
-            got = msg.data[self.crc_byte]
-            if got != want:
-                return Invalid(
-                    ts,
-                    msg.arbitration_id,
-                    f"{self.name}: E2E CRC 0x{got:02X}, expected 0x{want:02X}",
-                )
+        if self.data_id_list is not None and not e2e.crc_ok(bytes(msg.data), self.data_id_list):
+            want = e2e.protect(bytes(msg.data), self.data_id_list)[0]
+            return Invalid(
+                ts,
+                msg.arbitration_id,
+                f"{self.name}: E2E CRC 0x{msg.data[0]:02X}, expected 0x{want:02X} "
+                f"(Profile 2, counter {e2e.frame_counter(bytes(msg.data))})",
+            )
         try:
             raw = self.message.decode(bytes(msg.data), decode_choices=False, scaling=True)
         except Exception as e:  # cantools raises several types; a codec never raises
@@ -160,10 +189,8 @@ class FrameCodec:
             )
         except Exception as e:
             raise DriverError(f"{self.name}: cannot encode {values!r}: {e}") from e
-        if self.crc_byte is not None:
-            buf = bytearray(data)
-            buf[self.crc_byte] = frame_crc(self.frame_id, bytes(buf), self.crc_byte)
-            data = bytes(buf)
+        if self.data_id_list is not None:
+            data = e2e.protect(bytes(data), self.data_id_list)
         return can.Message(
             timestamp=timestamp_s,
             arbitration_id=self.frame_id,

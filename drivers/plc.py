@@ -9,6 +9,7 @@ import can
 import cantools.database
 
 from drivers.common import FrameCodec, Invalid
+from drivers.errors import DriverError
 
 COMMAND_MESSAGE = "PLC_COMMAND"
 STATUS_MESSAGE = "GATEWAY_STATUS"
@@ -91,7 +92,7 @@ class PlcCommandCodec:
     """Pure codec of the PLC's command frame."""
 
     def __init__(self, db: cantools.database.can.Database, node_id: int) -> None:
-        self._frame = FrameCodec(db, COMMAND_MESSAGE, node_id, crc_signal="Crc")
+        self._frame = FrameCodec(db, COMMAND_MESSAGE, node_id, e2e_protected=True)
         self._frame.require_signals(
             "ModeRequest",
             "FaultReset",
@@ -102,6 +103,11 @@ class PlcCommandCodec:
             "Crc",
         )
         self.frame_id = self._frame.frame_id
+        ids = self._frame.data_id_list
+        if ids is None:  # e2e_protected sets it or raises
+            raise DriverError(f"DBC message {COMMAND_MESSAGE} has no E2E DataIDList")
+        self.data_id_list: bytes = ids
+        """The message's E2E Profile 2 DataIDList (16 bytes, from the DBC)."""
 
     def decode(self, msg: can.Message) -> PlcCommand | Invalid:
         """Decode a PLC command frame (a wrong E2E CRC makes it Invalid); never raises."""

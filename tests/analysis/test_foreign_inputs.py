@@ -427,7 +427,7 @@ def _with_bad_frames(truth: Truth) -> list[can.Message]:
     for i in cmds:
         m = frames[i]
         data = bytearray(m.data)
-        data[-1] ^= 0xFF  # the E2E CRC byte
+        data[0] ^= 0xFF  # the E2E CRC byte (Profile 2: byte 0)
         frames[i] = can.Message(
             timestamp=m.timestamp, arbitration_id=cmd, is_extended_id=False, data=bytes(data)
         )

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import can
+import e2e.p02
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.codecs import Codecs, build_codecs_from_db
 from drivers.common import Invalid, load_dbc
-from drivers.e2e import crc8h2f, frame_crc
+from drivers.e2e import data_id_list
 from drivers.encoder import EncoderReading
 from drivers.loadcell import LoadCellReading
 from drivers.plc import PlcCommand, PlcMode
@@ -65,16 +66,20 @@ def test_out_of_range_is_invalid_not_clamped(codecs: Codecs) -> None:
 
 def test_mode_out_of_range(codecs: Codecs) -> None:
     fid = codecs.plc_command.frame_id
-    data = bytearray([7]) + bytearray(7)
-    data[7] = frame_crc(fid, bytes(data), 7)  # a correct CRC: the range check must catch it
+    data = bytearray(8)
+    data[2] = 7  # ModeRequest, byte 2 in the Profile 2 layout
+    ids = data_id_list(codecs.db.get_message_by_name("PLC_COMMAND"))
+    assert ids is not None
+    # a correct CRC, from the library: the range check must catch it
+    e2e.p02.e2e_p02_protect(data, ids, length=8, increment_counter=False)
     msg = can.Message(arbitration_id=fid, data=bytes(data), is_extended_id=False)
     r = codecs.plc_command.decode(msg)
     assert isinstance(r, Invalid) and "ModeRequest" in r.reason
 
 
 def test_e2e_crc_protects_the_command_frames(codecs: Codecs) -> None:
-    """Any single-bit change of a protected frame fails its CRC; so does the same data on
-    another id (the COB-ID is the data id)."""
+    """Any single-bit change of a protected frame fails its CRC; so does a frame of one
+    command message on the other's id, even with its length right (its DataIDList differs)."""
     plc = codecs.plc_command.encode(PlcCommand(1.0, PlcMode.AUTO, 2000.0, counter=5))
     valve = codecs.valve_command.encode(ValveCommand(1.0, True, False, 2.5, counter=9))
     for codec, good in ((codecs.plc_command, plc), (codecs.valve_command, valve)):
@@ -85,13 +90,21 @@ def test_e2e_crc_protects_the_command_frames(codecs: Codecs) -> None:
             bad = can.Message(arbitration_id=good.arbitration_id, data=data, is_extended_id=False)
             r = codec.decode(bad)
             assert isinstance(r, Invalid) and "CRC" in r.reason, bit
-    moved = can.Message(arbitration_id=0x1C1, data=plc.data, is_extended_id=False)
-    other = build_codecs_from_db(load_dbc(str(DBC)), dict(NODES, plc=0x41), 4096)
-    r = other.plc_command.decode(moved)
-    assert isinstance(r, Invalid) and "CRC" in r.reason
+    # PLC data copied onto the valve id: wrong length, and cut to 5 bytes and re-protected
+    # with the PLC's DataIDList (a PLC-side E2E frame of the valve's length): wrong CRC.
+    plc_ids = data_id_list(codecs.db.get_message_by_name("PLC_COMMAND"))
+    assert plc_ids is not None
+    for counter in range(16):
+        forged = bytearray(valve.data)
+        forged[1] = (forged[1] & 0xF0) | counter
+        e2e.p02.e2e_p02_protect(forged, plc_ids, length=5, increment_counter=False)
+        moved = can.Message(arbitration_id=valve.arbitration_id, data=forged, is_extended_id=False)
+        r = codecs.valve_command.decode(moved)
+        assert isinstance(r, Invalid) and "CRC" in r.reason, counter
+    copied = can.Message(arbitration_id=valve.arbitration_id, data=plc.data, is_extended_id=False)
+    assert isinstance(codecs.valve_command.decode(copied), Invalid)
     decoded = codecs.valve_command.decode(valve)
     assert isinstance(decoded, ValveCommand) and decoded.counter == 9
-    assert crc8h2f(b"123456789") == 0xDF  # the AUTOSAR CRC-8H2F check value
 
 
 def test_can_fd_frame_is_invalid(codecs: Codecs) -> None:
