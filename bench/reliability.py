@@ -18,6 +18,18 @@ it is given.
   timed on its own; detection time against its documented bound
   ``encoder_frozen_s + one encoder frame + one tick``.
 
+Three more sections of the same file are written by their own modules (each a ``make bench``
+step, merged through :func:`write_sections`):
+
+- ``forged_mode`` (:mod:`bench.forged_mode`): forged mode changes on the PLC id at 0.1-10 Hz
+  and several phases; ticks out of STOP, the FOREIGN_PLC trip time against one PLC period +
+  one tick, the panel's real mode-change latency; one frame deciding as the baseline.
+- ``belt_speed`` (:mod:`bench.belt_speed`): the load-cell frame's belt speed rewritten; time
+  to the fallback or trip against 10 s, the error after it against 2x an honest run, and the
+  old behaviour (range check only, supervisor alarm only) measured in the same run.
+- ``can_faults`` (:mod:`bench.can_faults`): bus-off, a sustained error rate, the link down,
+  a full TX queue; time to the safe state, the reopen, the reset needed.
+
 The "baseline" of each row is its bound (the allowed time); the ratio is measured / bound.
 The gateway before this change cannot run in the same process (its codecs have no E2E
 fields); the issue's trial of it is quoted in ``reference`` and is not a measurement here.
@@ -28,7 +40,6 @@ Run: ``python -m bench.reliability [--trials N]``.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -41,7 +52,8 @@ from drivers.plc import PlcCommand, PlcMode
 from gateway.cosim import CoSim, cosim, spy_valve_commands
 from gateway.daemon import TickReport
 from gateway.safety import SafetyEvent, State
-from gateway.sim.composed import SimGatewayConfig, load_sim_config, parse_sim_config
+from gateway.sim.belt_lie import lie_cfg
+from gateway.sim.composed import SimGatewayConfig, load_sim_config
 from gateway.sim.faults import FaultSchedule, StuckValue
 
 OUT = Path("logs/bench/reliability.json")
@@ -51,19 +63,9 @@ SAFE = {State.TRIPPED, State.ESTOP}
 
 
 def make_cfg(changes: dict[str, Any] | None = None) -> SimGatewayConfig:
-    """The shipped config (panel starting in STOP, no recording) plus dotted-path changes."""
-    data = copy.deepcopy(SHIPPED.model_dump(mode="json"))
-    data["sim"]["panel"]["mode"] = "stop"
-    data["recording"]["enabled"] = False
-    data["controller"]["setpoint_ramp_t_h_s"] = 200.0
-    data["sim"]["geometry"]["initial_angle_deg"] = 0.0
-    for path, value in (changes or {}).items():
-        node = data
-        *parents, leaf = path.split(".")
-        for p in parents:
-            node = node[p]
-        node[leaf] = value
-    return parse_sim_config(data, base_dir=SHIPPED.base_dir)
+    """The shipped config (panel starting in STOP, no recording, boom at 0 deg, set-point ramp
+    200 t/h/s) plus dotted-path changes: the same base as the belt-speed lies'."""
+    return lie_cfg(changes)
 
 
 Setup = Callable[[CoSim], None]

@@ -9,6 +9,8 @@ bus:                          # the CAN bus the gateway and its devices share
   fd: false                   # CAN FD mode
   data_bitrate_bit_s: null    # CAN FD data-phase bit rate, bit/s (only with fd: true)
   receive_buffer_bytes: 1048576  # SO_RCVBUF requested on the raw socket, bytes (socketcan)
+  reopen_backoff_initial_s: 0.1  # after a link fault (ENETDOWN, ENOBUFS) reopen after this wait, s (doubled per failed attempt; the trip stays latched)
+  reopen_backoff_max_s: 5.0   # longest wait between reopen attempts, s
 
 nodes:                        # CANopen node ids, 1..127; COB-ID = function code + node id
   gateway_id: 1               # this gateway
@@ -40,6 +42,7 @@ plant:                        # the nominal model the controller is designed on
   measurement_lag_s: 0.7      # lag after the delay: belt spreading (0.5) + transmitter filter (0.2), s
   belt_speed_m_s: 4.0         # belt speed at which delay_s holds, m/s (belt length = delay_s x speed); 0 = time-based delay only
   belt_speed_min_m_s: 1.0     # slowest plausible reported belt speed, m/s (slower = invalid: time-based fallback with an alarm)
+  belt_accel_max_m_s2: 0.5    # fastest plausible belt-speed change (belt inertia), m/s^2; faster = latched time-based fallback; 0 = range check only
   boom_length_m: 50.0         # boom length L, m
   advance_m: 0.5              # travel advance d1 per slew reversal, m
   bench_height_m: 2.5         # bench height h' of one cut, m
@@ -65,6 +68,10 @@ controller:                   # Smith predictor + PID primary (gains: t/h error 
   setpoint_t_h: 2000.0        # reclaim-rate set-point at start, t/h (the PLC overrides it)
   design_margin: 0.5          # robust design bound on max|T_o Delta| (Eq 18 needs < 1)
   design_delay_mismatch_s: 0.39  # the robust design holds for every delay error dT in +-this, s (5 % of 7.8 s)
+  belt_delay_tolerance_rel: 0.3  # delay the belt speed implies / delay the data show must be in 1/1.3 .. 1.3, else latched fallback
+  belt_delay_mismatch_s: 2.0  # ... outside that band this long, s
+  belt_rate_tolerance_rel: 0.02  # belt speed against the frame's rate / (3.6 x load), relative (the integrator computes rate = load x speed); beyond = latched fallback
+  belt_speed_hold_s: 10.0     # plausible belt-speed data needed without a break to leave the latched fallback, s
   sequencer:                  # slew direction: decelerate, reverse, hold while advancing
     decel_zone_deg: 3.0       # decelerate this far before a soft limit, deg
     reversal_speed_deg_s: 0.05  # reverse once |omega| is below this, deg/s
@@ -89,12 +96,18 @@ safety:                       # interlocks; every trip latches until a reset onc
   overrun_streak_ticks: 5     # consecutive loop overruns that trip
   invalid_frames_trip: 3      # consecutive invalid encoder or load-cell frames that trip
   send_failure_streak_ticks: 5  # consecutive ticks whose valve command could not be sent that trip
+  bus_errors_trip: 50         # CAN bus-error frames (protocol, no ACK, transceiver, TX timeout) within bus_error_window_s that trip; fewer are counted
+  bus_error_window_s: 1.0     # window of the bus-error rate, s
   e2e_max_delta_counter: 2    # PLC alive counter: largest accepted increment (1 = no lost frame)
   e2e_errors_trip: 3          # PLC E2E errors (CRC, repeated/skipped counter) in the window -> FOREIGN_PLC
   e2e_error_window_s: 1.0     # window of the E2E error count, s
   plc_max_rate_hz: 15.0       # PLC command frames/s above this -> FOREIGN_PLC (the PLC sends 10 Hz)
   plc_rate_window_s: 1.0      # window of the PLC frame-rate check, s
   estop_release_s: 0.3        # an e-stop bit seen within this keeps the e-stop cause present, s
+  plc_confirm_frames: 3       # agreeing in-sequence PLC frames before leaving STOP / a mode or big change acts (3 = 0.3 s)
+  plc_confirm_setpoint_step_t_h: 50.0  # a set-point change up to this acts at once, t/h
+  plc_confirm_current_step_ma: 0.5     # a manual-current change up to this acts at once, mA
+  stop_hold_s: 0.3            # a STOP or e-stop in any PLC frame within this holds out of AUTO/MANUAL, s
   encoder_frozen_deadband_deg: 0.01  # angle change not counted as motion (+-1 count dither), deg
   encoder_plausibility_window_s: 0.5  # angle change vs integral of reported speed, window, s
   encoder_plausibility_deg: 0.05      # their difference that trips ENCODER_IMPLAUSIBLE, deg
@@ -102,7 +115,7 @@ safety:                       # interlocks; every trip latches until a reset onc
   motion_following_rel: 0.3     # part of |model speed| added to the tolerance
   motion_following_s: 2.0       # motion-following error this long trips MOTION_FOLLOWING, s
 
-supervisor:                   # control-performance supervisor: alarm bits + events (alarms, not trips)
+supervisor:                   # control-performance supervisor: alarm bits + events, plus an action
   tracking_error_t_h: 400.0     # |ramped set-point - measured rate| above this is tracking error, t/h
   tracking_error_s: 60.0        # tracking error this long raises TRACKING_ERROR, s
   oscillation_amplitude_t_h: 250.0  # a half-cycle of the error counts when its peak exceeds this, t/h
@@ -110,7 +123,8 @@ supervisor:                   # control-performance supervisor: alarm bits + eve
   oscillation_window_s: 150.0   # window of the half-cycle count, s
   pinned_s: 30.0                # an adaptation estimate at its range limit this long: ADAPTATION_PINNED, s
   pinned_fraction: 0.02         # within this part of its range from a limit counts as at the limit
-  trip: false                   # true: any supervisor alarm trips CONTROL_PERFORMANCE
+  action: fallback              # OSCILLATION / ADAPTATION_PINNED: alarm | fallback (time-based line, conservative gains, latched until AUTO is left) | trip
+  trip: false                   # deprecated (old files): true = action trip, whatever action says
 
 recording:                    # MCAP flight recorder
   enabled: true               # record every frame and tick

@@ -93,6 +93,29 @@ class BusConfig(_Section):
         description="SO_RCVBUF to request on the raw socket, in bytes (socketcan only); the "
         "kernel drops frames silently when this fills",
     )
+    reopen_backoff_initial_s: float = Field(
+        0.1,
+        ge=0.01,
+        le=60.0,
+        description="after a link fault (ENETDOWN, ENOBUFS, ENODEV) the bus is reopened after "
+        "this wait, in s, doubled after each failed attempt (the trip stays latched)",
+    )
+    reopen_backoff_max_s: float = Field(
+        5.0,
+        ge=0.01,
+        le=600.0,
+        description="longest wait between two reopen attempts, in s; the doubling starts "
+        "again once the link has stayed up this long",
+    )
+
+    @model_validator(mode="after")
+    def _backoff_order(self) -> Self:
+        if self.reopen_backoff_max_s < self.reopen_backoff_initial_s:
+            raise ValueError(
+                "bus.reopen_backoff_max_s: must be >= bus.reopen_backoff_initial_s "
+                f"({self.reopen_backoff_initial_s:g} s)"
+            )
+        return self
 
 
 class NodesConfig(_Section):
@@ -223,6 +246,14 @@ class PlantConfig(_Section):
         description="slowest plausible belt speed, in m/s: a reported speed below it (or above "
         "4 x belt_speed_m_s) is invalid, and the delay line holds belt_length / this",
     )
+    belt_accel_max_m_s2: float = Field(
+        0.5,
+        ge=0.0,
+        le=20.0,
+        description="fastest plausible change of the belt speed (belt inertia), in m/s^2: a "
+        "reported speed changing faster latches the time-based fallback (BELT_SPEED_FALLBACK); "
+        "0 = range check only (no plausibility checks)",
+    )
     boom_length_m: float = Field(50.0, gt=5.0, le=150.0, description="boom length L, in m")
     advance_m: float = Field(
         0.5, gt=0.0, le=5.0, description="travel advance d1 per slew reversal, in m"
@@ -351,6 +382,34 @@ class ControllerConfig(_Section):
         le=30.0,
         description="delay error dT the robust design allows for, in s (0.39 = 5 % of 7.8 s)",
     )
+    belt_delay_tolerance_rel: float = Field(
+        0.3,
+        gt=0.0,
+        le=10.0,
+        description="the delay the belt speed implies (belt length / speed) over the delay "
+        "the data show (online estimate) may be within 1/(1 + this) .. 1 + this "
+        "(dimensionless); outside it the time-based fallback latches",
+    )
+    belt_delay_mismatch_s: float = Field(
+        2.0,
+        gt=0.0,
+        le=60.0,
+        description="the delay ratio must be outside its tolerance this long to latch, in s",
+    )
+    belt_rate_tolerance_rel: float = Field(
+        0.02,
+        gt=0.0,
+        le=1.0,
+        description="the reported belt speed against the frame's rate / (3.6 x belt load), "
+        "relative; beyond it the time-based fallback latches",
+    )
+    belt_speed_hold_s: float = Field(
+        10.0,
+        ge=0.0,
+        le=600.0,
+        description="plausible belt-speed data needed without a break to leave the latched "
+        "fallback, in s",
+    )
     sequencer: SequencerConfig = Field(
         default_factory=SequencerConfig, description="slew direction sequencing"
     )
@@ -427,6 +486,16 @@ class SafetyConfig(_Section):
     send_failure_streak_ticks: int = Field(
         5, ge=1, le=10_000, description="consecutive ticks without a sent valve command that trip"
     )
+    bus_errors_trip: int = Field(
+        50,
+        ge=1,
+        le=1_000_000,
+        description="CAN bus-error frames (protocol violation, no ACK, transceiver, TX "
+        "timeout) within bus_error_window_s that trip (BUS_ERROR); fewer are counted only",
+    )
+    bus_error_window_s: float = Field(
+        1.0, gt=0.0, le=60.0, description="window of the bus-error rate, in s"
+    )
     e2e_max_delta_counter: int = Field(
         2,
         ge=1,
@@ -460,6 +529,37 @@ class SafetyConfig(_Section):
         le=10.0,
         description="an e-stop bit seen within this long keeps the e-stop cause present (a reset "
         "cannot clear it while the panel still sends e-stop), in s",
+    )
+    plc_confirm_frames: int = Field(
+        3,
+        ge=1,
+        le=20,
+        description="consecutive in-sequence, E2E-valid PLC frames that must agree before a "
+        "request to leave STOP, or to change mode, set-point or manual current beyond the "
+        "steps below, takes effect (their receive times spanning at least (frames - 1) / "
+        "plc_max_rate_hz); an E2E error restarts the count; 3 = 0.3 s at the PLC's 10 Hz, "
+        "1 = one frame decides (no protection against a forged frame)",
+    )
+    plc_confirm_setpoint_step_t_h: float = Field(
+        50.0,
+        ge=0.0,
+        le=1000.0,
+        description="a PLC set-point change up to this from the confirmed one takes effect at "
+        "once (larger ones need plc_confirm_frames), t/h",
+    )
+    plc_confirm_current_step_ma: float = Field(
+        0.5,
+        ge=0.0,
+        le=5.0,
+        description="a PLC manual-current change up to this from the confirmed one takes effect "
+        "at once (larger ones need plc_confirm_frames), mA",
+    )
+    stop_hold_s: float = Field(
+        0.3,
+        ge=0.0,
+        le=10.0,
+        description="a STOP or e-stop seen in any PLC frame within this long holds the gateway "
+        "out of AUTO and MANUAL (0 = only the tick that saw it), s",
     )
     encoder_frozen_deadband_deg: float = Field(
         0.01,
@@ -505,8 +605,16 @@ class SafetyConfig(_Section):
         return self
 
 
+class SupervisorAction(StrEnum):
+    """What the control-performance supervisor does beyond raising its alarm bits."""
+
+    ALARM = "alarm"
+    FALLBACK = "fallback"
+    TRIP = "trip"
+
+
 class SupervisorConfig(_Section):
-    """Control-performance supervisor (gateway.supervisor): alarms, or trips if ``trip``."""
+    """Control-performance supervisor (gateway.supervisor): alarms, plus ``action``."""
 
     tracking_error_t_h: float = Field(
         400.0,
@@ -542,9 +650,22 @@ class SupervisorConfig(_Section):
         le=0.5,
         description="within this part of its range from a limit counts as at the limit",
     )
-    trip: bool = Field(
-        False, description="true: any supervisor alarm trips CONTROL_PERFORMANCE (else alarm only)"
+    action: SupervisorAction = Field(
+        SupervisorAction.FALLBACK,
+        description="what OSCILLATION and ADAPTATION_PINNED do beyond their alarm: 'alarm' "
+        "(nothing), 'fallback' (time-based delay line and conservative gains, latched until "
+        "AUTO is left) or 'trip' (any supervisor alarm trips CONTROL_PERFORMANCE)",
     )
+    trip: bool = Field(
+        False,
+        description="deprecated, kept for old files: true = action 'trip' (whatever action "
+        "says); false = as action says",
+    )
+
+    @property
+    def effective_action(self) -> SupervisorAction:
+        """The action in force: ``trip: true`` (the old switch) wins."""
+        return SupervisorAction.TRIP if self.trip else self.action
 
 
 class WriteErrorAction(StrEnum):

@@ -12,6 +12,12 @@
   heartbeat at 5 Hz, the diagnostic frame (GATEWAY_DIAG) once a second; a send failure
   (ENOBUFS, python-can #2004) is counted, never raised.
 
+A link fault (ENETDOWN, ENOBUFS, ENODEV on send or receive) trips, and the bus is reopened
+with bounded backoff (:mod:`gateway.buslink`); the CAN controller's error frames are decoded
+into :attr:`~gateway.inputs.BusHealth.can_errors` (:mod:`gateway.can_errors`): bus-off trips,
+error-passive raises ``Alarm.CAN_ERROR_PASSIVE``. The bus load (:mod:`gateway.busload`) and
+all of these are recorded on ``/gateway/receive``.
+
 Every exit path -- a normal stop, SIGTERM/SIGINT, an exception, ``finally`` -- puts the valve
 in its safe state first (:meth:`Gateway.safe_stop`), then sends a final status.
 """
@@ -36,7 +42,10 @@ from drivers.e2e import next_counter
 from drivers.heartbeat import Heartbeat, NmtState
 from drivers.plc import GatewayStatus, GatewayStatus2
 from drivers.valve import ValveCommand, safe_command
-from gateway.config import GatewayConfig, WriteErrorAction
+from gateway.buslink import Backoff, BusLink, link_errno, sysfs_link_up
+from gateway.busload import rates
+from gateway.can_errors import ErrorState
+from gateway.config import GatewayConfig, SupervisorAction, WriteErrorAction
 from gateway.control.reclaim import (
     Mode,
     ReclaimController,
@@ -49,6 +58,7 @@ from gateway.diagnostics import DiagAccumulator
 from gateway.errors import GatewayError, SafetyError
 from gateway.inputs import HEARTBEAT_NODES, Snapshot
 from gateway.loop import Clock, Loop, MonotonicClock, Tick, TickCallbacks, TickStats
+from gateway.plc_confirm import ConfirmPolicy
 from gateway.receiver import Receiver, ReceiveThread
 from gateway.safety import (
     COMMANDING,
@@ -215,9 +225,9 @@ class Gateway:
         on_event: Callable[[SafetyEvent], None] | None = None,
         codecs: Codecs | None = None,
         stop_event: threading.Event | None = None,
+        reopen: Callable[[], can.BusABC] | None = None,
     ) -> None:
         self.cfg = cfg
-        self.bus = bus
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.codecs = codecs if codecs is not None else build_codecs(cfg)
         self.recorder = recorder
@@ -240,7 +250,25 @@ class Gateway:
             e2e_max_delta=cfg.safety.e2e_max_delta_counter,
             late_after_s=late_after,
             plc_rate_window_s=cfg.safety.plc_rate_window_s,
+            plc_confirm=ConfirmPolicy.from_safety(cfg.safety),
         )
+        from gateway import socketcan_rx
+
+        self.link = BusLink(
+            bus,
+            backoff=Backoff(cfg.bus.reopen_backoff_initial_s, cfg.bus.reopen_backoff_max_s),
+            clock=self._now_s,
+            opener=reopen,
+            link_up=(
+                sysfs_link_up(str(getattr(bus, "channel", cfg.bus.channel)))
+                if socketcan_rx.raw_socket_of(bus) is not None
+                else None
+            ),
+            on_change=self.receiver.set_link,
+        )
+        """The bus and its link faults: a reopen replaces :attr:`bus` (see gateway.buslink)."""
+        self._can_state = ErrorState.ACTIVE
+        self._load_before = self.receiver.load.totals(self._now_s())
         self._rx_overflows_reported = 0
         self._rx_overflow_next_s = -math.inf
         self._receive_key: tuple[object, ...] = ()
@@ -283,15 +311,27 @@ class Gateway:
     def _now_s(self) -> float:
         return self.clock.now_ns() * 1e-9
 
+    @property
+    def bus(self) -> can.BusABC:
+        """The bus in use (the one given, or the one a reopen after a link fault opened)."""
+        return self.link.bus
+
     # -- the three phases -----------------------------------------------------------------
 
     def read(self, tick: Tick) -> None:
         """Take this tick's snapshot (draining the bus first in simulated time)."""
+        self.link.poll()  # reopen after a link fault, once its backoff is over
         if not self.threaded_rx:
+            for old in self.link.take_retired():
+                old.shutdown()
             try:
-                self.receiver.drain(self.bus)
+                if self.link.down is None:
+                    self.receiver.drain(self.bus)
             except (can.CanError, OSError) as e:
-                self.receiver.mark_failed(f"{type(e).__name__}: {e}")
+                if link_errno(e) is not None:
+                    self.link.fault(e, "receive")
+                else:
+                    self.receiver.mark_failed(f"{type(e).__name__}: {e}")
         self.snapshot = self.receiver.snapshot()
 
     def update(self, tick: Tick) -> None:
@@ -348,8 +388,11 @@ class Gateway:
                 speed_deg_s=enc.speed_deg_s if enc is not None else 0.0,
                 manual_current_ma=out.manual_current_ma or 0.0,
                 belt_speed_m_s=(lc.belt_speed_m_s if lc is not None and lc.speed_valid else None),
+                belt_load_kg_m=lc.belt_load_kg_m if lc is not None else None,
+                conservative=self.supervisor.fallback,
             ),
         )
+        self._belt_speed_event(cout)
         self.control_out = cout
         current = cout.current_ma if out.commanding else 0.0
         if not (math.isfinite(current) and abs(current) <= self._current_limit + 1e-9):
@@ -375,6 +418,11 @@ class Gateway:
         nominal = p.delay.delay_s
         span = p.delay_adaptation_range_s
         sm = self.control_state.smith
+        delay_estimate = sm.delay_estimate_s
+        if sm.belt_length_estimate_m is not None and not c.smith.belt_speed_fallback:
+            # Distance-based: the delay read is the belt's age (it follows the speed); the
+            # adapted quantity is the belt length, judged as a delay at the nominal speed.
+            delay_estimate = sm.belt_length_estimate_m / p.nominal_belt_speed_m_s
         self.supervisor, bits, changes = supervisor_step(
             self.supervisor,
             SupervisorInputs(
@@ -382,7 +430,7 @@ class Gateway:
                 auto=self.safety.state == State.AUTO,
                 setpoint_t_h=c.smith.pid.setpoint_ramped_t_h,
                 measured_t_h=self._measured(),
-                delay_estimate_s=sm.delay_estimate_s if span > 0.0 else None,
+                delay_estimate_s=delay_estimate if span > 0.0 else None,
                 delay_range_s=(max(nominal - span, 0.0), nominal + span),
                 gain_estimate=sm.gain_estimate,
                 gain_range=GAIN_ADAPT_LIMITS if p.adaptation_rate > 0.0 else None,
@@ -398,15 +446,41 @@ class Gateway:
                 )
             )
         trip = None
-        if bits and self.cfg.supervisor.trip:
+        if bits and self.cfg.supervisor.effective_action is SupervisorAction.TRIP:
             trip = "control performance: " + ", ".join(b.name or "" for b in Alarm if b & bits)
         return bits, trip
+
+    def _belt_speed_event(self, cout: ReclaimOutputs) -> None:
+        """BELT_SPEED_FALLBACK as an event when a plausibility check latches or releases it."""
+        was = self.control_out.smith.belt_speed_fault if self.control_out is not None else ""
+        now = cout.smith.belt_speed_fault
+        if now == was:
+            return
+        state = self.safety.state
+        lc = self.snapshot.loadcell.value
+        v = lc.belt_speed_m_s if lc is not None else math.nan
+        detail = (
+            f"belt speed {v:.3f} m/s implausible ({now} check): time-based delay line"
+            if now
+            else "belt speed plausible again: distance-based delay line"
+        )
+        self._handle_event(
+            SafetyEvent(
+                self.snapshot.now_s,
+                EventKind.ALARM if now else EventKind.ALARM_CLEARED,
+                TripCode.NONE,
+                state,
+                state,
+                detail,
+                Alarm.BELT_SPEED_FALLBACK,
+            )
+        )
 
     def write(self, tick: Tick) -> None:
         """Send the valve command (every tick), status (10 Hz) and heartbeat (5 Hz)."""
         if self._send_valve(self.command):
             self.send_failure_streak = 0
-        else:
+        elif self.link.down is None:  # while the link is down, its own trip holds
             self.send_failure_streak += 1
         if tick.index % self._status_every == 0:
             self._send_status()
@@ -439,10 +513,14 @@ class Gateway:
         return True
 
     def _send(self, msg: can.Message) -> bool:
+        # While the link is down (being reopened) sends are still tried: the safe command
+        # gets out if the link carries anything at all.
         try:
             self.bus.send(msg, timeout=0.0)
         except (can.CanError, OSError) as e:  # ENOBUFS: the TX queue is full (python-can #2004)
             self.counters.send_failures += 1
+            if link_errno(e) is not None:  # ENETDOWN, ENOBUFS, ENODEV: a link fault, trips
+                self.link.fault(e, "send")
             if (
                 self.counters.send_failures in (1, 10, 100)
                 or self.counters.send_failures % 1000 == 0
@@ -450,6 +528,7 @@ class Gateway:
                 log.warning("CAN send failed (%d so far): %s", self.counters.send_failures, e)
             return False
         self.counters.sent += 1
+        self.receiver.count_sent(msg)
         if self.recorder is not None:
             msg.timestamp = self._now_s()
             self.recorder.record_frame(msg, Direction.TX, self.channel)
@@ -471,8 +550,11 @@ class Gateway:
             bits |= ALARM_RECORDING_DEGRADED
         if rec is not None and rec.dropped > 0:
             bits |= ALARM_RECORDER_OVERFLOW
-        if self.snapshot.health.rx_overflows > 0:
+        health = self.snapshot.health
+        if health.rx_overflows > 0 or health.can_errors.rx_overflow > 0:
             bits |= ALARM_RX_OVERFLOW
+        if health.can_errors.state >= ErrorState.PASSIVE:
+            bits |= Alarm.CAN_ERROR_PASSIVE
         if self.loop.last is not None and self.loop.last.overrun:
             bits |= ALARM_LOOP_OVERRUN
         if self.send_failure_streak > 0:
@@ -575,6 +657,9 @@ class Gateway:
         h = self.snapshot.health
         key: tuple[object, ...] = (h.frames > 0, h.rx_overflows, h.backlog, h.late)
         key += (h.unknown, h.foreign_commands, h.error_frames, h.reordered)
+        key += (h.can_errors, h.link_down, h.link_faults, h.reopens, h.frames)  # load: 1 Hz
+        t = self.snapshot.plc_traffic
+        key += (t.e2e_errors, t.takeovers, t.confirm_restarts)
         now = self.snapshot.now_s
         if not force and (key == self._receive_key or now < self._receive_next_s):
             return
@@ -584,6 +669,9 @@ class Gateway:
         from gateway.recording.schemas import RECEIVE_TOPIC
 
         size = receive_buffer_size(self.bus)
+        load_now = self.receiver.load.totals(now)
+        load = rates(self._load_before, load_now, self.cfg.bus.bitrate_bit_s)
+        self._load_before = load_now
         rec.record(
             RECEIVE_TOPIC,
             {
@@ -597,8 +685,47 @@ class Gateway:
                 "error_frames": h.error_frames,
                 "receive_buffer_bytes": -1 if size is None else size,
                 "reordered": h.reordered,
+                **{f"can_{k}": v for k, v in h.can_errors.as_record().items()},
+                "link_down": h.link_down or "",
+                "link_faults": h.link_faults,
+                "reopens": h.reopens,
+                "load_window_s": load.window_s,
+                "load_bits_s": load.bits_s,
+                "load_worst_bits_s": load.worst_bits_s,
+                "load": load.load,
+                "load_worst": load.worst_load,
+                "load_ids": [r[0] for r in load.by_id],
+                "load_id_bits_s": [r[2] for r in load.by_id],
+                "load_id_worst_bits_s": [r[3] for r in load.by_id],
+                "load_bits_total": load_now.bits,
+                "plc_e2e_errors": t.e2e_errors,
+                "plc_takeovers": t.takeovers,
+                "plc_confirm_restarts": t.confirm_restarts,
             },
             self.clock.now_ns(),
+        )
+
+    def _report_can_state(self) -> None:
+        """The controller's state changes (error frames): logged and recorded as the
+        CAN_ERROR_PASSIVE alarm's raise and clear events."""
+        ce = self.snapshot.health.can_errors
+        before, self._can_state = self._can_state, ce.state
+        was = before >= ErrorState.PASSIVE
+        now_passive = ce.state >= ErrorState.PASSIVE
+        if was == now_passive:
+            return
+        state = self.safety.state
+        tec = "" if ce.tec is None else f", TEC {ce.tec} REC {ce.rec}"
+        self._handle_event(
+            SafetyEvent(
+                self.snapshot.now_s,
+                EventKind.ALARM if now_passive else EventKind.ALARM_CLEARED,
+                TripCode.NONE,
+                state,
+                state,
+                f"CAN controller {before.name} -> {ce.state.name}{tec}: {ce.last}",
+                Alarm.CAN_ERROR_PASSIVE,
+            )
         )
 
     def _report_rx_overflows(self) -> None:
@@ -682,6 +809,7 @@ class Gateway:
         )
         self.last_report = report
         self._report_rx_overflows()
+        self._report_can_state()
         self._record_receive_health()
         if self.recorder is not None:
             self.recorder.record("/gateway/control", report.as_record(), stats.wake_ns)
@@ -731,7 +859,7 @@ class Gateway:
         """Start the receive thread (real-time mode)."""
         if self.threaded_rx and self.rx_thread is None:
             idle = self.recorder.flush if self.recorder is not None else None
-            self.rx_thread = ReceiveThread(self.bus, self.receiver, on_idle=idle)
+            self.rx_thread = ReceiveThread(self.bus, self.receiver, on_idle=idle, link=self.link)
             self.rx_thread.start()
 
     def stop_receiver(self) -> None:
@@ -754,6 +882,7 @@ class Gateway:
                     self.safe_stop("finally")
             finally:
                 self.stop_receiver()
+                self.link.close()
         if not self._safe_stopped:  # pragma: no cover - safe_stop always sets it
             raise SafetyError("the valve was not put in its safe state")
 

@@ -19,6 +19,7 @@ from drivers.heartbeat import Heartbeat
 from drivers.loadcell import LoadCellReading
 from drivers.plc import PlcCommand
 from drivers.valve import ValveStatus
+from gateway.can_errors import CanErrorCounts
 
 R = TypeVar("R")
 
@@ -90,8 +91,15 @@ class BusHealth:
             true, old stamp, so they never count as presence).
         reordered: valid readings stamped before the one their slot already held (read out
             of kernel-stamp order): counted, never applied, so a slot's time never goes back.
-        bus_off: the controller reports bus-off / the bus is unusable.
+        bus_off: the controller is bus-off (a CAN_ERR_BUSOFF error frame, no
+            CAN_ERR_RESTARTED since).
         receiver_failure: why the receive path died, or None while it runs.
+        can_errors: the error frames by class and the controller's state
+            (:mod:`gateway.can_errors`).
+        link_down: why the link is down (ENETDOWN, ENOBUFS, ...: see
+            :mod:`gateway.buslink`) while it is being reopened, None while it is up.
+        link_faults: link faults so far (each one trips).
+        reopens: times the bus was reopened after a link fault.
     """
 
     frames: int = 0
@@ -104,6 +112,10 @@ class BusHealth:
     reordered: int = 0
     bus_off: bool = False
     receiver_failure: str | None = None
+    can_errors: CanErrorCounts = field(default_factory=CanErrorCounts)
+    link_down: str | None = None
+    link_faults: int = 0
+    reopens: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,6 +141,17 @@ class PlcTraffic:
             none. Timed by the stamps, a burst of frames that waited in the socket's queue (a
             stalled receive thread) counts at its true rate, and a second sender stays seen
             for one window after its last frame, also on ticks without a PLC frame.
+        last_stop_rx_s: receive time of the latest CRC-valid frame requesting STOP, in s on
+            the loop clock, or None (``safety.stop_hold_s`` holds from it).
+        confirmed: the confirmed command (:mod:`gateway.plc_confirm`): the mode, set-point
+            and manual current safety acts on, or None before the first.
+        pending: the first frame of a request still waiting for confirmation, or None.
+        pending_frames: its agreeing consecutive frames so far.
+        confirm_restarts: requests abandoned before confirmation (an E2E error, a counter
+            gap, a disagreeing frame).
+        takeovers: frames showing that a second sender took the alive counter over (a
+            repeated counter with different data, or the counter going back).
+        last_takeover: the latest of those, in words.
     """
 
     frames: int = 0
@@ -138,6 +161,13 @@ class PlcTraffic:
     e2e_errors: int = 0
     last_e2e_error: str | None = None
     window_frames_peak: int = 0
+    last_stop_rx_s: float | None = None
+    confirmed: PlcCommand | None = None
+    pending: PlcCommand | None = None
+    pending_frames: int = 0
+    confirm_restarts: int = 0
+    takeovers: int = 0
+    last_takeover: str | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -38,7 +38,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
@@ -51,7 +51,13 @@ from drivers.heartbeat import Heartbeat, NmtState
 from drivers.loadcell import LoadCellReading
 from drivers.plc import PlcCommand, PlcMode
 from drivers.valve import ValveStatus
+from gateway import can_errors
+from gateway.busload import LoadCounter
 from gateway.inputs import HEARTBEAT_NODES, BusHealth, PlcTraffic, Slot, Snapshot
+
+if TYPE_CHECKING:
+    from gateway.buslink import BusLink
+from gateway.plc_confirm import ConfirmPolicy, ConfirmState, on_frame
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +83,9 @@ class Receiver:
             a frame older than its limit when read is counted in ``BusHealth.late``.
         plc_rate_window_s: window of the PLC frame-rate count
             (``safety.plc_rate_window_s``), in s: see ``PlcTraffic.window_frames_peak``.
+        plc_confirm: how a PLC command is confirmed before safety acts on it
+            (:mod:`gateway.plc_confirm`; default: 3 frames, ``e2e_max_delta``); every frame
+            on the PLC id goes through it, in reading order, with its receive time.
     """
 
     def __init__(
@@ -89,6 +98,7 @@ class Receiver:
         wall_s: Callable[[], float] = time.time,
         late_after_s: Mapping[Device, float] | None = None,
         plc_rate_window_s: float = 1.0,
+        plc_confirm: ConfirmPolicy | None = None,
     ) -> None:
         self._codecs = codecs
         self._now_s = now_s
@@ -110,7 +120,11 @@ class Receiver:
         self._plc_rate_window_s = plc_rate_window_s
         self._plc_rx_window: deque[float] = deque()
         self._e2e_max_delta = e2e_max_delta
+        self._confirm_policy = plc_confirm or ConfirmPolicy(max_delta=e2e_max_delta)
+        self._confirm = ConfirmState()
         self._nmt_lost: dict[str, int] = {n: 0 for n in HEARTBEAT_NODES}
+        self.load = LoadCounter()
+        """Bits on the wire per id (received frames, and sent ones via :meth:`count_sent`)."""
 
     def mark_start(self) -> None:
         """The receive path starts now: kernel-stamped frames from before are the start-up
@@ -126,6 +140,9 @@ class Receiver:
             kernel_stamped: ``msg.timestamp`` is the kernel's receive stamp (wall clock, s);
                 the reading is then timed by it, else by the receive clock.
         """
+        if msg.is_error_frame:  # the controller's state, current even from the backlog
+            self._ingest_error(msg)
+            return
         now = self._now_s()
         age = 0.0
         stamp = float(msg.timestamp)
@@ -144,15 +161,7 @@ class Receiver:
                     self._health.backlog,
                 )
         rx = now - age
-        if msg.is_error_frame:
-            with self._lock:
-                self._health = replace(
-                    self._health,
-                    frames=self._health.frames + 1,
-                    error_frames=self._health.error_frames + 1,
-                )
-            self._notify(msg, Device.ERROR, None)
-            return
+        self.load.add(msg)
         name, reading = self._codecs.decode(msg)
         limit = self._late_after.get(name)
         now = rx
@@ -190,6 +199,23 @@ class Receiver:
             self._health = h
         self._notify(msg, name, reading)
 
+    def _ingest_error(self, msg: can.Message) -> None:
+        """An error frame: its classes counted, the controller's state followed."""
+        frame = can_errors.decode_message(msg)
+        with self._lock:
+            h = self._health
+            counts = can_errors.fold(h.can_errors, frame)
+            self._health = replace(
+                h,
+                frames=h.frames + 1,
+                error_frames=h.error_frames + 1,
+                can_errors=counts,
+                bus_off=counts.state == can_errors.ErrorState.BUS_OFF,
+            )
+        if frame.state is not None and frame.state != h.can_errors.state:
+            log.warning("CAN controller %s: %s", frame.state.name, frame.describe())
+        self._notify(msg, Device.ERROR, None)
+
     def _ingest_plc(self, msg: can.Message, reading: object, now: float) -> bool:
         """One frame on the PLC command id (lock held): e-stop/STOP from every frame, the
         E2E counter check, and the slot only from a frame that passes it. True for a command
@@ -210,9 +236,13 @@ class Receiver:
         )
         out_of_order = isinstance(reading, PlcCommand) and self._plc.holds_later(now)
         if isinstance(reading, PlcCommand) and reading.mode == PlcMode.STOP:
-            t = replace(t, stop_frames=t.stop_frames + 1)
+            last_stop = t.last_stop_rx_s
+            last_stop = now if last_stop is None else max(last_stop, now)  # never moves back
+            t = replace(t, stop_frames=t.stop_frames + 1, last_stop_rx_s=last_stop)
+        e2e_error = isinstance(reading, Invalid)
         if isinstance(reading, PlcCommand) and not out_of_order:  # else: only its bits count
             self._plc_e2e, status = e2e.check(self._plc_e2e, reading.counter, self._e2e_max_delta)
+            e2e_error = status.is_error
             if status.is_error:
                 t = replace(
                     t,
@@ -224,8 +254,42 @@ class Receiver:
         elif isinstance(reading, Invalid):
             self._plc = self._plc.invalidated(reading)
             t = replace(t, e2e_errors=t.e2e_errors + 1, last_e2e_error=reading.reason)
-        self._plc_traffic = t
+        self._plc_traffic = self._confirm_plc(t, msg, reading, now, e2e_error, out_of_order)
         return out_of_order
+
+    def _confirm_plc(
+        self,
+        t: PlcTraffic,
+        msg: can.Message,
+        reading: object,
+        now: float,
+        e2e_error: bool,
+        reordered: bool,
+    ) -> PlcTraffic:
+        """The frame through the command confirmation and the counter-takeover check
+        (:mod:`gateway.plc_confirm`, lock held): ``t`` with their results."""
+        if not isinstance(reading, PlcCommand | Invalid):
+            return t
+        command = reading if isinstance(reading, PlcCommand) else None
+        self._confirm, taken = on_frame(
+            self._confirm,
+            self._confirm_policy,
+            command,
+            bytes(msg.data),
+            now,
+            e2e_error=e2e_error,
+            reordered=reordered,
+        )
+        if taken is not None:
+            t = replace(t, takeovers=t.takeovers + 1, last_takeover=taken)
+        c = self._confirm
+        return replace(
+            t,
+            confirmed=c.confirmed,
+            pending=c.candidate,
+            pending_frames=c.frames,
+            confirm_restarts=c.restarts,
+        )
 
     def _plc_window_count(self, until: float) -> int:
         """PLC command frames received within the rate window ending at ``until`` (loop
@@ -238,7 +302,8 @@ class Receiver:
         return len(window)
 
     def _drain_backlog(self, msg: can.Message) -> None:
-        name, reading = self._codecs.decode(msg) if not msg.is_error_frame else (Device.ERROR, None)
+        self.load.add(msg)
+        name, reading = self._codecs.decode(msg)
         with self._lock:
             h = self._health
             self._health = replace(h, frames=h.frames + 1, backlog=h.backlog + 1)
@@ -263,6 +328,17 @@ class Receiver:
         """Record the controller's bus-off state."""
         with self._lock:
             self._health = replace(self._health, bus_off=bus_off)
+
+    def count_sent(self, msg: can.Message) -> None:
+        """A frame the gateway sent: its bits count in the bus load."""
+        self.load.add(msg)
+
+    def set_link(self, down: str | None, faults: int, reopens: int) -> None:
+        """Record the link's state (:class:`gateway.buslink.BusLink` calls it)."""
+        with self._lock:
+            self._health = replace(
+                self._health, link_down=down, link_faults=faults, reopens=reopens
+            )
 
     def mark_failed(self, reason: str) -> None:
         """The receive path has died; the next snapshot says why (and safety trips)."""
@@ -334,7 +410,13 @@ class ReceiveThread(threading.Thread):
     ``on_idle`` is called whenever ``poll_s`` passes without a frame.
 
     Any exception ends the thread, is logged and is recorded with
-    :meth:`Receiver.mark_failed` so the loop trips; nothing is swallowed silently.
+    :meth:`Receiver.mark_failed` so the loop trips; nothing is swallowed silently. With a
+    ``link`` (:class:`gateway.buslink.BusLink`), a link fault (ENETDOWN, ENODEV, ...) is
+    reported to it instead (that trips too); the thread waits while the loop reopens the bus
+    and then reads the new one.
+
+    The bus-off state comes from the controller's error frames (:mod:`gateway.can_errors`):
+    python-can's socketcan interface does not implement ``bus.state``.
     """
 
     def __init__(
@@ -343,9 +425,11 @@ class ReceiveThread(threading.Thread):
         receiver: Receiver,
         poll_s: float = 0.05,
         on_idle: Callable[[], None] | None = None,
+        link: BusLink | None = None,
     ) -> None:
         super().__init__(name="can-rx", daemon=True)
         self._bus = bus
+        self._link = link
         self._receiver = receiver
         self._poll_s = poll_s
         self._on_idle = on_idle
@@ -358,28 +442,50 @@ class ReceiveThread(threading.Thread):
 
     def run(self) -> None:
         from gateway import socketcan_rx
+        from gateway.buslink import link_errno
 
+        link = self._link
         sock = socketcan_rx.raw_socket_of(self._bus)
         overflow = sock is not None and socketcan_rx.enable_overflow_counter(sock)
         kernel_stamped = sock is not None  # socketcan: msg.timestamp is SO_TIMESTAMPNS
         self._receiver.mark_start()
         last_drops = 0
+        generation = 0 if link is None else link.generation
         try:
             while not self._stop_event.is_set():
-                if overflow and sock is not None:
-                    msg, drops = socketcan_rx.recv(sock, self._poll_s)
-                    if drops is not None:
-                        self._receiver.add_overflows((drops - last_drops) & 0xFFFFFFFF)
-                        last_drops = drops
-                else:
-                    msg = self._bus.recv(timeout=self._poll_s)
+                if link is not None:
+                    if link.down is not None:  # the loop reopens it; nothing to read
+                        self._stop_event.wait(self._poll_s)
+                        continue
+                    if link.generation != generation:  # reopened: read the new bus
+                        generation = link.generation
+                        for old in link.take_retired():
+                            old.shutdown()
+                        self._bus = link.bus
+                        sock = socketcan_rx.raw_socket_of(self._bus)
+                        overflow = sock is not None and socketcan_rx.enable_overflow_counter(sock)
+                        last_drops = 0
+                try:
+                    if overflow and sock is not None:
+                        msg, drops = socketcan_rx.recv(sock, self._poll_s)
+                        if drops is not None:
+                            self._receiver.add_overflows((drops - last_drops) & 0xFFFFFFFF)
+                            last_drops = drops
+                    else:
+                        msg = self._bus.recv(timeout=self._poll_s)
+                except (can.CanError, OSError) as e:
+                    if link is None or link_errno(e) is None:
+                        raise
+                    link.fault(e, "receive")
+                    continue
                 if msg is not None:
                     self._receiver.ingest(msg, kernel_stamped=kernel_stamped)
                 elif self._on_idle is not None:
                     self._on_idle()  # e.g. hand the recorder's batch over while the bus is quiet
-                state = getattr(self._bus, "state", None)
-                if state is not None and state == can.BusState.ERROR:
-                    self._receiver.set_bus_off(True)
+                if sock is None:  # interfaces that implement bus.state (socketcan does not)
+                    state = getattr(self._bus, "state", None)
+                    if state is not None and state == can.BusState.ERROR:
+                        self._receiver.set_bus_off(True)
         except Exception as e:
             self.failure = e
             reason = f"{type(e).__name__}: {e}"

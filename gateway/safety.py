@@ -13,7 +13,11 @@ reset and state change is a :class:`SafetyEvent` with its cause and values.
 
 Mode requests from the PLC are acted on when they change (edges): after start-up and after a
 reset the PLC must request STOP before AUTO or MANUAL is entered, so a gateway never starts
-moving the boom on its own.
+moving the boom on its own. The mode, set-point and manual current come from the receiver's
+*confirmed* command (:mod:`gateway.plc_confirm`): no single frame moves the machine out of
+STOP or between AUTO and MANUAL, while a STOP or e-stop in any one frame acts at once and
+holds for ``safety.stop_hold_s``. A second sender that takes the PLC's alive counter over
+trips FOREIGN_PLC on the real PLC's next frame.
 
 :func:`step` is pure: ``step(state, inputs) -> (state, output)``.
 """
@@ -35,7 +39,7 @@ from gateway.inputs import HEARTBEAT_NODES
 
 if TYPE_CHECKING:
     from gateway.config import GatewayConfig, SafetyConfig
-    from gateway.inputs import Slot, Snapshot
+    from gateway.inputs import BusHealth, PlcTraffic, Slot, Snapshot
 
 
 class State(IntEnum):
@@ -108,6 +112,8 @@ class Alarm(IntFlag):
     """An adaptation estimate sits at its range limit (control-performance supervisor)."""
     BELT_SPEED_FALLBACK = 1 << 10
     """The predictor's distance-based delay line has no valid belt speed (time-based fallback)."""
+    CAN_ERROR_PASSIVE = 1 << 11
+    """The gateway's CAN controller is error-passive (TEC or REC >= 128) or bus-off."""
 
 
 NO_ALARM = Alarm(0)
@@ -211,6 +217,9 @@ class SafetyState:
         encoder_angle_deg / encoder_changed_s: last encoder angle and when it last changed.
         following_since_s: since when the valve has not followed its set-point, or None.
         foreign_seen / error_frames_seen: receive counters already accounted for.
+        bus_off_seen / link_faults_seen: bus-off error frames and link faults accounted for.
+        bus_error_history: (time s, CAN bus-error frames) per tick over
+            ``safety.bus_error_window_s``.
         safe_ticks: ticks spent in a non-commanding state (zero current first, then disable).
         reset_until_s: a reset request stays pending until then (s) while its causes clear,
             e.g. while the valve amplifier resets its own fault; None when none is pending.
@@ -218,6 +227,7 @@ class SafetyState:
             encoder-frame counters already accounted for.
         plc_history: (time s, PLC E2E errors) per tick over ``safety.e2e_error_window_s``
             (the frame rate is counted by the receiver, on kernel stamps).
+        takeover_seen: PLC counter takeovers (``PlcTraffic.takeovers``) already accounted for.
         encoder_prev_rx_s: receive time (s) of the encoder frame the previous tick saw.
         encoder_history: (rx s, angle deg, speed deg/s) per new encoder frame over the window.
         boom_x: state of the nominal boom model driven by the commanded current.
@@ -235,6 +245,9 @@ class SafetyState:
     following_since_s: float | None = None
     foreign_seen: int = 0
     error_frames_seen: int = 0
+    bus_off_seen: int = 0
+    link_faults_seen: int = 0
+    bus_error_history: tuple[tuple[float, int], ...] = ()
     safe_ticks: int = 0
     reset_until_s: float | None = None
     estop_seen: int = 0
@@ -242,6 +255,7 @@ class SafetyState:
     valve_nmt_seen: int = 0
     encoder_count_seen: int = 0
     plc_history: tuple[tuple[float, int], ...] = ()
+    takeover_seen: int = 0
     encoder_prev_rx_s: float | None = None
     encoder_history: tuple[tuple[float, float, float], ...] = ()
     boom_x: tuple[float, ...] = ()
@@ -272,9 +286,9 @@ class SafetyOutput:
         events: what happened this tick.
         alarms: alarm bits of non-tripping conditions (PLC lost with action 'continue', a
             clamped set-point, the control supervisor's); their details are in ``events``.
-        setpoint_t_h: the PLC's rate set-point (clamped to ``safety.loadcell_max_t_h``), if a
-            valid PLC command is present, in t/h.
-        manual_current_ma: the PLC's manual current, if present.
+        setpoint_t_h: the PLC's confirmed rate set-point (clamped to
+            ``safety.loadcell_max_t_h``), if a command has been confirmed, in t/h.
+        manual_current_ma: the PLC's confirmed manual current, if any, in mA.
         reset_pending: a reset is pending: the valve amplifier may be told to reset its fault.
     """
 
@@ -489,10 +503,7 @@ def _causes(
             f"{health.foreign_commands - st.foreign_seen} frame(s) from another master on the "
             "gateway's valve-command COB-ID"
         )
-    if health.bus_off or health.error_frames > st.error_frames_seen:
-        out[TripCode.BUS_ERROR] = (
-            "bus-off" if health.bus_off else f"{health.error_frames} error frame(s) on the bus"
-        )
+    st = _bus(st, health, now, s, out)
     st = replace(st, foreign_seen=health.foreign_commands, error_frames_seen=health.error_frames)
     if health.receiver_failure is not None:
         out[TripCode.RECEIVE_FAILURE] = f"receive path failed: {health.receiver_failure}"
@@ -551,11 +562,58 @@ def _plc_link(
             f"{errors} E2E error(s) on the PLC command within {s.e2e_error_window_s:g} s "
             f"(limit {s.e2e_errors_trip}), last: {t.last_e2e_error}"
         )
+    if t.takeovers > st.takeover_seen:  # one is proof of a second sender: no tolerance
+        out[TripCode.FOREIGN_PLC] = (
+            f"{t.takeovers - st.takeover_seen} PLC counter takeover(s): {t.last_takeover}"
+        )
+    st = replace(st, takeover_seen=t.takeovers)
     # Keep the window plus the one sample just older than it (the reference).
     old = [i for i, h in enumerate(history) if h[0] <= now - s.e2e_error_window_s + 1e-9]
     if old:
         history = history[old[-1] :]
     return replace(st, plc_history=history)
+
+
+def _bus(
+    st: SafetyState, health: BusHealth, now: float, s: SafetyConfig, out: dict[TripCode, str]
+) -> SafetyState:
+    """The CAN controller and the link (:mod:`gateway.can_errors`, :mod:`gateway.buslink`).
+
+    Bus-off trips BUS_ERROR and stays a cause until the controller has restarted
+    (``restart-ms``: CAN_ERR_RESTARTED). A sustained bus-error rate trips BUS_ERROR. A single
+    error frame does not: CAN retransmits a corrupted frame by itself, lost arbitration is
+    normal operation, and error-passive is an alarm (the daemon raises it). A link fault
+    trips SEND_FAILURE or RECEIVE_FAILURE (where it was seen first) and stays a cause until
+    the bus is reopened."""
+    ce = health.can_errors
+    if health.bus_off:
+        out[TripCode.BUS_ERROR] = (
+            f"CAN controller bus-off ({ce.bus_off} in all): waiting for its restart "
+            "(restart-ms), then a reset"
+        )
+    elif ce.bus_off > st.bus_off_seen:
+        out[TripCode.BUS_ERROR] = f"CAN controller went bus-off and restarted ({ce.bus_off} in all)"
+    history = (*st.bus_error_history, (now, ce.bus_errors))
+    errors = ce.bus_errors - _since(history, now, s.bus_error_window_s)
+    if errors >= s.bus_errors_trip:
+        out[TripCode.BUS_ERROR] = (
+            f"{errors} CAN bus-error frames within {s.bus_error_window_s:g} s (limit "
+            f"{s.bus_errors_trip}), last: {ce.last}"
+        )
+    old = [i for i, h in enumerate(history) if h[0] <= now - s.bus_error_window_s + 1e-9]
+    if old:
+        history = history[old[-1] :]
+    down = health.link_down
+    if down is not None or health.link_faults > st.link_faults_seen:
+        where = down or "a link fault, already reopened"
+        code = TripCode.SEND_FAILURE if where.startswith("send") else TripCode.RECEIVE_FAILURE
+        out[code] = f"CAN link down ({where}): reopening with backoff" if down else where
+    return replace(
+        st,
+        bus_off_seen=ce.bus_off,
+        link_faults_seen=health.link_faults,
+        bus_error_history=history,
+    )
 
 
 def _encoder_plausibility(
@@ -617,6 +675,15 @@ def _motion_following(
             f"from {u:.3f} mA for {now - since:.2f} s (tolerance {tolerance:.3f} deg/s)"
         )
     return replace(st, motion_since_s=since)
+
+
+def _stop_hold(traffic: PlcTraffic, now: float, hold_s: float) -> str | None:
+    """Why the gateway is held out of AUTO and MANUAL: a STOP or e-stop seen in a PLC frame
+    within ``hold_s`` of ``now`` (s), or None."""
+    for what, rx in (("STOP", traffic.last_stop_rx_s), ("e-stop", traffic.last_estop_rx_s)):
+        if rx is not None and now - rx < hold_s:
+            return f"PLC {what} {now - rx:.3f} s ago (stop_hold_s {hold_s:g} s): held in STOP"
+    return None
 
 
 # Causes that can only be judged once every device has been heard from.
@@ -747,10 +814,14 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
         fire(Trigger.READY, EventKind.TRANSITION, TripCode.NONE, "all devices present and healthy")
 
     # Mode requests, edge-triggered; AUTO/MANUAL need a STOP first after start-up or reset.
-    # A STOP in any frame since the last tick wins over a later frame's AUTO or MANUAL.
-    mode = plc.mode if plc is not None else None
+    # The mode is the receiver's confirmed one (agreed by safety.plc_confirm_frames frames in
+    # sequence), never a single frame's. A STOP in any frame since the last tick wins over a
+    # later frame's AUTO or MANUAL, and a STOP or e-stop within stop_hold_s holds.
+    confirmed = traffic.confirmed
+    mode = confirmed.mode if confirmed is not None else None
     if traffic.stop_frames > stop_seen:
         mode = PlcMode.STOP
+    hold = _stop_hold(traffic, now, lim.cfg.stop_hold_s)
     armed = st.armed and state not in (State.INIT, State.TRIPPED, State.ESTOP)
     entered_standby = state == State.STANDBY and st.state != State.STANDBY
     if entered_standby:
@@ -759,6 +830,8 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
         if mode == PlcMode.STOP:
             armed = True
             fire(Trigger.REQ_STOP, EventKind.TRANSITION, TripCode.NONE, "PLC requests STOP")
+        elif hold is not None:  # never entered while held; left if ever in it
+            fire(Trigger.REQ_STOP, EventKind.TRANSITION, TripCode.NONE, hold)
         elif (
             (mode != st.last_mode or state == State.STANDBY)
             and armed
@@ -769,7 +842,7 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
             fire(trig, EventKind.TRANSITION, TripCode.NONE, f"PLC requests {mode.name}")
 
     # The set-point never exceeds what the load cell may measure.
-    setpoint = plc.setpoint_t_h if plc is not None else None
+    setpoint = confirmed.setpoint_t_h if confirmed is not None else None
     if setpoint is not None and setpoint > lim.cfg.loadcell_max_t_h:
         alarms |= Alarm.SETPOINT_CLAMPED
         alarm_details[Alarm.SETPOINT_CLAMPED] = (
@@ -828,6 +901,6 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
         events=tuple(events),
         alarms=alarms,
         setpoint_t_h=setpoint,
-        manual_current_ma=plc.manual_current_ma if plc is not None else None,
+        manual_current_ma=confirmed.manual_current_ma if confirmed is not None else None,
         reset_pending=reset_until is not None,
     )

@@ -11,8 +11,19 @@ raised and when cleared, judged in AUTO only:
 - ``ADAPTATION_PINNED``: the Smith predictor's delay or gain estimate has sat at its range
   limit for ``pinned_s`` (the plant is outside what the adaptation can follow).
 
-Alarms, not trips, unless ``supervisor.trip`` is set: then any of them trips
-``CONTROL_PERFORMANCE``. :func:`step` is pure.
+Beyond the alarm bits, ``supervisor.action`` (:attr:`SupervisorConfig.effective_action`):
+
+- ``alarm``: nothing more;
+- ``fallback`` (the default): OSCILLATION or ADAPTATION_PINNED latches ``fallback``: the
+  controller reads the time-based delay line (with its data-driven delay estimate) whatever the
+  belt speed says, with the primary's gains scaled by the conservative factor (see
+  :meth:`gateway.control.smith.SmithParams.from_config`). It is latched until the gateway
+  leaves AUTO (the operator's STOP, or any trip): then the state restarts and the next AUTO
+  starts with the distance-based line and the nominal gains. TRACKING_ERROR stays an alarm.
+- ``trip`` (or the old ``supervisor.trip: true``): any of the three trips
+  ``CONTROL_PERFORMANCE``.
+
+:func:`step` is pure.
 """
 
 from __future__ import annotations
@@ -20,10 +31,14 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
+from gateway.config import SupervisorAction
 from gateway.safety import NO_ALARM, Alarm
 
 if TYPE_CHECKING:
     from gateway.config import SupervisorConfig
+
+#: The alarms that latch the ``fallback`` action.
+FALLBACK_ALARMS = Alarm.OSCILLATION | Alarm.ADAPTATION_PINNED
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,6 +77,7 @@ class SupervisorState:
         crossings: times (s) of sign changes that ended a half-cycle above the amplitude.
         pinned_since_s: since when an estimate has sat at its limit, or None.
         alarms: the alarm bits raised.
+        fallback: the ``fallback`` action is latched (time-based line, conservative gains).
     """
 
     error_since_s: float | None = None
@@ -70,6 +86,7 @@ class SupervisorState:
     crossings: tuple[float, ...] = ()
     pinned_since_s: float | None = None
     alarms: Alarm = NO_ALARM
+    fallback: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,7 +106,8 @@ def _at_limit(value: float, lo: float, hi: float, fraction: float) -> bool:
 def step(
     st: SupervisorState, inp: SupervisorInputs, cfg: SupervisorConfig
 ) -> tuple[SupervisorState, Alarm, tuple[SupervisorChange, ...]]:
-    """Advance one tick: ``(state, alarm bits, changes)``."""
+    """Advance one tick: ``(state, alarm bits, changes)``; ``state.fallback`` is the latched
+    fallback action (cleared only by leaving AUTO)."""
     now = inp.time_s
     if not inp.auto:
         st = SupervisorState(alarms=st.alarms)
@@ -160,10 +178,32 @@ def step(
             crossings=crossings,
             pinned_since_s=pinned_since,
         )
+    engage = (
+        inp.auto
+        and not st.fallback
+        and cfg.effective_action is SupervisorAction.FALLBACK
+        and bool(active & FALLBACK_ALARMS)
+    )
     changes: list[SupervisorChange] = []
     for bit in (Alarm.TRACKING_ERROR, Alarm.OSCILLATION, Alarm.ADAPTATION_PINNED):
         if bit & active and not bit & st.alarms:
-            changes.append(SupervisorChange(bit, True, details[bit]))
+            detail = details[bit]
+            if engage and bit & FALLBACK_ALARMS:
+                detail += (
+                    "; action: time-based delay line and conservative gains, latched until "
+                    "AUTO is left"
+                )
+                engage = False
+                st = replace(st, fallback=True)
+            changes.append(SupervisorChange(bit, True, detail))
         elif bit & st.alarms and not bit & active:
             changes.append(SupervisorChange(bit, False, f"{bit.name} cleared"))
+    if engage:  # raised before the action was in force: latch it now, with its own event
+        bit = next(b for b in (Alarm.OSCILLATION, Alarm.ADAPTATION_PINNED) if b & active)
+        st = replace(st, fallback=True)
+        changes.append(
+            SupervisorChange(
+                bit, True, f"{bit.name}: action: time-based delay line and conservative gains"
+            )
+        )
     return replace(st, alarms=active), active, tuple(changes)

@@ -33,6 +33,7 @@ from drivers.heartbeat import Heartbeat, NmtState
 from drivers.loadcell import LoadCellReading
 from drivers.plc import PlcCommand, PlcMode
 from drivers.valve import ValveCommand
+from gateway.can_errors import CAN_ERR_BUSOFF, CAN_ERR_RESTARTED, error_frame
 from gateway.cli.main import main
 from gateway.cosim import CoSim, cosim, spy_valve_commands
 from gateway.daemon import TickReport
@@ -581,19 +582,20 @@ CASES: dict[str, Case] = {
         0.02,
         faults=(CommandInjection(T_FAULT, T_CLEAR, kind="foreign", current_ma=0.0),),
     ),
-    "bus_error": Case(
+    "bus_error": Case(  # the controller goes bus-off, restarts (restart-ms) before the reset
         TripCode.BUS_ERROR,
         PERIOD,
         actions=(
             (
                 T_FAULT,
                 _send_at(
-                    lambda cs: can.Message(
-                        is_error_frame=True,
-                        arbitration_id=0x20000004,
-                        data=bytes(8),
-                        timestamp=cs.clock.now_ns() * 1e-9,
-                    )
+                    lambda cs: error_frame(CAN_ERR_BUSOFF, timestamp=cs.clock.now_ns() * 1e-9)
+                ),
+            ),
+            (
+                T_CLEAR,
+                _send_at(
+                    lambda cs: error_frame(CAN_ERR_RESTARTED, timestamp=cs.clock.now_ns() * 1e-9)
                 ),
             ),
         ),
@@ -791,7 +793,9 @@ def test_estop_held_under_forged_frames_is_one_event() -> None:
 
 def test_forged_auto_never_overrides_a_stop() -> None:
     """The panel requests STOP; forged AUTO frames (valid CRC, the next counter) follow each
-    real frame: the gateway leaves AUTO within one PLC period and never commands again."""
+    real frame from the same instant: from the fault onset the gateway never enters AUTO or
+    MANUAL again, it leaves AUTO in the tick that reads the panel's first STOP frame, never
+    commands after it, and trips FOREIGN_PLC within one PLC period + one tick."""
     actions: list[tuple[float, Action]] = [
         (T_STOP, lambda c, b: c.panel.set_mode(PlcMode.STOP)),
         (T_AUTO, lambda c, b: c.panel.set_mode(PlcMode.AUTO)),
@@ -800,10 +804,144 @@ def test_forged_auto_never_overrides_a_stop() -> None:
     run = scenario(
         make_cfg(), actions=actions, standard=False, setup=_forge_after_plc(PlcMode.AUTO)
     )
-    after = [r for r in run.reports if r.time_s >= T_FAULT + 0.1 + PERIOD]
-    assert after and all(r.state not in (State.AUTO, State.MANUAL) for r in after)
-    assert all(c.current_ma == 0.0 for _, c in run.commands_between(T_FAULT + 0.1 + PERIOD, 1e9))
-    assert any(e.code == TripCode.FOREIGN_PLC for e in run.events if e.kind == EventKind.TRIP)
+    entered = [
+        e
+        for e in run.events
+        if e.time_s >= T_FAULT and e.kind == "transition" and e.to_state in COMMANDING_STATES
+    ]
+    assert not entered, entered
+    # Before the panel's first STOP frame the real PLC still asks AUTO: the only frames that
+    # ask it from the onset on are the forged ones.
+    stop = next(
+        t
+        for t, n, r in run.frames
+        if n == "plc" and t >= T_FAULT and isinstance(r, PlcCommand) and r.mode == PlcMode.STOP
+    )
+    assert stop - T_FAULT <= 0.1 + 1e-6
+    after = [r for r in run.reports if r.time_s >= stop]
+    assert after and all(r.state not in COMMANDING_STATES for r in after)
+    assert all(c.current_ma == 0.0 for _, c in run.commands_between(stop + PERIOD, 1e9))
+    trip = next(
+        e for e in run.events if e.kind == EventKind.TRIP and e.code == TripCode.FOREIGN_PLC
+    )
+    assert trip.time_s - T_FAULT <= 0.1 + PERIOD + 1e-6
+
+
+COMMANDING_STATES = {State.AUTO, State.MANUAL}
+ISSUE_PERIOD_S = 1.1
+"""The issue's attack: one forged frame every 1.1 s (every 11th real PLC frame)."""
+
+
+def _forge_mode_every(
+    every: int, start_s: float, mode: PlcMode = PlcMode.MANUAL, current_ma: float = 10.0
+) -> Callable[[CoSim, can.BusABC], None]:
+    """From ``start_s`` every ``every``-th real PLC frame is followed, 1 ms later, by one
+    forged frame: ``mode`` at ``current_ma``, a correct CRC and the real counter + 1."""
+
+    def setup(cs: CoSim, injector: can.BusABC) -> None:
+        stream = _stream(cs, "plc")
+        make = stream.make
+        codec = cs.gateway.codecs.plc_command
+        seen = [0]
+
+        def with_forgery(t: float) -> list[can.Message]:
+            frames = make(t)
+            if t < start_s or not frames:
+                return frames
+            seen[0] += 1
+            if (seen[0] - 1) % every:
+                return frames
+            real = codec.decode(frames[0])
+            assert isinstance(real, PlcCommand)
+            counter = (real.counter + 1) % 16
+            fake = PlcCommand(t + 0.001, mode, real.setpoint_t_h, current_ma, False, False, counter)
+            return [*frames, codec.encode(fake)]
+
+        stream.make = with_forgery
+
+    return setup
+
+
+def _issue_attack(changes: dict[str, Any] | None = None) -> Run:
+    """The panel holds STOP (STANDBY); from T_FAULT for 60 s the issue's forged MANUAL at
+    10 mA every 1.1 s; the operator presses reset every 0.5 s, so that every forged frame
+    that can meets an armed gateway (not only the first)."""
+    resets: list[tuple[float, Action]] = [
+        (T_FAULT + 0.5 * k, lambda c, b: c.panel.request_fault_reset()) for k in range(1, 120)
+    ]
+    return scenario(
+        make_cfg(changes),
+        actions=[(T_STOP, lambda c, b: c.panel.set_mode(PlcMode.STOP)), *resets],
+        standard=False,
+        end_s=T_FAULT + 60.0,
+        setup=_forge_mode_every(round(ISSUE_PERIOD_S / 0.1), T_FAULT),
+    )
+
+
+def _forged_frames(run: Run) -> list[float]:
+    """Times of the forged frames: the PLC frames asking MANUAL."""
+    return [
+        t
+        for t, n, r in run.frames
+        if n == "plc" and isinstance(r, PlcCommand) and r.mode == PlcMode.MANUAL
+    ]
+
+
+def test_forged_mode_change_once_a_second_never_leaves_stop() -> None:
+    """Issue 18's attack: 0 ticks out of STOP, no current, and every forged frame that meets
+    the gateway in STANDBY trips FOREIGN_PLC within one PLC period + one tick."""
+    run = _issue_attack()
+    assert run.state_at(T_FAULT - 0.1) == State.STANDBY
+    forged = _forged_frames(run)
+    assert len(forged) >= 54  # 60 s at 1.1 s
+    assert not [r for r in run.reports if r.state in COMMANDING_STATES]
+    assert all(c.current_ma == 0.0 and not c.enable for _, c in run.sent)
+    trips = [
+        e.time_s for e in run.events if e.kind == EventKind.TRIP and e.code == TripCode.FOREIGN_PLC
+    ]
+    met = 0
+    for f in forged:
+        if next(r for r in reversed(run.reports) if r.time_s < f).state != State.STANDBY:
+            continue
+        met += 1
+        trip = next(t for t in trips if t >= f)
+        assert trip - f <= 0.1 + PERIOD + 1e-6, f"forged frame at {f:.3f} s: trip {trip:.3f} s"
+    assert met >= 50  # the resets re-armed the gateway for nearly every one
+
+
+def test_forged_mode_change_baseline_one_frame_decides() -> None:
+    """The same attack with one frame deciding (plc_confirm_frames 1, no hold): the gateway
+    enters MANUAL on every forged frame until the real PLC's next frame trips it; the test
+    above can therefore fail."""
+    run = _issue_attack({"safety.plc_confirm_frames": 1, "safety.stop_hold_s": 0.0})
+    entries = [e for e in run.events if e.kind == "transition" and e.to_state == State.MANUAL]
+    assert len(entries) >= 50
+    assert any(c.current_ma > 0.0 for _, c in run.sent)
+
+
+def test_real_mode_changes_from_the_panel_act_within_half_a_second() -> None:
+    """Confirmation costs (N - 1) PLC periods: the panel's changes, requested at several
+    phases to its frames, still act within 0.5 s (expected <= 0.1 + 0.2 + one tick); a STOP
+    within one PLC period + one tick."""
+    plan: list[tuple[float, PlcMode, State]] = [
+        (3.0, PlcMode.AUTO, State.AUTO),
+        (6.013, PlcMode.MANUAL, State.MANUAL),
+        (9.05, PlcMode.AUTO, State.AUTO),
+        (12.099, PlcMode.STOP, State.STANDBY),
+        (14.031, PlcMode.MANUAL, State.MANUAL),
+        (17.077, PlcMode.STOP, State.STANDBY),
+    ]
+    actions: list[tuple[float, Action]] = [(T_STOP, lambda c, b: c.panel.set_mode(PlcMode.STOP))]
+    actions += [(t, lambda c, b, m=m: c.panel.set_mode(m)) for t, m, _ in plan]  # type: ignore[misc]
+    run = scenario(make_cfg(), actions=actions, standard=False, end_s=19.0)
+    n = SHIPPED.safety.plc_confirm_frames
+    for t, mode, state in plan:
+        hit = run.first_state_after(t, {state})
+        assert hit is not None, mode
+        latency = hit.time_s - t
+        bound = 0.1 + PERIOD if mode == PlcMode.STOP else 0.1 + (n - 1) * 0.1 + PERIOD
+        assert latency <= min(bound, 0.5) + 1e-6, f"{mode.name} at {t} s: {latency:.3f} s"
+        assert run.state_at(t - 0.05) != state  # it was a change
 
 
 def test_setpoint_above_loadcell_max_is_clamped_with_alarm() -> None:
@@ -815,7 +953,10 @@ def test_setpoint_above_loadcell_max_is_clamped_with_alarm() -> None:
         (10.0, lambda c, b: c.panel.set_setpoint(12000.0)),
     ]
     run = scenario(cfg, actions=actions, standard=False, end_s=16.0)
-    late = [r for r in run.reports if r.time_s > 10.2]
+    # a set-point step beyond plc_confirm_setpoint_step_t_h acts once confirmed: the next
+    # frame + (plc_confirm_frames - 1) PLC periods + one tick
+    confirm_s = 0.1 + (cfg.safety.plc_confirm_frames - 1) * 0.1 + PERIOD
+    late = [r for r in run.reports if r.time_s > 10.0 + confirm_s]
     assert all(r.setpoint_t_h <= limit for r in run.reports)
     assert all(r.alarms & Alarm.SETPOINT_CLAMPED for r in late)
     alarms = [e for e in run.events if e.kind == EventKind.ALARM]
@@ -935,7 +1076,8 @@ def test_supervisor_alarms_when_the_belt_delay_leaves_the_adaptation_range() -> 
     )
     raised = [e for e in run.events if e.kind == EventKind.ALARM]
     assert Alarm.ADAPTATION_PINNED in {e.alarm for e in raised}
-    assert "delay estimate" in raised[0].detail
+    pinned = next(e for e in raised if e.alarm == Alarm.ADAPTATION_PINNED)
+    assert "delay estimate" in pinned.detail
     assert not [e for e in run.events if e.kind == EventKind.TRIP]
     assert run.reports[-1].state == State.AUTO and run.reports[-1].alarms & Alarm.ADAPTATION_PINNED
 

@@ -14,7 +14,7 @@ from drivers.loadcell import LoadCellReading
 from drivers.plc import PlcCommand, PlcMode
 from drivers.valve import ValveStatus
 from gateway.config import GatewayConfig
-from gateway.inputs import BusHealth, Slot, Snapshot
+from gateway.inputs import BusHealth, PlcTraffic, Slot, Snapshot
 from gateway.safety import (
     COMMANDING,
     TRANSITIONS,
@@ -51,6 +51,10 @@ class World:
         self.health = BusHealth()
         self.silent: set[str] = set()
         self.encoder_invalid = 0
+        self.confirmed: PlcCommand | None = None
+        """The receiver's confirmed command, if it differs from the latest frame's."""
+        self.traffic: dict[str, Any] = {}
+        """Further PlcTraffic fields (takeovers, last_stop_rx_s, ...)."""
 
     def snapshot(self) -> Snapshot:
         t = self.now
@@ -65,6 +69,7 @@ class World:
                 invalid=Invalid(t, 0x190, "DLC 3, expected 8"),
                 invalid_streak=self.encoder_invalid,
             )
+        command = PlcCommand(t, self.mode, 2000.0, 0.0, self.reset, self.estop)
         hbs = {
             n: slot(f"hb.{n}", Heartbeat(t, NODE_IDS[n], NmtState.OPERATIONAL))
             for n in ("encoder", "loadcell", "valve", "plc")
@@ -77,12 +82,14 @@ class World:
                 "valve",
                 ValveStatus(t, True, self.valve_enabled, self.valve_fault, self.valve_current),
             ),
-            plc=slot(
-                "plc",
-                PlcCommand(t, self.mode, 2000.0, 0.0, self.reset, self.estop),
-            ),
+            plc=slot("plc", command),
             heartbeats=hbs,
             health=self.health,
+            # the receiver's confirmation has agreed on the command (gateway.plc_confirm)
+            plc_traffic=PlcTraffic(
+                confirmed=self.confirmed or (None if "plc" in self.silent else command),
+                **self.traffic,
+            ),
         )
 
 
@@ -387,3 +394,61 @@ def test_frozen_encoder_bound_holds_at_every_phase(dither: bool) -> None:
     assert max(late) <= 1e-9, f"{sum(x > 1e-9 for x in late)} of 40 late by up to {max(late):.4f} s"
     # Early by at most the time the boom needs to cross the dead band, plus a frame and a tick.
     assert min(late) > -(s.encoder_frozen_deadband_deg / 0.22 + 0.01 + 0.02 + 0.03)
+
+
+# -- the PLC command: confirmed, held, taken over (gateway.plc_confirm) ---------------------
+
+
+def test_mode_set_point_and_current_come_from_the_confirmed_command() -> None:
+    """The latest frame says MANUAL at 10 mA (one forged frame); the confirmed command is
+    still STOP: the gateway stays in STANDBY, and acts on the confirmed values."""
+    r = Runner()
+    assert r.tick().state == State.STANDBY
+    r.tick()  # STOP: armed
+    r.world.mode = PlcMode.MANUAL
+    r.world.confirmed = PlcCommand(r.world.now, PlcMode.STOP, 1500.0, 0.0)
+    for _ in range(10):
+        out = r.tick()
+        assert out.state == State.STANDBY and not out.commanding
+        assert out.setpoint_t_h == 1500.0 and out.manual_current_ma == 0.0
+    r.world.confirmed = PlcCommand(r.world.now, PlcMode.MANUAL, 1500.0, 2.0)
+    out = r.tick()
+    assert out.state == State.MANUAL and out.manual_current_ma == 2.0
+
+
+def test_stop_or_estop_within_stop_hold_holds() -> None:
+    r = Runner()
+    hold = LIM.cfg.stop_hold_s
+    assert r.tick().state == State.STANDBY
+    r.tick()
+    r.world.mode = PlcMode.AUTO
+    stop_at = r.world.now  # the last STOP frame
+    r.world.traffic = {"last_stop_rx_s": stop_at}
+    while r.world.now + 0.02 < stop_at + hold - 1e-9:
+        out = r.tick()
+        assert out.state == State.STANDBY, f"left STOP {r.world.now - stop_at:.3f} s after it"
+        assert any("held in STOP" in e.detail for e in out.events) or not out.events
+    assert r.tick().state == State.AUTO  # the hold is over
+    # an e-stop frame within the hold (here longer than estop_release_s) holds too
+    cfg = GatewayConfig.model_validate({"safety": {"stop_hold_s": 1.0}})
+    r2 = Runner(Limits.from_config(cfg))
+    assert r2.tick().state == State.STANDBY
+    r2.tick()
+    r2.world.mode = PlcMode.AUTO
+    r2.world.traffic = {"last_estop_rx_s": r2.world.now - 0.5}
+    out = r2.tick()
+    assert out.state == State.STANDBY and TripCode.EMERGENCY_STOP not in r2.state.latched_codes
+    r2.world.now += 0.5
+    assert r2.tick().state == State.AUTO
+
+
+def test_counter_takeover_trips_foreign_plc_at_once() -> None:
+    r = Runner()
+    r.to_auto()
+    r.world.traffic = {"takeovers": 1, "last_takeover": "counter 5 repeated with different data"}
+    out = r.tick()
+    assert out.state == State.TRIPPED and out.trip_code == TripCode.FOREIGN_PLC
+    trip = [e for e in out.events if e.code == TripCode.FOREIGN_PLC]
+    assert trip and "takeover" in trip[0].detail and "repeated" in trip[0].detail
+    out = r.tick()  # counted once: no second event, still latched
+    assert out.state == State.TRIPPED and not [e for e in out.events if e.kind == "trip"]

@@ -39,6 +39,8 @@ def run(args: argparse.Namespace) -> int:
     )
     if cfg is None:
         return EXIT_BAD_INPUT
+    import can
+
     from drivers.bus import open_bus
     from drivers.codecs import build_codecs
     from gateway.daemon import Gateway, TickReport
@@ -110,8 +112,22 @@ def run(args: argparse.Namespace) -> int:
             if end is not None and time.monotonic() >= end:
                 stop.set()
 
+        def reopen() -> can.BusABC:  # after a link fault (gateway.buslink), with backoff
+            return open_bus(
+                cfg.bus,
+                interface=args.interface,
+                channel=args.channel,
+                can_filters=codecs.filters(),
+            )
+
         gateway = Gateway(
-            cfg, bus, codecs=codecs, recorder=recorder, on_tick=on_tick, stop_event=stop
+            cfg,
+            bus,
+            codecs=codecs,
+            recorder=recorder,
+            on_tick=on_tick,
+            stop_event=stop,
+            reopen=reopen,
         )
 
         def on_signal(signum: int, frame: FrameType | None) -> None:

@@ -91,6 +91,8 @@ class ReclaimInputs:
         manual_current_ma: signed manual current, mA (MANUAL only).
         belt_speed_m_s: belt speed reported by the belt scale, m/s; None if missing, stale
             or invalid (the predictor's distance-based delay line falls back).
+        belt_load_kg_m: belt load in the same frame, kg/m (None if missing).
+        conservative: the supervisor's fallback action (time-based line, conservative gains).
     """
 
     mode: Mode
@@ -100,6 +102,8 @@ class ReclaimInputs:
     speed_deg_s: float
     manual_current_ma: float = 0.0
     belt_speed_m_s: float | None = None
+    belt_load_kg_m: float | None = None
+    conservative: bool = False
 
 
 @dataclass(frozen=True)
@@ -175,6 +179,8 @@ class ReclaimController:
                     hold=seq.hold,
                     integrate=restart == 0,
                     belt_speed_m_s=inp.belt_speed_m_s,
+                    belt_load_kg_m=inp.belt_load_kg_m,
+                    conservative=inp.conservative,
                 ),
             )
             if restart > 0:
@@ -200,6 +206,8 @@ class ReclaimController:
                     auto=False,
                     manual_current_ma=abs(manual),
                     belt_speed_m_s=inp.belt_speed_m_s,
+                    belt_load_kg_m=inp.belt_load_kg_m,
+                    conservative=inp.conservative,
                 ),
             )
             direction = seq_state.direction if manual == 0.0 else (1 if manual > 0 else -1)

@@ -38,6 +38,18 @@ Distance-based delay (``belt_length_m`` > 0)
     ``belt_speed_fallback`` is raised (an alarm); the position then advances at the speed the
     delay estimate implies. The line is a ring buffer: O(1) per tick either way.
 
+Belt-speed plausibility (``belt_check``, :mod:`gateway.control.beltcheck`)
+    Within its range the speed is judged too: it may not change faster than the belt can
+    accelerate, it must agree with the frame's own rate / load, and the delay it implies must
+    agree with the delay the data show (the delay the line is read at plus the regression's
+    residual). A failure latches the time-based fallback (``belt_speed_fallback``, with the
+    failing check in ``belt_speed_fault``) until ``hold_s`` of plausible data.
+
+Conservative mode (``SmithInputs.conservative``; the supervisor's ``fallback`` action)
+    The time-based line is read whatever the speed says, and the primary's gains are scaled by
+    ``conservative_factor`` (the design's delay error over the one the fallback may meet, see
+    :meth:`SmithParams.from_config`).
+
 which is ``u = K_o(r - (y_meas - yhat_delayed + yhat_undelayed))`` for ``F = 1`` (classic
 Smith predictor). With ``predictor = "filtered_smith"`` (Normey-Rico et al.)
 ``F`` is the first-order low-pass ``1/(1 + Tr s)``, ``Tr = prediction_filter_s``, discretised
@@ -62,9 +74,11 @@ speed: ``current_ma >= 0``; the sequencer applies the sign.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from gateway.control import beltcheck
+from gateway.control.beltcheck import BeltCheckParams, BeltCheckState, BeltSpeedFault
 from gateway.control.model import (
     BeltTrack,
     DelayLineState,
@@ -74,7 +88,7 @@ from gateway.control.model import (
     delay_line_init,
     delay_line_step,
 )
-from gateway.control.pid import Pid, PidInputs, PidOutputs, PidParams, PidState
+from gateway.control.pid import Pid, PidGains, PidInputs, PidOutputs, PidParams, PidState
 from gateway.errors import ControlError
 
 if TYPE_CHECKING:
@@ -100,6 +114,11 @@ DELAY_STEP_FRACTION = 0.05
 DELAY_RLS_INIT = (0.0, 0.0, 0.01, 0.0, 1.0)
 #: A reported belt speed above this multiple of the nominal one is implausible.
 BELT_SPEED_MAX_FACTOR = 4.0
+#: A fallback latched by these checks restarts the time-based line (an acceleration fault is a
+#: jump: the history before it is kept): a frame fault at the nominal delay (the speed has been
+#: lying for a while, so the belt age computed from it is wrong too), a delay fault at the
+#: delay the data show (the evidence that latched it).
+RESET_DELAY_FAULTS = (BeltSpeedFault.FRAME, BeltSpeedFault.DELAY)
 
 
 def _adapt_delay(
@@ -151,6 +170,9 @@ class SmithParams:
             line only); the nominal belt speed is ``belt_length_m / delay.delay_s``.
         belt_speed_min_m_s: slowest plausible belt speed, m/s; the line holds
             ``belt_length_m / belt_speed_min_m_s`` (plus the adaptation range).
+        belt_check: the belt-speed plausibility checks (None = range check only).
+        conservative_factor: the primary's gains are scaled by this in conservative mode
+            (dimensionless, 0 < f <= 1).
     """
 
     pid: PidParams
@@ -164,6 +186,8 @@ class SmithParams:
     delay_adaptation_range_s: float = 0.0
     belt_length_m: float = 0.0
     belt_speed_min_m_s: float = 1.0
+    belt_check: BeltCheckParams | None = None
+    conservative_factor: float = 1.0
 
     def __post_init__(self) -> None:
         if self.predictor not in (SMITH, FILTERED_SMITH):
@@ -176,6 +200,8 @@ class SmithParams:
             raise ControlError("boom model and PID must share the loop period")
         if not math.isclose(self.delay.period_s, self.pid.period_s, rel_tol=1e-9):
             raise ControlError("delay line and PID must share the loop period")
+        if not 0.0 < self.conservative_factor <= 1.0:
+            raise ControlError("conservative_factor must be in (0, 1]")
         if not (self.belt_length_m >= 0.0 and math.isfinite(self.belt_length_m)):
             raise ControlError("belt_length_m must be finite and >= 0")
         if self.belt_length_m > 0.0:
@@ -200,6 +226,8 @@ class SmithParams:
         delay_adaptation_range_s: float = 0.0,
         belt_length_m: float = 0.0,
         belt_speed_min_m_s: float = 1.0,
+        belt_check: BeltCheckParams | None = None,
+        conservative_factor: float = 1.0,
     ) -> SmithParams:
         """Discretise ``nominal`` at ``pid.period_s``; ``delay_s`` (s) defaults to the nominal."""
         rate = 1.0 / pid.period_s
@@ -215,11 +243,36 @@ class SmithParams:
             delay_adaptation_range_s=delay_adaptation_range_s,
             belt_length_m=belt_length_m,
             belt_speed_min_m_s=belt_speed_min_m_s,
+            belt_check=belt_check,
+            conservative_factor=conservative_factor,
         )
 
     @staticmethod
     def from_config(cfg: GatewayConfig) -> SmithParams:
-        """Parameters from ``cfg.plant``, ``cfg.controller`` and ``cfg.loop``."""
+        """Parameters from ``cfg.plant``, ``cfg.controller``, ``cfg.safety`` and ``cfg.loop``.
+
+        The conservative factor is ``design_delay_mismatch_s / delay_adaptation_range_s``
+        (at most 1): the primary was designed (Eq 18, ``max|T Delta| <= design_margin``) for
+        delay errors up to ``design_delay_mismatch_s``; at low frequency ``|Delta| ~ w dT``
+        and ``|T|`` rolls off above a bandwidth proportional to the loop gain, so gains
+        scaled by ``f`` keep the same bound for delay errors up to ``dT / f``: the whole
+        range the delay estimate may sit in (shipped: 0.39 / 2 = 0.195).
+        """
+        c = cfg.controller
+        length = float(cfg.plant.delay_s * cfg.plant.belt_speed_m_s)
+        span = float(c.delay_adaptation_range_s)
+        mismatch = float(c.design_delay_mismatch_s)
+        factor = min(1.0, mismatch / span) if span > 0.0 and mismatch > 0.0 else 1.0
+        check = BeltCheckParams(
+            period_s=1.0 / float(cfg.loop.rate_hz),
+            belt_length_m=length,
+            accel_max_m_s2=float(cfg.plant.belt_accel_max_m_s2),
+            window_s=float(cfg.safety.loadcell_stale_s),
+            delay_tolerance_rel=float(c.belt_delay_tolerance_rel),
+            delay_mismatch_s=float(c.belt_delay_mismatch_s),
+            rate_tolerance_rel=float(c.belt_rate_tolerance_rel),
+            hold_s=float(c.belt_speed_hold_s),
+        )
         return SmithParams.build(
             NominalModel.from_config(cfg),
             PidParams.from_config(cfg),
@@ -228,8 +281,23 @@ class SmithParams:
             measurement_lag_s=float(cfg.plant.measurement_lag_s),
             gain_adaptation_s=float(cfg.controller.gain_adaptation_s),
             delay_adaptation_range_s=float(cfg.controller.delay_adaptation_range_s),
-            belt_length_m=float(cfg.plant.delay_s * cfg.plant.belt_speed_m_s),
+            belt_length_m=length,
             belt_speed_min_m_s=float(cfg.plant.belt_speed_min_m_s),
+            belt_check=check if check.enabled else None,
+            conservative_factor=factor,
+        )
+
+    @property
+    def conservative_pid(self) -> PidParams:
+        """The primary with its gains scaled by ``conservative_factor`` (same filter)."""
+        g, f = self.pid.gains, self.conservative_factor
+        return self.pid.with_gains(
+            PidGains(
+                kp_ma_per_t_h=g.kp_ma_per_t_h * f,
+                ki_ma_per_t_h_s=g.ki_ma_per_t_h_s * f,
+                kd_ma_s_per_t_h=g.kd_ma_s_per_t_h * f,
+                derivative_filter_s=g.derivative_filter_s,
+            )
         )
 
     @property
@@ -295,6 +363,7 @@ class SmithState:
     delay_estimate_s: float | None = None
     delay_rls: tuple[float, ...] = DELAY_RLS_INIT
     belt_length_estimate_m: float | None = None
+    belt_check: BeltCheckState = field(default_factory=BeltCheckState)
 
 
 @dataclass(frozen=True)
@@ -312,6 +381,10 @@ class SmithInputs:
         integrate: False suspends integration (conditional integration, see PidInputs).
         belt_speed_m_s: belt speed reported with the load-cell reading, m/s; None when it
             is missing, stale or flagged faulty (the distance-based line falls back).
+        belt_load_kg_m: belt load reported in the same frame, kg/m (None: not reported);
+            the belt-speed check compares the speed with rate / (3.6 load).
+        conservative: read the time-based line whatever the speed, with the primary's gains
+            scaled by ``conservative_factor`` (the supervisor's fallback action).
     """
 
     setpoint_t_h: float
@@ -323,6 +396,8 @@ class SmithInputs:
     hold: bool = False
     integrate: bool = True
     belt_speed_m_s: float | None = None
+    belt_load_kg_m: float | None = None
+    conservative: bool = False
 
 
 @dataclass(frozen=True)
@@ -335,7 +410,8 @@ class SmithOutputs:
     (filtered) prediction error and ``feedback_t_h`` what the PID sees, all in t/h.
     ``delay_s`` is the delay the delayed prediction was read at (s; distance-based: the age
     of the material now at the scale); ``belt_speed_fallback`` is True when a distance-based
-    line had to fall back to the time-based one (no valid belt speed: an alarm).
+    line had to fall back to the time-based one (no valid belt speed: an alarm), and
+    ``belt_speed_fault`` names the plausibility check that latched it ("" if none did).
     """
 
     current_ma: float
@@ -348,6 +424,7 @@ class SmithOutputs:
     pid: PidOutputs
     delay_s: float = math.nan
     belt_speed_fallback: bool = False
+    belt_speed_fault: str = ""
 
 
 @dataclass(frozen=True, eq=False)
@@ -402,30 +479,83 @@ class SmithPredictor:
         gain = p.nominal.output_gain(inputs.angle_deg)
         y0 = gain * abs(omega_hat)  # nominal-gain prediction; the delay line stores it
         delay_s = p.delay.delay_s if state.delay_estimate_s is None else state.delay_estimate_s
+        rls = state.delay_rls
+        length = state.belt_length_estimate_m
+        fallback = False
+        check_state = state.belt_check
+        speed = inputs.belt_speed_m_s
+        fault = BeltSpeedFault.NONE
+        restart = False
+        if p.belt_check is not None and length is not None:
+            # The delay the data show: the delay the line was read at + the residual. The
+            # delay the speed implies: on the distance line, the age it read (the reported
+            # speeds' history) rescaled from the trimmed to the configured belt length; on
+            # the time-based line, belt length / speed.
+            implied = None
+            if not state.belt_check.fallback and state.delay_estimate_s is not None:
+                implied = state.delay_estimate_s * p.belt_length_m / length
+            check_state, verdict = beltcheck.step(
+                check_state,
+                beltcheck.BeltCheckInputs(
+                    speed_m_s=speed,
+                    rate_t_h=inputs.measured_rate_t_h,
+                    load_kg_m=inputs.belt_load_kg_m,
+                    data_delay_s=delay_s + rls[1],
+                    implied_delay_s=implied,
+                ),
+                p.belt_check,
+            )
+            fault = verdict.latched_fault
+            if not verdict.use_speed:
+                speed = None
+            if (
+                verdict.fault in RESET_DELAY_FAULTS
+                and state.belt_check.fault is BeltSpeedFault.NONE
+            ):
+                # The speed's recent history was a lie: so is the belt's age computed from it.
+                # The time-based line restarts (see RESET_DELAY_FAULTS), with a fresh residual.
+                if verdict.fault is BeltSpeedFault.DELAY:
+                    longest = p.longest_delay.delay_s - p.pid.period_s
+                    delay_s = min(max(delay_s + rls[1], 0.0), longest)
+                else:
+                    delay_s = p.delay.delay_s
+                rls = (rls[0], 0.0, *rls[2:])
+                restart = True
         spec = (
             p.delay
-            if state.delay_estimate_s is None
+            if state.delay_estimate_s is None and delay_s == p.delay.delay_s
             else DelaySpec.from_seconds(delay_s, p.pid.period_s)
         )
         delay_state, y0_line = delay_line_step(spec, state.delay, y0)
-        length = state.belt_length_estimate_m
-        fallback = False
+        if inputs.conservative:
+            speed = None
         if length is not None and delay_state.track is not None:
             y0_line, delay_s, fallback = self._distance_read(
-                delay_state, y0_line, delay_s, length, inputs.belt_speed_m_s
+                delay_state, y0_line, delay_s, length, speed
             )
+            if inputs.conservative and fault is BeltSpeedFault.NONE:
+                # The supervisor chose the time-based line; the speed itself may be fine.
+                fallback = inputs.belt_speed_m_s is None
         b = p.lag_pole
-        y0_d = b * state.delayed_lagged_t_h + (1.0 - b) * y0_line
+        lagged = state.delayed_lagged_t_h
         g = state.gain_estimate
-        rls = state.delay_rls
+        if restart and min(y0_line, lagged) >= GAIN_ADAPT_MIN_FRACTION * max(
+            inputs.setpoint_t_h, 1.0
+        ):
+            # Bumpless: the gain estimate had absorbed the lie's v_now / v_cut scaling of the
+            # distance read; hand the delayed prediction g y_d over unchanged to the new read.
+            lo, hi = GAIN_ADAPT_LIMITS
+            ratio = y0_line / lagged
+            g = min(hi, max(lo, g / ratio))
+            lagged *= ratio
+        y0_d = b * lagged + (1.0 - b) * y0_line
         if p.delay_adaptation_range_s > 0.0:
-            slope = (y0_d - state.delayed_lagged_t_h) / p.pid.period_s
+            slope = (y0_d - lagged) / p.pid.period_s
             if abs(slope) >= DELAY_EXCITATION_FRACTION * max(inputs.setpoint_t_h, 1.0):
                 rls, beta = _adapt_delay(
                     rls, inputs.measured_rate_t_h - g * y0_d, g * y0_d, g * slope
                 )
                 move = DELAY_STEP_FRACTION * beta
-                speed = inputs.belt_speed_m_s
                 if length is not None and not fallback and speed is not None:
                     # Distance-based: trim the belt length by the delay error times the speed.
                     lo_m, hi_m = p.belt_length_range_m
@@ -450,7 +580,8 @@ class SmithPredictor:
         a = p.filter_pole
         err = a * state.prediction_error_t_h + (1.0 - a) * raw_error
         y_fb = yhat_u + err
-        pid_state, pid_out = Pid(p.pid).step(
+        pid_params = p.conservative_pid if inputs.conservative else p.pid
+        pid_state, pid_out = Pid(pid_params).step(
             state.pid,
             PidInputs(
                 setpoint_t_h=inputs.setpoint_t_h,
@@ -475,6 +606,7 @@ class SmithPredictor:
             ),
             delay_rls=rls,
             belt_length_estimate_m=length,
+            belt_check=check_state,
         )
         out = SmithOutputs(
             current_ma=u,
@@ -487,6 +619,7 @@ class SmithPredictor:
             pid=pid_out,
             delay_s=delay_s,
             belt_speed_fallback=fallback,
+            belt_speed_fault=str(fault),
         )
         return new_state, out
 

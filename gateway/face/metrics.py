@@ -10,6 +10,13 @@
   each source's last frame is, and whether it is fresher than ``face.stale_after_s``.
   A value whose source is stale is **absent** from the scrape, not frozen at its last value.
 * ``reclaimer_face_frames_total``, ``..._invalid_frames_total``, ``..._unknown_frames_total``.
+* the bus as the face's own socket sees it (no id filter, error frames on):
+  ``reclaimer_bus_error_frames_total{class}`` (:mod:`gateway.can_errors`),
+  ``reclaimer_bus_controller_state`` (0 active .. 3 bus-off), ``reclaimer_bus_tec`` /
+  ``reclaimer_bus_rec``, ``reclaimer_bus_bits_total{id}`` and
+  ``reclaimer_bus_worst_case_bits_total{id}`` (``rate()`` gives bit/s per id,
+  :mod:`gateway.busload`), ``reclaimer_bus_frames_total{id}``, and
+  ``reclaimer_bus_load_ratio{stuffing}`` since the previous scrape.
 """
 
 from __future__ import annotations
@@ -26,7 +33,9 @@ from prometheus_client.core import (
 )
 from prometheus_client.registry import Collector
 
-from gateway.face.model import _READING_TYPES, FaceState, Kind, Quality, VarSpec
+from gateway.busload import EXTENDED_KEY, LoadTotals, rates
+from gateway.can_errors import COUNTED_CLASSES, COUNTED_CTRL
+from gateway.face.model import _READING_TYPES, FaceState, Kind, Quality, VarSpec, View
 
 PREFIX = "reclaimer"
 
@@ -38,6 +47,8 @@ class FaceCollector(Collector):
     def __init__(self, state: FaceState, specs: Sequence[VarSpec]) -> None:
         self.state = state
         self.specs = list(specs)
+        self.bitrate_bit_s = state.cfg.bus.bitrate_bit_s
+        self._load_before: LoadTotals | None = None
 
     def describe(self) -> Iterator[Metric]:
         """Nothing up front: the registry then calls :meth:`collect` to learn the names."""
@@ -116,6 +127,72 @@ class FaceCollector(Collector):
         unknown = CounterMetricFamily(f"{PREFIX}_face_unknown_frames", "frames with unknown ids")
         unknown.add_metric([], float(view.unknown))
         yield unknown
+        yield from self._bus(view)
+
+    def _bus(self, view: View) -> Iterator[Metric]:
+        """The CAN controller's error frames and the bus load, as the face's socket sees them."""
+        ce = view.can_errors
+        errors = CounterMetricFamily(
+            f"{PREFIX}_bus_error_frames",
+            "CAN error frames by class (linux/can/error.h), as the face's socket received them",
+            labels=["class"],
+        )
+        for name, _ in (*COUNTED_CLASSES, *COUNTED_CTRL):
+            errors.add_metric([name], float(getattr(ce, name)))
+        yield errors
+        state = GaugeMetricFamily(
+            f"{PREFIX}_bus_controller_state",
+            "CAN controller state by its error frames (0 error-active, 1 warning, "
+            "2 error-passive, 3 bus-off)",
+        )
+        state.add_metric([], float(int(ce.state)))
+        yield state
+        info = GaugeMetricFamily(
+            f"{PREFIX}_bus_controller_state_info", "CAN controller state (by name)", labels=["name"]
+        )
+        info.add_metric([ce.state.name], 1.0)
+        yield info
+        for key, value, text in (
+            ("tec", ce.tec, "transmit error counter, by the latest error frame carrying it"),
+            ("rec", ce.rec, "receive error counter, by the latest error frame carrying it"),
+        ):
+            g = GaugeMetricFamily(f"{PREFIX}_bus_{key}", text)
+            if value is not None:
+                g.add_metric([], float(value))
+            yield g
+        load = view.load
+        bits = CounterMetricFamily(
+            f"{PREFIX}_bus_bits",
+            "bits on the wire per CAN id, with each frame's own stuff bits (rate() = bit/s)",
+            labels=["id"],
+        )
+        worst = CounterMetricFamily(
+            f"{PREFIX}_bus_worst_case_bits",
+            "bits on the wire per CAN id with worst-case stuffing (rate() = bit/s)",
+            labels=["id"],
+        )
+        frames = CounterMetricFamily(
+            f"{PREFIX}_bus_frames", "frames on the wire per CAN id", labels=["id"]
+        )
+        for can_key, n, b, w in load.by_id:
+            label = f"0x{can_key & 0x1FFFFFFF:03x}" + ("x" if can_key & EXTENDED_KEY else "")
+            bits.add_metric([label], float(b))
+            worst.add_metric([label], float(w))
+            frames.add_metric([label], float(n))
+        yield bits
+        yield worst
+        yield frames
+        ratio = GaugeMetricFamily(
+            f"{PREFIX}_bus_load_ratio",
+            "bus load since the previous scrape: stuffed bits/s over bus.bitrate_bit_s",
+            labels=["stuffing"],
+        )
+        previous, self._load_before = self._load_before, load
+        if previous is not None and load.time_s > previous.time_s:
+            r = rates(previous, load, float(self.bitrate_bit_s))
+            ratio.add_metric(["frame"], r.load)
+            ratio.add_metric(["worst_case"], r.worst_load)
+        yield ratio
 
 
 def _le(bound_ms: float) -> str:

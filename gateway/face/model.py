@@ -42,6 +42,9 @@ from drivers.heartbeat import Heartbeat, NmtState
 from drivers.loadcell import LoadCellReading
 from drivers.plc import GatewayStatus, GatewayStatus2, PlcCommand, PlcMode
 from drivers.valve import ValveCommand, ValveStatus
+from gateway import can_errors
+from gateway.busload import LoadCounter, LoadTotals
+from gateway.can_errors import CanErrorCounts
 from gateway.config import GatewayConfig
 from gateway.errors import DriverError
 from gateway.safety import State, TripCode
@@ -263,7 +266,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             lambda r: r.alarms,
             "alarm bits: 0 recording degraded, 1 recorder overflow, 2 receive overflow, "
             "3 loop overrun, 4 send failure, 5 PLC lost, 6 set-point clamped, 7 tracking error, "
-            "8 oscillation, 9 adaptation pinned, 10 belt-speed fallback",
+            "8 oscillation, 9 adaptation pinned, 10 belt-speed fallback, "
+            "11 CAN controller error-passive or bus-off",
         ),
         u(
             "gateway",
@@ -655,6 +659,10 @@ class View:
     frames: int
     unknown: int
     invalid: int
+    can_errors: CanErrorCounts = field(default_factory=CanErrorCounts)
+    """The error frames the face's own socket received (the same controller's reports)."""
+    load: LoadTotals = field(default_factory=LoadTotals)
+    """Bits of every frame the face received (it has no id filter: the whole bus)."""
 
 
 @dataclass
@@ -676,9 +684,11 @@ class FaceState:
     frames: int = 0
     unknown: int = 0
     invalid: int = 0
+    can_errors: CanErrorCounts = field(default_factory=CanErrorCounts)
 
     def __post_init__(self) -> None:
         self._lock = threading.Lock()
+        self.load = LoadCounter()
         self._event_cv = threading.Condition(self._lock)
         self._events_seen = 0
         rate = self.cfg.loop.rate_hz * 1.5
@@ -703,6 +713,13 @@ class FaceState:
         """One frame from the bus. Never raises on its content."""
         now = self.clock()
         wall = self.wall_clock()
+        if msg.is_error_frame:
+            frame = can_errors.decode_message(msg)
+            with self._lock:
+                self.frames += 1
+                self.can_errors = can_errors.fold(self.can_errors, frame)
+            return
+        self.load.add(msg)
         device, reading = self.codecs.decode(msg)
         name: str = device.value
         if name == "gateway_status" and isinstance(reading, GatewayStatus2):
@@ -817,6 +834,8 @@ class FaceState:
                 self.frames,
                 self.unknown,
                 self.invalid,
+                self.can_errors,
+                self.load.totals(now),
             )
 
     def events_since(self, seen: int) -> tuple[int, list[FaceEvent]]:

@@ -225,6 +225,37 @@ def format_info(info: RecordingInfo) -> str:
             # a recording from before this counter existed has no such field
             + (f" reordered={r['reordered']}" if "reordered" in r else "")
         )
+        if "can_state" in r:  # recordings from before the CAN error counters have none
+            tec = "" if r["can_tec"] < 0 else f" tec={r['can_tec']} rec={r['can_rec']}"
+            lines.append(
+                f"can:       state={r['can_state']}{tec} bus_off={r['can_bus_off']} "
+                f"restarted={r['can_restarted']} error_passive="
+                f"{r['can_rx_passive'] + r['can_tx_passive']} warning="
+                f"{r['can_rx_warning'] + r['can_tx_warning']} protocol={r['can_protocol']} "
+                f"no_ack={r['can_no_ack']} transceiver={r['can_transceiver']} "
+                f"tx_timeout={r['can_tx_timeout']} lost_arbitration={r['can_lost_arbitration']} "
+                f"ctrl_overflow={r['can_rx_overflow'] + r['can_tx_overflow']} "
+                f"bus_errors={r['can_bus_errors']}"
+                + (f" last={r['can_last']!r}" if r["can_last"] else "")
+            )
+            lines.append(
+                f"link:      faults={r['link_faults']} reopens={r['reopens']} "
+                + (f"DOWN: {r['link_down']}" if r["link_down"] else "up")
+            )
+            ids = ", ".join(
+                f"0x{i & 0x1FFFFFFF:x}{'x' if i & 0x80000000 else ''}={b:.0f}"
+                for i, b in zip(r["load_ids"], r["load_id_bits_s"], strict=False)
+            )
+            lines.append(
+                f"bus load:  {r['load_bits_s']:.0f} bit/s ({100 * r['load']:.1f} %), worst-case "
+                f"stuffing {r['load_worst_bits_s']:.0f} bit/s ({100 * r['load_worst']:.1f} %) "
+                f"over the last {r['load_window_s']:.1f} s; per id (bit/s): {ids or '-'}"
+            )
+        if "plc_takeovers" in r:  # recordings from before these counters have none
+            lines.append(
+                f"plc:       e2e_errors={r['plc_e2e_errors']} takeovers={r['plc_takeovers']} "
+                f"confirm_restarts={r['plc_confirm_restarts']}"
+            )
     rec = info.metadata.get("reclaimer_gateway.recovery")
     if rec:
         lines.append(

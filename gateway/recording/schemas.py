@@ -89,8 +89,56 @@ RECEIVE_HEALTH_SCHEMA: Final = MessageSchema(
         Field("error_frames", "uint64", "CAN error frames, total"),
         Field("receive_buffer_bytes", "int64", "SO_RCVBUF granted by the kernel, -1 unknown [B]"),
         Field("reordered", "uint64", "readings stamped before their slot's, not applied, total"),
+        *(
+            Field(f"can_{name}", "uint64", f"CAN error frames: {text}, total")
+            for name, text in (
+                ("tx_timeout", "TX timeout (CAN_ERR_TX_TIMEOUT)"),
+                ("lost_arbitration", "lost arbitration (CAN_ERR_LOSTARB)"),
+                ("protocol", "protocol violation (CAN_ERR_PROT)"),
+                ("transceiver", "transceiver (CAN_ERR_TRX)"),
+                ("no_ack", "no ACK (CAN_ERR_ACK)"),
+                ("bus_off", "bus-off (CAN_ERR_BUSOFF)"),
+                ("bus_error", "bus error (CAN_ERR_BUSERROR)"),
+                ("restarted", "controller restarted (CAN_ERR_RESTARTED)"),
+                ("rx_overflow", "controller RX overflow (CAN_ERR_CRTL_RX_OVERFLOW)"),
+                ("tx_overflow", "controller TX overflow (CAN_ERR_CRTL_TX_OVERFLOW)"),
+                ("rx_warning", "RX error warning (CAN_ERR_CRTL_RX_WARNING)"),
+                ("tx_warning", "TX error warning (CAN_ERR_CRTL_TX_WARNING)"),
+                ("rx_passive", "RX error-passive (CAN_ERR_CRTL_RX_PASSIVE)"),
+                ("tx_passive", "TX error-passive (CAN_ERR_CRTL_TX_PASSIVE)"),
+                ("back_to_active", "back to error-active (CAN_ERR_CRTL_ACTIVE)"),
+                ("bus_errors", "of a bus-error class (the rate safety.bus_errors_trip judges)"),
+            )
+        ),
+        Field("can_state", "string", "CAN controller state: ACTIVE, WARNING, PASSIVE, BUS_OFF"),
+        Field("can_tec", "int32", "latest TX error counter an error frame carried, -1 unknown"),
+        Field("can_rec", "int32", "latest RX error counter an error frame carried, -1 unknown"),
+        Field("can_last", "string", "the latest error frame, decoded"),
+        Field("link_down", "string", "why the link is down while being reopened, '' when up"),
+        Field("link_faults", "uint64", "link faults (ENETDOWN, ENOBUFS, ENODEV), total"),
+        Field("reopens", "uint64", "times the bus was reopened after a link fault, total"),
+        Field("load_window_s", "float64", "interval of the load figures below [s]"),
+        Field("load_bits_s", "float64", "bus load, frames received + sent, stuffed [bit/s]"),
+        Field("load_worst_bits_s", "float64", "the same with worst-case stuffing [bit/s]"),
+        Field("load", "float64", "load_bits_s over bus.bitrate_bit_s [1]"),
+        Field("load_worst", "float64", "load_worst_bits_s over bus.bitrate_bit_s [1]"),
+        Field("load_ids", "uint32[]", "CAN ids of the per-id loads (29-bit ids + 0x80000000)"),
+        Field("load_id_bits_s", "float64[]", "bus load per id, stuffed [bit/s]"),
+        Field("load_id_worst_bits_s", "float64[]", "bus load per id, worst-case stuffing [bit/s]"),
+        Field("load_bits_total", "uint64", "bits counted on the bus, total"),
+        Field("plc_e2e_errors", "uint64", "PLC command frames failing the E2E check, total"),
+        Field(
+            "plc_takeovers", "uint64", "PLC frames showing a second sender took the counter over"
+        ),
+        Field(
+            "plc_confirm_restarts",
+            "uint64",
+            "PLC requests abandoned before N agreeing frames confirmed them, total",
+        ),
     ],
-    doc="The receive path's counters, recorded when one changes (at most 1 Hz) and at stop.",
+    doc="The receive path's counters, CAN controller errors, link state, bus load and the "
+    "PLC command's E2E, takeover and confirmation counters, "
+    "recorded at most at 1 Hz while they change and at stop.",
 )
 
 

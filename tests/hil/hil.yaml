@@ -14,6 +14,8 @@ bus:                          # the CAN bus the gateway and its devices share
   fd: false                   # CAN FD mode
   data_bitrate_bit_s: null    # CAN FD data-phase bit rate, bit/s (only with fd: true)
   receive_buffer_bytes: 1048576  # SO_RCVBUF requested on the raw socket, bytes (socketcan)
+  reopen_backoff_initial_s: 0.1  # after a link fault (ENETDOWN, ENOBUFS) reopen after this wait, s (doubled per failed attempt; the trip stays latched)
+  reopen_backoff_max_s: 5.0   # longest wait between reopen attempts, s
 
 nodes:                        # CANopen node ids, 1..127; COB-ID = function code + node id
   gateway_id: 1               # this gateway
@@ -92,6 +94,8 @@ safety:                       # interlocks; every trip latches until a reset onc
   overrun_streak_ticks: 100   # hil: a TCG guest stalls whole processes for seconds; timing is benchmarked, not tested here
   invalid_frames_trip: 3      # consecutive invalid encoder or load-cell frames that trip
   send_failure_streak_ticks: 5  # consecutive ticks whose valve command could not be sent that trip
+  bus_errors_trip: 50         # CAN bus-error frames (protocol, no ACK, transceiver, TX timeout) within bus_error_window_s that trip; fewer are counted
+  bus_error_window_s: 1.0     # window of the bus-error rate, s
 
 recording:                    # MCAP flight recorder
   enabled: true               # record every frame and tick

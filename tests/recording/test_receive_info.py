@@ -13,9 +13,39 @@ from tests.recording.test_roundtrip import _message_record, _topic_record
 #: /gateway/receive as recorded before the ``reordered`` counter existed
 OLD_RECEIVE_HEALTH_SCHEMA = MessageSchema(
     RECEIVE_HEALTH_SCHEMA.name,
-    [f for f in RECEIVE_HEALTH_SCHEMA.fields if f.name != "reordered"],
+    [
+        f
+        for f in RECEIVE_HEALTH_SCHEMA.fields
+        if f.name != "reordered" and f.name.split("_")[0] not in ("can", "link", "load", "reopens", "plc")
+    ],
     RECEIVE_HEALTH_SCHEMA.doc,
 )
+#: what the CAN error, link and bus-load fields hold in the test recording
+CAN_VALUES: dict[str, object] = {
+    **{f.name: 0 for f in RECEIVE_HEALTH_SCHEMA.fields if f.type == "uint64"},
+    "can_bus_off": 1,
+    "can_restarted": 1,
+    "can_tx_passive": 2,
+    "can_protocol": 7,
+    "can_state": "ACTIVE",
+    "can_tec": 0,
+    "can_rec": 0,
+    "can_last": "restarted",
+    "link_down": "",
+    "link_faults": 1,
+    "reopens": 1,
+    "load_window_s": 1.0,
+    "load_bits_s": 125000.0,
+    "load_worst_bits_s": 135000.0,
+    "load": 0.25,
+    "load_worst": 0.27,
+    "load_ids": [0x190, 0x80000123],
+    "load_id_bits_s": [100000.0, 25000.0],
+    "load_id_worst_bits_s": [108000.0, 27000.0],
+    "plc_e2e_errors": 5,
+    "plc_takeovers": 2,
+    "plc_confirm_restarts": 3,
+}
 
 
 @pytest.mark.parametrize("schema", [RECEIVE_HEALTH_SCHEMA, OLD_RECEIVE_HEALTH_SCHEMA])
@@ -37,6 +67,7 @@ def test_log_info_shows_kernel_drops_backlog_and_rcvbuf(
         "receive_buffer_bytes": 425984,
         "reordered": 4,
     }
+    values = {**CAN_VALUES, **values}
     values = {k: v for k, v in values.items() if k in schema.field_names}
     sink = new_sink(settings, clocks, None)
     sink.open()
@@ -54,3 +85,10 @@ def test_log_info_shows_kernel_drops_backlog_and_rcvbuf(
     assert "startup_backlog=555" in out and "late=3" in out and "foreign_commands=1" in out
     assert "rcvbuf=425984 B" in out
     assert ("reordered=4" in out) == ("reordered" in schema.field_names)
+    if "can_state" in schema.field_names:
+        assert "can:       state=ACTIVE tec=0 rec=0 bus_off=1 restarted=1 error_passive=2" in out
+        assert "protocol=7" in out and "link:      faults=1 reopens=1 up" in out
+        assert "bus load:  125000 bit/s (25.0 %)" in out and "0x190=100000, 0x123x=25000" in out
+        assert "plc:       e2e_errors=5 takeovers=2 confirm_restarts=3" in out
+    else:
+        assert "can:" not in out and "plc:" not in out
