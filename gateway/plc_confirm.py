@@ -23,6 +23,11 @@ the **confirmed** command only:
   once: stopping is never delayed;
 - a change within the small steps is taken at once (a PLC ramping its set-point in small
   steps is followed frame by frame).
+- the fault-reset bit is confirmed the same way: the confirmed command carries it only once
+  ``safety.plc_confirm_frames`` consecutive in-sequence, E2E-valid frames over the same span
+  carried it (a PLC holds it while the button is pressed; the simulated and command-line
+  panels hold it for 0.5 s), so one forged frame cannot clear a trip either. Its release is
+  taken at once.
 
 A **counter taken over** is a second sender, reported by :func:`on_frame` as a reason: after a
 frame accepted as in sequence (counter ``a``), a CRC-valid frame with the same counter ``a``
@@ -93,6 +98,8 @@ class ConfirmState:
         since_rx_s: receive time of the candidate's first frame, s (loop clock).
         accepted: (counter, data) of the last frame accepted as in sequence, or None.
         restarts: candidates abandoned (an E2E error, a gap, a disagreeing frame), cumulative.
+        reset_frames: consecutive in-sequence, E2E-valid frames carrying the fault-reset bit.
+        reset_since_rx_s: receive time of the first of them, s (loop clock).
     """
 
     confirmed: PlcCommand | None = None
@@ -101,6 +108,8 @@ class ConfirmState:
     since_rx_s: float = 0.0
     accepted: tuple[int, bytes] | None = None
     restarts: int = 0
+    reset_frames: int = 0
+    reset_since_rx_s: float = 0.0
 
 
 def agrees(a: PlcCommand, b: PlcCommand, policy: ConfirmPolicy) -> bool:
@@ -147,7 +156,7 @@ def _restart(st: ConfirmState) -> ConfirmState:
     return replace(st, candidate=None, frames=0, restarts=st.restarts + 1)
 
 
-def on_frame(
+def _mode_step(
     st: ConfirmState,
     policy: ConfirmPolicy,
     command: PlcCommand | None,
@@ -157,19 +166,7 @@ def on_frame(
     e2e_error: bool,
     reordered: bool = False,
 ) -> tuple[ConfirmState, str | None]:
-    """One frame on the PLC command id; returns the new state and, if the frame shows that
-    a second sender took the counter over, why. Pure.
-
-    Args:
-        st: the state before the frame.
-        policy: how to confirm.
-        command: the decoded command, or None for a frame that failed its CRC or length.
-        data: the frame's data bytes.
-        rx_s: its receive time (kernel stamp on the loop clock), s.
-        e2e_error: the frame failed the E2E check (CRC, length, repeated or skipped counter).
-        reordered: the frame was stamped before the one last accepted (read out of order;
-            the receiver does not check its counter): it confirms nothing.
-    """
+    """:func:`on_frame` for the mode, set-point and manual current (the reset bit aside)."""
     if command is None:
         return _restart(st), None
     stop = command.mode == PlcMode.STOP
@@ -194,3 +191,49 @@ def on_frame(
     if st.frames >= policy.frames and rx_s - st.since_rx_s >= policy.min_span_s - 1e-9:
         st = replace(st, confirmed=command, candidate=None, frames=0)
     return st, None
+
+
+def on_frame(
+    st: ConfirmState,
+    policy: ConfirmPolicy,
+    command: PlcCommand | None,
+    data: bytes,
+    rx_s: float,
+    *,
+    e2e_error: bool,
+    reordered: bool = False,
+) -> tuple[ConfirmState, str | None]:
+    """One frame on the PLC command id; returns the new state and, if the frame shows that
+    a second sender took the counter over, why. Pure.
+
+    Args:
+        st: the state before the frame.
+        policy: how to confirm.
+        command: the decoded command, or None for a frame that failed its CRC or length.
+        data: the frame's data bytes.
+        rx_s: its receive time (kernel stamp on the loop clock), s.
+        e2e_error: the frame failed the E2E check (CRC, length, repeated or skipped counter).
+        reordered: the frame was stamped before the one last accepted (read out of order;
+            the receiver does not check its counter): it confirms nothing.
+    """
+    new, reason = _mode_step(
+        st, policy, command, data, rx_s, e2e_error=e2e_error, reordered=reordered
+    )
+    frames, since = st.reset_frames, st.reset_since_rx_s
+    if command is None or e2e_error:
+        frames = 0
+    elif not reordered:  # a frame read out of order confirms nothing and breaks nothing
+        consecutive = (
+            st.accepted is not None and (command.counter - st.accepted[0]) % COUNTER_MODULO == 1
+        )
+        if not command.fault_reset:
+            frames = 0
+        elif frames > 0 and consecutive:
+            frames += 1
+        else:
+            frames, since = 1, rx_s
+    held = frames >= policy.frames and rx_s - since >= policy.min_span_s - 1e-9
+    confirmed = new.confirmed
+    if confirmed is not None and confirmed.fault_reset != held:
+        confirmed = replace(confirmed, fault_reset=held)
+    return replace(new, confirmed=confirmed, reset_frames=frames, reset_since_rx_s=since), reason

@@ -728,7 +728,10 @@ def step(st: SafetyState, inp: SafetyInputs, lim: Limits) -> tuple[SafetyState, 
 
     plc = inp.snapshot.plc.value
     traffic = inp.snapshot.plc_traffic
-    reset_bit = bool(plc.fault_reset) if plc is not None else False
+    # The fault-reset bit too is the confirmed one (held over safety.plc_confirm_frames frames):
+    # one forged frame cannot clear a trip.
+    confirmed_reset = traffic.confirmed is not None and traffic.confirmed.fault_reset
+    reset_bit = plc is not None and confirmed_reset
     pressed = inp.reset_request or (reset_bit and not st.last_reset_bit)
     reset_until = now + RESET_WINDOW_S if pressed else st.reset_until_s
     if reset_until is not None and now > reset_until:

@@ -231,3 +231,42 @@ def test_receiver_confirms_a_real_mode_change_in_three_frames(codecs: Codecs) ->
         assert t.confirmed.mode == (PlcMode.AUTO if k == 3 else PlcMode.STOP)
     assert t.confirmed.setpoint_t_h == pytest.approx(2500.0, abs=1.0)
     assert t.takeovers == 0 and t.e2e_errors == 0
+
+
+def reset_cmd(counter: int, reset: bool = True) -> PlcCommand:
+    return PlcCommand(0.0, PlcMode.STOP, 2000.0, 0.0, reset, False, counter % 16)
+
+
+def test_the_fault_reset_bit_needs_the_same_confirmation() -> None:
+    st, _ = feed(ConfirmState(), [(reset_cmd(0, False), 0.0, False)])
+    # one frame with the bit (a forged one, in sequence and E2E-valid) resets nothing
+    st, _ = feed(st, [(reset_cmd(1), 0.1, False)])
+    assert st.confirmed is not None and not st.confirmed.fault_reset
+    st, _ = feed(st, [(reset_cmd(2, False), 0.2, False)])
+    assert not st.confirmed.fault_reset and st.reset_frames == 0
+    # three consecutive frames over >= 2/15 s confirm it; its release is taken at once
+    st, _ = feed(st, [(reset_cmd(3), 0.3, False), (reset_cmd(4), 0.4, False)])
+    assert not st.confirmed.fault_reset
+    st, _ = feed(st, [(reset_cmd(5), 0.5, False)])
+    assert st.confirmed.fault_reset
+    st, _ = feed(st, [(reset_cmd(6, False), 0.6, False)])
+    assert not st.confirmed.fault_reset
+
+
+def test_a_burst_or_an_e2e_error_does_not_confirm_a_reset() -> None:
+    st, _ = feed(ConfirmState(), [(reset_cmd(0, False), 0.0, False)])
+    # three frames within 20 ms: shorter than the span, a real frame would fall inside
+    st, _ = feed(st, [(reset_cmd(k), 0.1 + 0.01 * k, False) for k in (1, 2, 3)])
+    assert not st.confirmed.fault_reset
+    st, _ = feed(st, [(reset_cmd(4, False), 0.3, False)])
+    st, _ = feed(
+        st,
+        [(reset_cmd(5), 0.4, False), (None, 0.45, True), (reset_cmd(6), 0.5, False)],
+    )
+    assert not st.confirmed.fault_reset and st.reset_frames == 1
+    # one frame decides with plc_confirm_frames 1 (the old behaviour)
+    one = ConfirmPolicy(frames=1, min_span_s=0.0)
+    st1, _ = feed(
+        ConfirmState(), [(reset_cmd(0, False), 0.0, False), (reset_cmd(1), 0.1, False)], one
+    )
+    assert st1.confirmed is not None and st1.confirmed.fault_reset

@@ -38,6 +38,9 @@ from gateway.sim.faults import BusFlood, CommandInjection, FaultSchedule, Heartb
 if TYPE_CHECKING:  # the plant (numpy) only for annotations: `panel` imports SimPanel from here
     from gateway.sim.plant import SimulatedReclaimer
 
+RESET_HOLD_FRAMES = 5
+"""Command frames the simulated panel holds FaultReset in per reset request (0.5 s at 10 Hz)."""
+
 _PANEL_MODES = {
     PanelMode.STOP: PlcMode.STOP,
     PanelMode.AUTO: PlcMode.AUTO,
@@ -59,7 +62,7 @@ class SimPanel:
         self.emergency_stop = False
         self.counter = 0
         """E2E alive counter of the next command frame (0..15)."""
-        self._fault_reset_pending = False
+        self._fault_reset_frames = 0
         self._schedule = list(cfg.setpoint_schedule)
 
     def set_mode(self, mode: PlcMode) -> None:
@@ -79,15 +82,18 @@ class SimPanel:
         self.emergency_stop = active
 
     def request_fault_reset(self) -> None:
-        """Send FaultReset in the next command frame (once)."""
-        self._fault_reset_pending = True
+        """Send FaultReset in the next :data:`RESET_HOLD_FRAMES` command frames: a button held
+        for 0.5 s at 10 Hz, as the gateway confirms the bit over ``safety.plc_confirm_frames``
+        consecutive frames."""
+        self._fault_reset_frames = RESET_HOLD_FRAMES
 
     def command(self, t_s: float) -> PlcCommand:
-        """The command frame content at simulated time ``t_s`` (s); consumes a pending reset
-        and advances the E2E alive counter (one call per frame sent)."""
+        """The command frame content at simulated time ``t_s`` (s); counts a pending reset's
+        frames down and advances the E2E alive counter (one call per frame sent)."""
         while self._schedule and self._schedule[0][0] <= t_s:
             self.setpoint_t_h = self._schedule.pop(0)[1]
-        reset, self._fault_reset_pending = self._fault_reset_pending, False
+        reset = self._fault_reset_frames > 0
+        self._fault_reset_frames = max(0, self._fault_reset_frames - 1)
         counter, self.counter = self.counter, next_counter(self.counter)
         return PlcCommand(
             timestamp_s=t_s,

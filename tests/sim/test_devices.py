@@ -17,7 +17,7 @@ from drivers.loadcell import LoadCellReading
 from drivers.plc import PlcCommand, PlcMode
 from drivers.valve import ValveCommand, ValveStatus
 from gateway.sim.config import SimConfig
-from gateway.sim.devices import SimDevices
+from gateway.sim.devices import RESET_HOLD_FRAMES, SimDevices
 from gateway.sim.faults import (
     Bias,
     BusFlood,
@@ -232,7 +232,7 @@ def test_unencodable_fault_value_is_counted_not_sent(codecs: Codecs, bus_pair: B
     assert dev.counters.encode_errors == 20
 
 
-def test_panel_sends_the_schedule_and_a_single_reset(codecs: Codecs, bus_pair: Buses) -> None:
+def test_panel_sends_the_schedule_and_holds_a_reset(codecs: Codecs, bus_pair: Buses) -> None:
     sim_bus, gw_bus = bus_pair
     dev = make(codecs, panel={"setpoint_t_h": 1500.0, "setpoint_schedule": [(1.0, 2400.0)]})
     assert dev.panel is not None
@@ -243,7 +243,9 @@ def test_panel_sends_the_schedule_and_a_single_reset(codecs: Codecs, bus_pair: B
     assert all(isinstance(c, PlcCommand) and c.mode is PlcMode.AUTO for c in cmds)
     assert {c.setpoint_t_h for c in cmds if c.timestamp_s < 1.0} == {1500.0}
     assert {c.setpoint_t_h for c in cmds if c.timestamp_s >= 1.0} == {2400.0}
-    assert [c.timestamp_s for c in cmds if c.fault_reset] == [pytest.approx(0.6)]
+    # held for RESET_HOLD_FRAMES frames from the next one (the gateway confirms the bit)
+    held = [c.timestamp_s for c in cmds if c.fault_reset]
+    assert held == pytest.approx([0.6 + 0.1 * k for k in range(RESET_HOLD_FRAMES)])
 
 
 def test_device_layer_is_deterministic(codecs: Codecs) -> None:
