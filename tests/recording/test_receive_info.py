@@ -16,7 +16,8 @@ OLD_RECEIVE_HEALTH_SCHEMA = MessageSchema(
     [
         f
         for f in RECEIVE_HEALTH_SCHEMA.fields
-        if f.name != "reordered" and f.name.split("_")[0] not in ("can", "link", "load", "reopens", "plc")
+        if f.name != "reordered"
+        and f.name.split("_")[0] not in ("can", "link", "load", "reopens", "plc")
     ],
     RECEIVE_HEALTH_SCHEMA.doc,
 )
