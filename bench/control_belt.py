@@ -9,8 +9,10 @@ is 5 % longer than the model's (``sim.belt.delay_s = 1.05 plant.delay_s`` at the
 speed), so the belt-length trim has something to learn. Scenarios (homogeneous pile, boom from
 57 deg slewing towards the centre, no reversal within the run):
 
-* ``steps``: belt at 0.75x from 10 s, set-point 2000 -> 2500 t/h at 25 s, belt at 1.25x from
-  60 s, set-point 2500 -> 2000 t/h at 70 s (the delay moves 8.19 -> 10.9 -> 6.55 s), 100 s;
+* ``steps``: belt ramped to 0.75x over 10..14 s, set-point 2000 -> 2500 t/h at 25 s, belt
+  ramped to 1.25x over 60..66 s, set-point 2500 -> 2000 t/h at 70 s (the delay moves
+  8.19 -> 10.9 -> 6.55 s), 100 s; the ramps are ones a loaded belt can make (0.25 and
+  0.33 m/s^2), under the gateway's belt-acceleration plausibility check;
 * ``drift``: belt speed drifting +-25 % (sinusoid, 60 s period), the same set-point steps;
 * ``speed_lost``: as ``steps``, but the belt scale's speed is missing from 40 to 55 s
   (the distance-based line falls back to the time-based one with an alarm).
@@ -84,7 +86,10 @@ IAE_FROM_S = 10.0
 R0, R1 = 2000.0, 2500.0
 SP_STEPS = ((0.0, R0), (25.0, R0), (25.0, R1), (70.0, R1), (70.0, R0))
 SP_WINDOWS = ((25.0, 60.0, R1), (70.0, DURATION_S, R0))
-STEPS_PROFILE = ((10.0, 1.0), (10.0, 0.75), (60.0, 0.75), (60.0, 1.25))
+# Ramps a loaded belt can make (0.25 and 0.33 m/s^2 at the nominal 4 m/s, under the gateway's
+# plausibility limit ``plant.belt_accel_max_m_s2``): an instant step is physically impossible
+# and the gateway rejects it as a lie (issue 18).
+STEPS_PROFILE = ((10.0, 1.0), (14.0, 0.75), (60.0, 0.75), (66.0, 1.25))
 SPEED_LOST = (40.0, 55.0)
 DRIFT_PERIOD_S = 60.0
 CONTROLLERS = ("distance_sp", "time_sp", "pid", "pid_eq18")
