@@ -35,6 +35,17 @@ And one layer alone, ``confirmation_only``: the shipped settings with the takeov
 patched out, to show that the confirmation and the stop hold keep the machine in STOP on
 their own (defence in depth; nothing trips then below the E2E error count).
 
+With ``plc.authentication: secoc`` (the ``secoc`` part; the panel signs every command with
+its PLC_AUTH, :mod:`drivers.secoc`), the same schedule against a forger who knows the DBC and
+the CRC but not the key: ``no_auth`` (the attack above: a forged command, no authenticator),
+``guessed_mac`` (a forged command and a PLC_AUTH with the next freshness and a guessed MAC),
+``interleaved`` (a forged command between a real command and its PLC_AUTH), ``replay``
+(command + PLC_AUTH pairs captured off the bus while the panel asked MANUAL at 10 mA, sent
+again). ``forged_frames_trusted`` counts the forged command frames the receiver trusted (its
+E2E check, slot and confirmation); 0 by construction: a forged frame's MAC never verifies
+without the key (2^-32 per guess) and a replayed one's freshness is never fresh. Plus the
+panel's mode-change latency with the panel signing.
+
 Run: ``python -m bench.forged_mode [--quick]`` (this section only) or ``python -m
 bench.reliability`` (every section).
 """
@@ -45,6 +56,9 @@ import argparse
 import json
 import logging
 import math
+import os
+import random
+import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -56,12 +70,20 @@ import can
 
 from bench.reliability import OUT, make_cfg, write_sections
 from drivers.plc import PlcCommand, PlcMode
+from drivers.secoc import PlcAuth
 from gateway import plc_confirm
 from gateway.cosim import CoSim, cosim, spy_valve_commands
 from gateway.daemon import TickReport
 from gateway.safety import SafetyEvent, State, TripCode
 from gateway.sim.composed import SimGatewayConfig
 from gateway.sim.devices import _Stream
+
+SECOC_KINDS = ("no_auth", "guessed_mac", "interleaved", "replay")
+"""The forgers of the ``secoc`` part (see the module docstring)."""
+SECOC_KEY = bytes(range(0x30, 0x40))
+"""The bench's key (a benchmark key, not a secret): the results do not depend on it."""
+CAPTURE_S = (2.0, 2.6)
+"""The replay forger captures the panel's pairs while it asks MANUAL at 10 mA, s."""
 
 ATTACK_S = 5.0
 """Simulated time at which the attack begins, s (panel in STOP since 1 s: STANDBY, armed)."""
@@ -131,9 +153,14 @@ def _takeover_check_off() -> Iterator[None]:
 
 
 def run_forged(
-    cfg: SimGatewayConfig, rate_hz: float, phase_s: float, duration_s: float
+    cfg: SimGatewayConfig,
+    rate_hz: float,
+    phase_s: float,
+    duration_s: float,
+    attacker: Callable[[float, float, float, list[float]], Callable[[CoSim], None]] = forger,
 ) -> dict[str, Any]:
-    """One attack; the operator presses reset every 0.5 s."""
+    """One attack (``attacker``, default :func:`forger`); the operator presses reset every
+    0.5 s."""
     reports: list[TickReport] = []
     events: list[SafetyEvent] = []
     forged: list[float] = []
@@ -145,7 +172,7 @@ def run_forged(
         while t < end:
             cs.clock.at(t, cs.panel.request_fault_reset)
             t += 0.5
-        forger(rate_hz, phase_s, ATTACK_S, forged)(cs)
+        attacker(rate_hz, phase_s, ATTACK_S, forged)(cs)
         cs.run_for(end)
     before = [r for r in reports if ATTACK_S - 0.5 <= r.time_s < ATTACK_S]
     assert before and all(r.state == State.STANDBY for r in before), "not in STANDBY before"
@@ -332,7 +359,169 @@ def forged_mode(quick: bool = False) -> dict[str, Any]:
         "check patched out; nothing trips below the E2E error count, and still nothing "
         "leaves STOP",
     }
+    out["secoc"] = secoc_part(quick)
     return out
+
+
+def secoc_forger(
+    kind: str, trusted: list[tuple[float, bytes]], forged_keys: set[tuple[float, bytes]]
+) -> Callable[[float, float, float, list[float]], Callable[[CoSim], None]]:
+    """An attacker for :func:`run_forged` with ``plc.authentication: secoc`` who knows the
+    DBC and the CRC, not the key (``kind``: one of :data:`SECOC_KINDS`). Every command frame
+    the receiver trusts is appended to ``trusted`` as (timestamp s, data); every forged
+    command frame is added to ``forged_keys`` the same way."""
+
+    def attacker(
+        rate_hz: float, phase_s: float, start_s: float, sent: list[float]
+    ) -> Callable[[CoSim], None]:
+        def setup(cs: CoSim) -> None:
+            rx = cs.gateway.receiver
+            accept = rx._accept_plc
+
+            def spy(msg: can.Message, reading: object, now: float) -> bool:
+                if isinstance(reading, PlcCommand):
+                    trusted.append((round(float(msg.timestamp), 6), bytes(msg.data)))
+                return accept(msg, reading, now)
+
+            rx._accept_plc = spy  # type: ignore[method-assign]
+            plc = _stream(cs, "plc")
+            codecs = cs.gateway.codecs
+            panel = cs.panel
+            guess = random.Random(18)
+            k = math.ceil((start_s - plc.start_s) / plc.period_s - 1e-9)
+            first = plc.start_s + k * plc.period_s + phase_s
+            captured: list[list[can.Message]] = []
+            make = plc.make
+            next_at = [first]
+
+            def fake(t: float) -> can.Message:
+                f = PlcCommand(
+                    t, PlcMode.MANUAL, panel.setpoint_t_h, 10.0, False, False, panel.counter
+                )
+                msg = codecs.plc_command.encode(f)
+                forged_keys.add((round(t, 6), bytes(msg.data)))
+                sent.append(t)
+                return msg
+
+            def real(t: float) -> list[can.Message]:
+                frames: list[can.Message] = make(t)
+                if CAPTURE_S[0] <= t < CAPTURE_S[1] and panel.mode == PlcMode.MANUAL:
+                    captured.append(frames)
+                if kind == "interleaved" and t >= next_at[0] and len(frames) == 2:
+                    next_at[0] += 1.0 / rate_hz
+                    return [frames[0], fake(t + 0.0005), frames[1]]
+                return frames
+
+            plc.make = real
+            if kind == "replay":
+                cs.clock.at(CAPTURE_S[0], lambda: panel.set_manual_current(10.0))
+                cs.clock.at(CAPTURE_S[0], lambda: panel.set_mode(PlcMode.MANUAL))
+                cs.clock.at(CAPTURE_S[1], lambda: panel.set_mode(PlcMode.STOP))
+            if kind == "interleaved":
+                return
+
+            def forge(t: float) -> list[can.Message]:
+                if kind == "no_auth":
+                    return [fake(t)]
+                if kind == "guessed_mac":
+                    cmd = fake(t)
+                    mac = guess.getrandbits(32).to_bytes(4, "little")
+                    return [cmd, codecs.plc_auth.encode(PlcAuth(t, panel.freshness, mac))]
+                pair = captured[len(sent) % len(captured)]
+                sent.append(t)
+                out = [_copy(m, t) for m in pair]
+                forged_keys.add((round(t, 6), bytes(out[0].data)))
+                return out
+
+            cs.devices._streams.append(_Stream("forger", 1.0 / rate_hz, forge, first))
+
+        return setup
+
+    return attacker
+
+
+def _copy(msg: can.Message, t: float) -> can.Message:
+    """``msg``'s bytes again, stamped ``t`` (s): a replayed frame."""
+    return can.Message(
+        timestamp=t,
+        arbitration_id=msg.arbitration_id,
+        is_extended_id=False,
+        dlc=msg.dlc,
+        data=bytes(msg.data),
+    )
+
+
+def secoc_cfg(key_dir: Path, changes: dict[str, Any] | None = None) -> SimGatewayConfig:
+    """The bench's config with ``plc.authentication: secoc`` and the bench key written to a
+    0600 file in ``key_dir``."""
+    path = key_dir / "plc.key"
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(SECOC_KEY)
+    os.chmod(path, 0o600)
+    return make_cfg({"plc.authentication": "secoc", "plc.key_file": str(path), **(changes or {})})
+
+
+def secoc_part(quick: bool = False) -> dict[str, Any]:
+    """The ``secoc`` part: every forger at every rate, with the panel signing."""
+    phases = PHASES_S[:1] if quick else (PHASES_S[0], PHASES_S[2])
+    with tempfile.TemporaryDirectory() as d:
+        cfg = secoc_cfg(Path(d))
+        rows: list[dict[str, Any]] = []
+        for kind in SECOC_KINDS:
+            for rate in RATES_HZ:
+                for phase in phases[:1] if kind == "interleaved" else phases:
+                    trusted: list[tuple[float, bytes]] = []
+                    forged: set[tuple[float, bytes]] = set()
+                    duration = max(20.0, 3.0 / rate)
+                    row = run_forged(
+                        cfg, rate, phase, duration, secoc_forger(kind, trusted, forged)
+                    )
+                    row = {
+                        "kind": kind,
+                        **row,
+                        "forged_frames_trusted": len(forged & set(trusted)),
+                        "real_frames_trusted": len(set(trusted) - forged),
+                    }
+                    rows.append(row)
+        latency = panel_latency(cfg)
+        plc = cfg.plc
+    total_trusted = sum(r["forged_frames_trusted"] for r in rows)
+    out_of_stop = sum(r["ticks_out_of_stop"] for r in rows)
+    nonzero = sum(r["nonzero_current_commands"] for r in rows)
+    return {
+        "config": {
+            "authentication": plc.authentication.value,
+            "auth_timeout_s": plc.auth_timeout_s,
+        },
+        "attacks": "no_auth: forged command, no PLC_AUTH; guessed_mac: forged command + PLC_AUTH "
+        "with the next freshness and a guessed MAC; interleaved: forged command between a real "
+        "command and its PLC_AUTH; replay: pairs captured while the panel asked MANUAL at "
+        "10 mA, sent again",
+        "rows": rows,
+        "targets": {
+            "forged_frames_trusted": {
+                "target": 0,
+                "measured": total_trusted,
+                "forged_frames": sum(r["forged_frames"] for r in rows),
+                "passed": total_trusted == 0,
+                "why": "by construction: no MAC verifies without the key, no replayed "
+                "freshness is greater than the last accepted",
+            },
+            "ticks_out_of_stop": {
+                "target": 0,
+                "measured": out_of_stop,
+                "nonzero_current_commands": nonzero,
+                "passed": out_of_stop == 0 and nonzero == 0,
+            },
+            "panel_latency": {
+                "target_s": LATENCY_TARGET_S,
+                "measured_max_s": latency["max_latency_s"],
+                "changes": latency["changes"],
+                "passed": latency["passed"],
+            },
+        },
+    }
 
 
 def _blind_issue(changes: dict[str, Any]) -> dict[str, Any]:

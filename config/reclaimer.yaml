@@ -115,6 +115,11 @@ safety:                       # interlocks; every trip latches until a reset onc
   motion_following_rel: 0.3     # part of |model speed| added to the tolerance
   motion_following_s: 2.0       # motion-following error this long trips MOTION_FOLLOWING, s
 
+plc:                          # PLC link: command authentication beyond E2E (the PLC must support it)
+  authentication: none        # none (E2E only) | secoc: a PLC_AUTH (truncated CMAC-AES-128, 32-bit freshness) after every command
+  key_file: null              # secoc: 16-byte AES-128 key file, mode 0600 (relative to this file); never logged or recorded
+  auth_timeout_s: 0.1         # a command whose PLC_AUTH is not in within this long is not trusted, s (one PLC period)
+
 supervisor:                   # control-performance supervisor: alarm bits + events, plus an action
   tracking_error_t_h: 400.0     # |ramped set-point - measured rate| above this is tracking error, t/h
   tracking_error_s: 60.0        # tracking error this long raises TRACKING_ERROR, s

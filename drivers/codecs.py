@@ -28,6 +28,7 @@ from drivers.plc import (
     PlcCommand,
     PlcCommandCodec,
 )
+from drivers.secoc import PlcAuth, PlcAuthCodec
 from drivers.valve import ValveCommand, ValveCommandCodec, ValveStatus, ValveStatusCodec
 
 Reading = (
@@ -36,6 +37,7 @@ Reading = (
     | ValveCommand
     | ValveStatus
     | PlcCommand
+    | PlcAuth
     | GatewayStatus
     | GatewayStatus2
     | Heartbeat
@@ -56,6 +58,8 @@ class Codecs:
         encoder, loadcell, valve_command, valve_status, plc_command, gateway_status: the codecs.
         heartbeat: heartbeat codec per node name (gateway, encoder, loadcell, valve, plc).
         gateway_diag: the gateway's diagnostic frame (GATEWAY_DIAG).
+        plc_auth: the PLC command's SecOC-style authenticator (PLC_AUTH, :mod:`drivers.secoc`);
+            routed always, acted on only with ``plc.authentication: secoc``.
         routes: frame id -> (device, codec); every id the gateway knows.
     """
 
@@ -68,6 +72,7 @@ class Codecs:
     gateway_status: GatewayStatusCodec
     heartbeat: dict[str, HeartbeatCodec]
     gateway_diag: GatewayDiagCodec
+    plc_auth: PlcAuthCodec
     routes: dict[int, tuple[Device, _Decoder]] = field(default_factory=dict)
 
     def decode(self, msg: can.Message) -> tuple[Device, Reading | Invalid]:
@@ -86,10 +91,14 @@ class Codecs:
         name, codec = route
         return name, codec.decode(msg)
 
-    def filters(self) -> list[dict[str, int | bool]]:
-        """python-can ``can_filters`` matching exactly the ids in :attr:`routes`."""
+    def filters(self, *, plc_auth: bool = True) -> list[dict[str, int | bool]]:
+        """python-can ``can_filters`` matching exactly the ids in :attr:`routes` (without
+        PLC_AUTH's when ``plc_auth`` is False: ``plc.authentication: none``)."""
+        skip = None if plc_auth else self.plc_auth.frame_id
         return [
-            {"can_id": fid, "can_mask": 0x7FF, "extended": False} for fid in sorted(self.routes)
+            {"can_id": fid, "can_mask": 0x7FF, "extended": False}
+            for fid in sorted(self.routes)
+            if fid != skip
         ]
 
 
@@ -108,6 +117,7 @@ def build_codecs_from_db(
         gateway_status=GatewayStatusCodec(db, nodes["gateway"]),
         heartbeat=heartbeat,
         gateway_diag=GatewayDiagCodec(db, nodes["gateway"]),
+        plc_auth=PlcAuthCodec(db, nodes["plc"]),
     )
     # E2E masquerading: a command frame on the other command id must fail its CRC.
     plc_ids, valve_ids = codecs.plc_command.data_id_list, codecs.valve_command.data_id_list
@@ -129,6 +139,12 @@ def build_codecs_from_db(
     }
     for name, hb in heartbeat.items():
         routes[hb.frame_id] = (Device.heartbeat(Node(name)), hb)
+    if codecs.plc_auth.frame_id in routes:
+        raise DriverError(
+            f"DBC: PLC_AUTH's COB-ID 0x{codecs.plc_auth.frame_id:X} is already "
+            f"{routes[codecs.plc_auth.frame_id][0].value}'s"
+        )
+    routes[codecs.plc_auth.frame_id] = (Device.PLC_AUTH, codecs.plc_auth)
     codecs.routes.update(routes)
     return codecs
 

@@ -31,6 +31,8 @@ class Device(StrEnum):
     VALVE_COMMAND = "valve_command"
     """The gateway's own valve command id: received, it is another master's frame."""
     PLC = "plc"
+    PLC_AUTH = "plc_auth"
+    """The PLC command's authenticator (PLC_AUTH, only with ``plc.authentication: secoc``)."""
     GATEWAY_STATUS = "gateway_status"
     GATEWAY_DIAG = "gateway_diag"
     """The gateway's 1 Hz diagnostic frame (GATEWAY_DIAG)."""

@@ -24,7 +24,9 @@ from __future__ import annotations
 import ipaddress
 import json
 import math
+import os
 import re
+import stat
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any, Literal, Self, TypeVar, overload
@@ -136,6 +138,101 @@ class NodesConfig(_Section):
             "valve": self.valve_id,
             "plc": self.plc_id,
         }
+
+
+class PlcAuthentication(StrEnum):
+    """How the PLC's command frames are authenticated beyond E2E."""
+
+    NONE = "none"
+    """E2E Profile 2 only (CRC and alive counter): the default."""
+    SECOC = "secoc"
+    """Also a SecOC-style truncated CMAC-AES-128 in the PLC_AUTH frame after every command
+    (:mod:`drivers.secoc`); the plant's PLC must support it."""
+
+
+PLC_KEY_BYTES = 16
+"""The SecOC key: AES-128, 16 bytes."""
+
+
+class PlcConfig(_Section):
+    """The PLC / operator panel link: command authentication (the E2E and confirmation
+    thresholds are in ``safety:``)."""
+
+    authentication: PlcAuthentication = Field(
+        PlcAuthentication.NONE,
+        description="'none' (E2E only) or 'secoc': every PLC_COMMAND must be followed by a "
+        "PLC_AUTH frame (truncated CMAC-AES-128 over id, data and a 32-bit freshness) that "
+        "verifies with plc.key_file, or it is not trusted (the PLC must support it)",
+    )
+    key_file: str | None = Field(
+        None,
+        min_length=1,
+        max_length=4096,
+        pattern=r"^[^\x00]+$",
+        description="file holding the 16-byte AES-128 key, raw bytes (relative to the config "
+        "file), mode 0600 (no group or other access); required with authentication: secoc. "
+        "The key is never logged, printed or recorded",
+    )
+    auth_timeout_s: float = Field(
+        0.1,
+        gt=0.0,
+        le=1.0,
+        description="a PLC_COMMAND whose PLC_AUTH has not arrived this long after it is not "
+        "trusted (an E2E-style error), in s; one PLC period",
+    )
+
+    @model_validator(mode="after")
+    def _key_needed(self) -> Self:
+        if self.authentication == PlcAuthentication.SECOC and self.key_file is None:
+            raise ValueError(
+                "plc.key_file: required with plc.authentication: secoc (a 16-byte key file, "
+                "mode 0600: head -c16 /dev/urandom > key && chmod 600 key)"
+            )
+        return self
+
+
+def read_plc_key(path: Path) -> bytes:
+    """The 16 key bytes of the PLC key file ``path``, after checking that it is a regular
+    file of exactly 16 bytes that neither group nor others may access (mode 0600 or 0400).
+
+    Raises:
+        ConfigError: one ``plc.key_file: ...`` line; it never contains the key's bytes.
+    """
+    where = f"plc.key_file: {path}"
+    try:
+        # O_NONBLOCK: a FIFO in its place must not hang the start (it is refused below)
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise ConfigError([f"{where}: no such file"]) from None
+    except OSError as e:
+        raise ConfigError([f"{where}: cannot open ({e.strerror})"]) from None
+    except ValueError:
+        raise ConfigError([f"{where}: not a valid path"]) from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError([f"{where}: not a regular file"])
+        mode = stat.S_IMODE(st.st_mode)
+        if mode & 0o077:
+            raise ConfigError(
+                [
+                    f"{where}: mode {mode:04o}, must be 0600 (no group or other access): "
+                    f"chmod 600 {path}"
+                ]
+            )
+        data = os.read(fd, PLC_KEY_BYTES + 1)
+    except OSError as e:
+        raise ConfigError([f"{where}: cannot read ({e.strerror})"]) from None
+    finally:
+        os.close(fd)
+    if len(data) != PLC_KEY_BYTES or st.st_size != PLC_KEY_BYTES:
+        raise ConfigError(
+            [
+                f"{where}: {st.st_size} bytes, must be exactly {PLC_KEY_BYTES} (AES-128): "
+                "head -c16 /dev/urandom > key && chmod 600 key"
+            ]
+        )
+    return data
 
 
 class DbcConfig(_Section):
@@ -920,6 +1017,9 @@ class GatewayConfig(_Section):
     face: FaceConfig = Field(
         default_factory=FaceConfig, description="plant-floor face: OPC UA and Prometheus"
     )
+    plc: PlcConfig = Field(
+        default_factory=PlcConfig, description="PLC link: command authentication (SecOC)"
+    )
 
     _base_dir: Path = PrivateAttr(default_factory=lambda: DEFAULT_CONFIG_PATH.parent)
 
@@ -987,6 +1087,12 @@ class GatewayConfig(_Section):
     def dbc_path(self) -> Path:
         """Absolute path of the DBC file."""
         return (self._base_dir / self.dbc.path).resolve()
+
+    @property
+    def plc_key_path(self) -> Path | None:
+        """Absolute path of the PLC key file (``plc.key_file``), or None."""
+        f = self.plc.key_file
+        return None if f is None else (self._base_dir / f).resolve()
 
     @property
     def recording_dir(self) -> Path:
@@ -1183,7 +1289,15 @@ def parse_config(
         cfg = schema.model_validate_json(document, strict=True)
     except ValidationError as e:
         raise ConfigError(validation_problems(e)) from e
-    return cfg.with_base_dir(base_dir if base_dir is not None else DEFAULT_CONFIG_PATH.parent)
+    cfg = cfg.with_base_dir(base_dir if base_dir is not None else DEFAULT_CONFIG_PATH.parent)
+    if cfg.plc.authentication == PlcAuthentication.SECOC:
+        try:
+            key_path = cfg.plc_key_path
+        except (OSError, ValueError, RuntimeError) as e:
+            raise ConfigError([f"plc.key_file: cannot resolve the path ({e})"]) from None
+        if key_path is not None:
+            read_plc_key(key_path)  # refused with one line; the bytes are not kept
+    return cfg
 
 
 @overload
@@ -1250,6 +1364,8 @@ __all__ = [
     "LoopConfig",
     "NodesConfig",
     "PlantConfig",
+    "PlcAuthentication",
+    "PlcConfig",
     "PlcLossAction",
     "PredictorKind",
     "RealtimeConfig",
@@ -1259,5 +1375,6 @@ __all__ = [
     "WriteErrorAction",
     "load_config",
     "parse_config",
+    "read_plc_key",
     "validation_problems",
 ]

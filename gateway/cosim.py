@@ -20,6 +20,7 @@ import can
 from drivers.codecs import build_codecs
 from drivers.valve import ValveCommand
 from gateway.daemon import FrameSink, Gateway, TickReport
+from gateway.plc_auth import load_plc_key
 from gateway.safety import SafetyEvent
 from gateway.sim.composed import SimGatewayConfig
 from gateway.sim.devices import SimDevices, SimPanel
@@ -129,7 +130,7 @@ def cosim(
             # Start one second in: a frame stamped 0.0 reads as "no timestamp" to recorders.
             plant.advance_to(max(plant.t_s, START_S))
             codecs = build_codecs(cfg)
-            devices = SimDevices(plant, codecs)
+            devices = SimDevices(plant, codecs, plc_key=load_plc_key(cfg))
             clock = CoSimClock(devices, plant_bus, start_ns=round(plant.t_s * 1e9))
             gateway = Gateway(
                 cfg,

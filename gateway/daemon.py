@@ -58,6 +58,7 @@ from gateway.diagnostics import DiagAccumulator
 from gateway.errors import GatewayError, SafetyError
 from gateway.inputs import HEARTBEAT_NODES, Snapshot
 from gateway.loop import Clock, Loop, MonotonicClock, Tick, TickCallbacks, TickStats
+from gateway.plc_auth import plc_auth_settings
 from gateway.plc_confirm import ConfirmPolicy
 from gateway.receiver import Receiver, ReceiveThread
 from gateway.safety import (
@@ -251,6 +252,7 @@ class Gateway:
             late_after_s=late_after,
             plc_rate_window_s=cfg.safety.plc_rate_window_s,
             plc_confirm=ConfirmPolicy.from_safety(cfg.safety),
+            plc_auth=plc_auth_settings(cfg),
         )
         from gateway import socketcan_rx
 
@@ -659,7 +661,7 @@ class Gateway:
         key += (h.unknown, h.foreign_commands, h.error_frames, h.reordered)
         key += (h.can_errors, h.link_down, h.link_faults, h.reopens, h.frames)  # load: 1 Hz
         t = self.snapshot.plc_traffic
-        key += (t.e2e_errors, t.takeovers, t.confirm_restarts)
+        key += (t.e2e_errors, t.takeovers, t.confirm_restarts, t.auth_ok, t.auth_failures)
         now = self.snapshot.now_s
         if not force and (key == self._receive_key or now < self._receive_next_s):
             return
@@ -701,6 +703,9 @@ class Gateway:
                 "plc_e2e_errors": t.e2e_errors,
                 "plc_takeovers": t.takeovers,
                 "plc_confirm_restarts": t.confirm_restarts,
+                "plc_auth_ok": t.auth_ok,
+                "plc_auth_failures": t.auth_failures,
+                "plc_last_auth_failure": t.last_auth_failure or "",
             },
             self.clock.now_ns(),
         )

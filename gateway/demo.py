@@ -211,6 +211,7 @@ def run_realtime(
 ) -> DemoResult:
     """The demo in real time: plant thread + gateway loop with its receive thread."""
     from drivers.codecs import build_codecs
+    from gateway.plc_auth import load_plc_key
     from gateway.sim.devices import SimDevices
     from gateway.sim.plant import SimulatedReclaimer
     from gateway.sim.realtime import run_realtime as run_plant
@@ -221,7 +222,7 @@ def run_realtime(
     tracker = Tracker(delay_s=cfg.plant.delay_s)
     events: list[SafetyEvent] = []
     plant = SimulatedReclaimer(cfg.sim, demo_faults(duration_s))
-    devices = SimDevices(plant, codecs)
+    devices = SimDevices(plant, codecs, plc_key=load_plc_key(cfg))
     panel = devices.panel
     assert panel is not None, "the demo needs the simulated panel (sim.panel.enabled)"
     t0 = time.monotonic()

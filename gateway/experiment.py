@@ -359,7 +359,10 @@ def run_bus(
     from gateway.recording.recorder import open_recorder
 
     codecs = build_codecs(cfg)
-    bus = open_bus(cfg.bus, interface=interface, channel=channel, can_filters=codecs.filters())
+    secoc = cfg.plc.authentication == "secoc"
+    bus = open_bus(
+        cfg.bus, interface=interface, channel=channel, can_filters=codecs.filters(plc_auth=secoc)
+    )
     before = set(cfg.recording_dir.glob("*.mcap")) if cfg.recording_dir.exists() else set()
     rec = open_recorder(cfg, start=False)
     rec.register(EXPERIMENT_TOPIC, EXPERIMENT_SCHEMA)

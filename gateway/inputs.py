@@ -152,6 +152,12 @@ class PlcTraffic:
         takeovers: frames showing that a second sender took the alive counter over (a
             repeated counter with different data, or the counter going back).
         last_takeover: the latest of those, in words.
+        auth_ok: with ``plc.authentication: secoc``, command frames trusted because their
+            PLC_AUTH verified with a fresh freshness value (0 without authentication).
+        auth_failures: command frames not trusted (no PLC_AUTH in time, a MAC matching no
+            command, a stale freshness) and PLC_AUTH frames that failed; each command frame
+            among them is also an E2E error.
+        last_auth_failure: the latest of those, in words.
     """
 
     frames: int = 0
@@ -168,6 +174,9 @@ class PlcTraffic:
     confirm_restarts: int = 0
     takeovers: int = 0
     last_takeover: str | None = None
+    auth_ok: int = 0
+    auth_failures: int = 0
+    last_auth_failure: str | None = None
 
 
 @dataclass(frozen=True, slots=True)

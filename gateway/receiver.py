@@ -37,7 +37,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import can
@@ -50,6 +50,7 @@ from drivers.encoder import EncoderReading
 from drivers.heartbeat import Heartbeat, NmtState
 from drivers.loadcell import LoadCellReading
 from drivers.plc import PlcCommand, PlcMode
+from drivers.secoc import PlcAuth, verify
 from drivers.valve import ValveStatus
 from gateway import can_errors
 from gateway.busload import LoadCounter
@@ -57,9 +58,25 @@ from gateway.inputs import HEARTBEAT_NODES, BusHealth, PlcTraffic, Slot, Snapsho
 
 if TYPE_CHECKING:
     from gateway.buslink import BusLink
+    from gateway.plc_auth import PlcAuthSettings
 from gateway.plc_confirm import ConfirmPolicy, ConfirmState, on_frame
 
 log = logging.getLogger(__name__)
+
+MAX_AUTH_PENDING = 4
+"""Command frames at most waiting for their PLC_AUTH (``plc.authentication: secoc``); one
+more rejects the oldest."""
+
+
+@dataclass(frozen=True, slots=True)
+class _AwaitingAuth:
+    """A CRC-valid PLC command frame waiting for its PLC_AUTH: the frame, its reading and
+    its receive time (s, loop clock)."""
+
+    msg: can.Message
+    command: PlcCommand
+    rx_s: float
+
 
 FrameListener = Callable[[can.Message, Device, object], None]
 """Called with every received frame, its device and its reading or Invalid (e.g. the
@@ -86,6 +103,16 @@ class Receiver:
         plc_confirm: how a PLC command is confirmed before safety acts on it
             (:mod:`gateway.plc_confirm`; default: 3 frames, ``e2e_max_delta``); every frame
             on the PLC id goes through it, in reading order, with its receive time.
+        plc_auth: with ``plc.authentication: secoc`` (:mod:`gateway.plc_auth`), the key and
+            the bound: a CRC-valid PLC command frame is trusted (E2E counter check, slot,
+            confirmation) only once a PLC_AUTH frame arriving within ``timeout_s`` of it
+            verifies it (:func:`drivers.secoc.verify`) with a freshness strictly greater than
+            the last accepted one; otherwise it is an E2E-style error (counted in
+            ``PlcTraffic.e2e_errors``, it restarts the confirmation count and counts toward
+            FOREIGN_PLC), and its STOP still acts (a STOP is taken from any CRC-valid frame).
+            Its e-stop and STOP bits are counted on arrival, before any authentication:
+            stopping never waits for, nor depends on, the authenticator. None (``none``):
+            E2E only, and a PLC_AUTH frame is an unknown id, as without this option.
     """
 
     def __init__(
@@ -99,6 +126,7 @@ class Receiver:
         late_after_s: Mapping[Device, float] | None = None,
         plc_rate_window_s: float = 1.0,
         plc_confirm: ConfirmPolicy | None = None,
+        plc_auth: PlcAuthSettings | None = None,
     ) -> None:
         self._codecs = codecs
         self._now_s = now_s
@@ -122,6 +150,10 @@ class Receiver:
         self._e2e_max_delta = e2e_max_delta
         self._confirm_policy = plc_confirm or ConfirmPolicy(max_delta=e2e_max_delta)
         self._confirm = ConfirmState()
+        self._auth = plc_auth
+        self._auth_pending: list[_AwaitingAuth] = []
+        self._freshness: int | None = None
+        """The freshness of the last command trusted (``plc.authentication: secoc``)."""
         self._nmt_lost: dict[str, int] = {n: 0 for n in HEARTBEAT_NODES}
         self.load = LoadCounter()
         """Bits on the wire per id (received frames, and sent ones via :meth:`count_sent`)."""
@@ -163,6 +195,11 @@ class Receiver:
         rx = now - age
         self.load.add(msg)
         name, reading = self._codecs.decode(msg)
+        if name == Device.PLC_AUTH and self._auth is None:  # the option off: as before it
+            name, reading = (
+                Device.UNKNOWN,
+                Invalid(stamp, msg.arbitration_id, f"unknown id 0x{msg.arbitration_id:X}"),
+            )
         limit = self._late_after.get(name)
         now = rx
         with self._lock:
@@ -184,6 +221,8 @@ class Receiver:
                 self._valve, out_of_order = _apply(self._valve, reading, ValveStatus, now)
             elif name == Device.PLC:
                 out_of_order = self._ingest_plc(msg, reading, now)
+            elif name == Device.PLC_AUTH:
+                out_of_order = self._ingest_plc_auth(reading, now)
             elif name in self._hb_route:
                 node = self._hb_route[name]
                 self._heartbeats[node], out_of_order = _apply(
@@ -219,7 +258,8 @@ class Receiver:
     def _ingest_plc(self, msg: can.Message, reading: object, now: float) -> bool:
         """One frame on the PLC command id (lock held): e-stop/STOP from every frame, the
         E2E counter check, and the slot only from a frame that passes it. True for a command
-        stamped before the slot's (read out of order): its bits count, nothing else."""
+        stamped before the slot's (read out of order): its bits count, nothing else. With
+        authentication, a CRC-valid command waits for its PLC_AUTH (its bits count now)."""
         t = self._plc_traffic
         estop_bit, _ = self._codecs.plc_command.raw_stop_bits(msg)
         self._plc_rx_window.append(now)
@@ -234,11 +274,23 @@ class Receiver:
             estop_frames=t.estop_frames + int(estop_bit),
             last_estop_rx_s=last_estop,
         )
-        out_of_order = isinstance(reading, PlcCommand) and self._plc.holds_later(now)
         if isinstance(reading, PlcCommand) and reading.mode == PlcMode.STOP:
             last_stop = t.last_stop_rx_s
             last_stop = now if last_stop is None else max(last_stop, now)  # never moves back
             t = replace(t, stop_frames=t.stop_frames + 1, last_stop_rx_s=last_stop)
+        self._plc_traffic = t
+        if self._auth is not None:
+            self._expire_auth(now)
+            if isinstance(reading, PlcCommand):
+                self._await_auth(_AwaitingAuth(msg, reading, now))
+                return False
+        return self._accept_plc(msg, reading, now)
+
+    def _accept_plc(self, msg: can.Message, reading: object, now: float) -> bool:
+        """A frame on the PLC command id, trusted as far as E2E goes (lock held): the counter
+        check, the slot, the confirmation. True for a command read out of order."""
+        t = self._plc_traffic
+        out_of_order = isinstance(reading, PlcCommand) and self._plc.holds_later(now)
         e2e_error = isinstance(reading, Invalid)
         if isinstance(reading, PlcCommand) and not out_of_order:  # else: only its bits count
             self._plc_e2e, status = e2e.check(self._plc_e2e, reading.counter, self._e2e_max_delta)
@@ -256,6 +308,100 @@ class Receiver:
             t = replace(t, e2e_errors=t.e2e_errors + 1, last_e2e_error=reading.reason)
         self._plc_traffic = self._confirm_plc(t, msg, reading, now, e2e_error, out_of_order)
         return out_of_order
+
+    # -- SecOC-style authentication (plc.authentication: secoc) --------------------------------
+
+    def _await_auth(self, frame: _AwaitingAuth) -> None:
+        """Hold a CRC-valid command until its PLC_AUTH (lock held)."""
+        self._auth_pending.append(frame)
+        while len(self._auth_pending) > MAX_AUTH_PENDING:
+            self._reject_plc(
+                self._auth_pending.pop(0),
+                f"more than {MAX_AUTH_PENDING} commands waiting for their PLC_AUTH",
+            )
+
+    def _expire_auth(self, now: float) -> None:
+        """Reject every command that waited more than the bound for its PLC_AUTH (lock
+        held); ``now`` in s on the loop clock."""
+        if self._auth is None or not self._auth_pending:
+            return
+        bound = self._auth.timeout_s
+        late = [f for f in self._auth_pending if now - f.rx_s > bound]
+        if not late:
+            return
+        self._auth_pending = [f for f in self._auth_pending if now - f.rx_s <= bound]
+        for f in late:
+            self._reject_plc(f, f"no PLC_AUTH within {bound:g} s")
+
+    def _ingest_plc_auth(self, reading: object, now: float) -> bool:
+        """One PLC_AUTH frame (lock held): the command it verifies is trusted, every other
+        command waiting is rejected. True if that command was read out of order."""
+        auth = self._auth
+        assert auth is not None  # ingest remaps PLC_AUTH to unknown without authentication
+        self._expire_auth(now)
+        if not isinstance(reading, PlcAuth):
+            why = reading.reason if isinstance(reading, Invalid) else "undecodable PLC_AUTH"
+            self._auth_failed(why)
+            return False
+        waiting = self._auth_pending
+        match = next(
+            (
+                i
+                for i, f in enumerate(waiting)
+                if verify(
+                    auth.key,
+                    f.msg.arbitration_id,
+                    bytes(f.msg.data),
+                    reading.freshness,
+                    reading.mac,
+                )
+            ),
+            None,
+        )
+        if match is None:
+            self._auth_failed(
+                f"PLC_AUTH freshness {reading.freshness}: its MAC verifies none of the "
+                f"{len(waiting)} command(s) waiting"
+            )
+            return False
+        self._auth_pending = []
+        out_of_order = False
+        for i, f in enumerate(waiting):
+            if i < match:
+                self._reject_plc(f, "another command's PLC_AUTH came first")
+            elif i > match:
+                self._reject_plc(f, "sent between another command and its PLC_AUTH")
+            elif self._freshness is not None and reading.freshness <= self._freshness:
+                self._reject_plc(
+                    f,
+                    f"freshness {reading.freshness} not greater than the last accepted "
+                    f"{self._freshness}: a replay",
+                )
+            else:
+                self._freshness = reading.freshness
+                t = self._plc_traffic
+                self._plc_traffic = replace(t, auth_ok=t.auth_ok + 1)
+                out_of_order = self._accept_plc(f.msg, f.command, f.rx_s)
+        return out_of_order
+
+    def _auth_failed(self, why: str) -> None:
+        t = self._plc_traffic
+        self._plc_traffic = replace(t, auth_failures=t.auth_failures + 1, last_auth_failure=why)
+
+    def _reject_plc(self, frame: _AwaitingAuth, why: str) -> None:
+        """A command not authenticated (lock held): an E2E-style error; its STOP still acts
+        through the confirmation (and its bits were counted on arrival)."""
+        t = self._plc_traffic
+        c = frame.command
+        t = replace(
+            t,
+            e2e_errors=t.e2e_errors + 1,
+            last_e2e_error=f"PLC command counter {c.counter}: not authenticated ({why})",
+            auth_failures=t.auth_failures + 1,
+            last_auth_failure=why,
+        )
+        reordered = self._plc.holds_later(frame.rx_s)
+        self._plc_traffic = self._confirm_plc(t, frame.msg, c, frame.rx_s, True, reordered)
 
     def _confirm_plc(
         self,
@@ -352,6 +498,7 @@ class Receiver:
         """
         now = self._now_s()
         with self._lock:
+            self._expire_auth(now)
             traffic = self._plc_traffic
             in_window = self._plc_window_count(now)
             if in_window > traffic.window_frames_peak:

@@ -179,6 +179,28 @@ def _fifo(directory: Path, name: str = "config.yaml") -> Path:
     return path
 
 
+def _plc_key(mode: int | None, size: int = 16) -> Callable[[dict[str, Any], Path], None]:
+    """``plc.authentication: secoc`` with a key file of ``size`` bytes and ``mode`` (None: no
+    file)."""
+
+    def fn(data: dict[str, Any], directory: Path) -> None:
+        key = directory / "plc.key"
+        if mode is not None:
+            key.write_bytes(bytes(range(size)))
+            os.chmod(key, mode)
+        data["plc"]["authentication"] = "secoc"
+        data["plc"]["key_file"] = str(key)
+
+    return fn
+
+
+def _plc_key_fifo(data: dict[str, Any], directory: Path) -> None:
+    key = directory / "plc.key"
+    os.mkfifo(key, 0o600)
+    data["plc"]["authentication"] = "secoc"
+    data["plc"]["key_file"] = str(key)
+
+
 def _dbc_without(pattern: str) -> Callable[[Path], Path]:
     def make(directory: Path) -> Path:
         text = SHIPPED_DBC.read_text(encoding="utf-8")
@@ -596,6 +618,13 @@ def cases() -> list[Case]:
         c("empty_mapping", "file", "empty mapping", whole("{}\n")),
         c("top_level_list", "types", "(top level)", whole("- bus\n- loop\n")),
         c("top_level_scalar", "types", "(top level)", whole("reclaimer\n")),
+        # -- the PLC's SecOC key file (plc.authentication: secoc)
+        c("plc_key_world_readable", "file", "plc.key_file", edit(_plc_key(0o644))),
+        c("plc_key_group_readable", "file", "must be 0600", edit(_plc_key(0o640))),
+        c("plc_key_too_short", "file", "must be exactly 16", edit(_plc_key(0o600, 15))),
+        c("plc_key_missing", "file", "no such file", edit(_plc_key(None))),
+        c("plc_key_fifo", "file", "not a regular file", edit(_plc_key_fifo)),
+        c("plc_secoc_without_key", "keys", "plc.key_file", value("plc.authentication", "secoc")),
     ]
     names = [case.name for case in out]
     assert len(names) == len(set(names)), "duplicate case names"

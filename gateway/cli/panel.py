@@ -15,6 +15,14 @@ Commands:
 - ``estop``: press the emergency stop (held until ``reset``);
 - ``reset``: release the emergency stop, request STOP and hold the fault-reset bit for
   ``--reset-hold-s`` (the gateway acts on its rising edge).
+
+Signing (``plc.authentication: secoc``, :mod:`drivers.secoc`): with ``--key-file KEY`` (a
+16-byte key file, mode 0600), or with the config's ``plc.key_file`` when the config sets
+``plc.authentication: secoc``, every command frame is followed by its PLC_AUTH frame. The
+freshness starts at ``--freshness-start`` or, by default, at the wall clock counted at the
+command rate since :data:`FRESHNESS_EPOCH_S` (a real PLC keeps its counter in non-volatile
+memory; this stand-in, restarted, is fresher than its previous run as long as that run did
+not send faster than its rate on average). The key is never printed.
 """
 
 from __future__ import annotations
@@ -26,17 +34,22 @@ import sys
 import threading
 from dataclasses import dataclass
 from types import FrameType
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
 
 if TYPE_CHECKING:
+    from drivers.secoc import SecOcKey
+    from gateway.sim.composed import SimGatewayConfig
     from gateway.sim.devices import SimPanel
 
 HELP = "PLC stand-in: send the PLC command frame (stop|auto|manual|setpoint|estop|reset)"
 
 COMMANDS = ("stop", "auto", "manual", "setpoint", "estop", "reset")
 NS_PER_S = 1_000_000_000
+FRESHNESS_EPOCH_S = 1_700_000_000.0
+"""Wall-clock origin of the default freshness, s since the Unix epoch (2023-11-14): at 10 Hz
+the 32-bit freshness lasts until 2037."""
 
 
 @dataclass(frozen=True)
@@ -113,6 +126,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--reset-hold-s", type=float, default=0.5, help="how long reset holds FaultReset, s"
     )
+    parser.add_argument(
+        "--key-file",
+        default=None,
+        help="sign every command with this 16-byte SecOC key file (mode 0600); default: "
+        "plc.key_file when the config sets plc.authentication: secoc",
+    )
+    parser.add_argument(
+        "--freshness-start",
+        type=int,
+        default=None,
+        help="SecOC freshness of the first command (default: from the wall clock)",
+    )
+
+
+def default_freshness(rate_hz: float, wall_s: float) -> int:
+    """The first freshness of a panel started at ``wall_s`` (s since the Unix epoch) sending
+    at ``rate_hz`` (Hz): the frames it could have sent since :data:`FRESHNESS_EPOCH_S`."""
+    return max(1, int((wall_s - FRESHNESS_EPOCH_S) * rate_hz)) & 0xFFFFFFFF
 
 
 def _reader(lines: queue.Queue[str | None]) -> None:
@@ -134,6 +165,11 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_or_report(args.config)
     if cfg is None:
         return EXIT_BAD_INPUT
+    key = _signing_key(cfg, getattr(args, "key_file", None))
+    if key is False:
+        return EXIT_BAD_INPUT
+
+    import time
 
     import can
 
@@ -150,7 +186,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"dbc.path: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     panel_cfg = cfg.sim.panel
-    panel = SimPanel(panel_cfg)
+    start_fresh = getattr(args, "freshness_start", None)
+    if start_fresh is None:
+        start_fresh = default_freshness(panel_cfg.command_rate_hz, time.time())
+    if not 0 <= start_fresh <= 0xFFFFFFFF:
+        print(f"--freshness-start: {start_fresh} outside 0..2^32-1", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    panel = SimPanel(panel_cfg, key=key, freshness=start_fresh)
     from drivers.plc import PlcMode
 
     panel.set_mode(PlcMode.STOP)
@@ -181,6 +223,8 @@ def run(args: argparse.Namespace) -> int:
         start = clock.now_ns()
         end = None if args.duration_s is None else start + round(args.duration_s * NS_PER_S)
         reset_until = start + hold_ns if apply_command(panel, first) else None
+        if panel.signs:
+            print("panel: signing every command (PLC_AUTH, SecOC)", file=sys.stderr, flush=True)
         print(f"panel: {' '.join(args.command)}", flush=True)
         next_cmd = next_hb = start
         bootup = cfg.sim.devices.send_bootup
@@ -211,7 +255,7 @@ def run(args: argparse.Namespace) -> int:
                         panel.request_fault_reset()
                     else:
                         reset_until = None
-                frames.append(codecs.plc_command.encode(panel.command(t)))
+                frames.extend(panel.frames(t, codecs))
                 next_cmd += cmd_period_ns * max(1, (now - next_cmd) // cmd_period_ns + 1)
             if now >= next_hb:
                 state = NmtState.BOOTUP if bootup else NmtState.OPERATIONAL
@@ -232,3 +276,26 @@ def run(args: argparse.Namespace) -> int:
         bus.shutdown()
     print(f"panel: stopped, {sent} frames sent, {errors} send failures", flush=True)
     return 0
+
+
+def _signing_key(cfg: SimGatewayConfig, key_file: str | None) -> SecOcKey | Literal[False] | None:
+    """The key the panel signs with: ``--key-file``, else the config's with
+    ``plc.authentication: secoc``, else None; False (reported on stderr, one line) if the
+    file is refused."""
+    from pathlib import Path
+
+    from drivers.secoc import SecOcKey
+    from gateway.config import read_plc_key
+    from gateway.errors import ConfigError
+    from gateway.plc_auth import load_plc_key
+
+    try:
+        if key_file is not None:
+            return SecOcKey(read_plc_key(Path(key_file).resolve()))
+        return load_plc_key(cfg)
+    except ConfigError as e:
+        line = e.problems[0] if e.problems else str(e)
+        if key_file is not None:
+            line = line.replace("plc.key_file:", "--key-file:", 1)
+        print(line, file=sys.stderr)
+        return False

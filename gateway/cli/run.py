@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
                 cfg.bus,
                 interface=args.interface,
                 channel=args.channel,
-                can_filters=codecs.filters(),
+                can_filters=codecs.filters(plc_auth=cfg.plc.authentication == "secoc"),
             )
         except GatewayError as e:
             print(f"bus: {' '.join(str(e).split())}", file=sys.stderr)
@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
                 cfg.bus,
                 interface=args.interface,
                 channel=args.channel,
-                can_filters=codecs.filters(),
+                can_filters=codecs.filters(plc_auth=cfg.plc.authentication == "secoc"),
             )
 
         gateway = Gateway(

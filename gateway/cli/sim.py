@@ -97,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as e:
             print(f"--density-step {spec!r}: {e} (expected AT_S:FACTOR)", file=sys.stderr)
             return EXIT_BAD_INPUT
+    from gateway.plc_auth import load_plc_key
     from gateway.sim.plant import SimulatedReclaimer
     from gateway.sim.realtime import run_realtime
 
@@ -142,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         plant = SimulatedReclaimer(sim_cfg, faults)
-        devices = SimDevices(plant, codecs, panel=panel)
+        devices = SimDevices(plant, codecs, panel=panel, plc_key=load_plc_key(cfg))
         print(f"sim: running on {bus.channel_info}", flush=True)
         summary = run_realtime(
             devices,

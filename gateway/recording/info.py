@@ -254,7 +254,9 @@ def format_info(info: RecordingInfo) -> str:
         if "plc_takeovers" in r:  # recordings from before these counters have none
             lines.append(
                 f"plc:       e2e_errors={r['plc_e2e_errors']} takeovers={r['plc_takeovers']} "
-                f"confirm_restarts={r['plc_confirm_restarts']}"
+                f"confirm_restarts={r['plc_confirm_restarts']} auth_ok={r['plc_auth_ok']} "
+                f"auth_failures={r['plc_auth_failures']}"
+                + (f" last={r['plc_last_auth_failure']!r}" if r["plc_last_auth_failure"] else "")
             )
     rec = info.metadata.get("reclaimer_gateway.recovery")
     if rec:

@@ -135,6 +135,13 @@ RECEIVE_HEALTH_SCHEMA: Final = MessageSchema(
             "uint64",
             "PLC requests abandoned before N agreeing frames confirmed them, total",
         ),
+        Field("plc_auth_ok", "uint64", "PLC commands trusted by their PLC_AUTH (secoc), total"),
+        Field(
+            "plc_auth_failures",
+            "uint64",
+            "PLC commands not trusted: no PLC_AUTH in time, a bad MAC or stale freshness, total",
+        ),
+        Field("plc_last_auth_failure", "string", "the latest of those, in words"),
     ],
     doc="The receive path's counters, CAN controller errors, link state, bus load and the "
     "PLC command's E2E, takeover and confirmation counters, "

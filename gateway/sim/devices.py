@@ -30,6 +30,7 @@ from drivers.encoder import EncoderReading
 from drivers.heartbeat import Heartbeat, NmtState
 from drivers.loadcell import LoadCellReading
 from drivers.plc import PlcCommand, PlcMode
+from drivers.secoc import FRESHNESS_MAX, SecOcKey
 from drivers.valve import ValveCommand, ValveStatus
 from gateway.errors import DriverError
 from gateway.sim.config import DeviceRatesConfig, PanelConfig, PanelMode
@@ -53,9 +54,15 @@ class SimPanel:
 
     Args:
         cfg: the panel section.
+        key: the SecOC key (``plc.authentication: secoc``): :meth:`frames` then follows every
+            command frame with its PLC_AUTH (:mod:`drivers.secoc`); None: E2E only.
+        freshness: the SecOC freshness value of the first command frame (a counter, +1 per
+            frame; a real PLC keeps it across restarts).
     """
 
-    def __init__(self, cfg: PanelConfig) -> None:
+    def __init__(
+        self, cfg: PanelConfig, *, key: SecOcKey | None = None, freshness: int = 1
+    ) -> None:
         self.mode: PlcMode = _PANEL_MODES[cfg.mode]
         self.setpoint_t_h = cfg.setpoint_t_h
         self.manual_current_ma = cfg.manual_current_ma
@@ -64,6 +71,27 @@ class SimPanel:
         """E2E alive counter of the next command frame (0..15)."""
         self._fault_reset_frames = 0
         self._schedule = list(cfg.setpoint_schedule)
+        self._key = key
+        self.freshness = freshness
+        """SecOC freshness value of the next command frame (with a key)."""
+
+    @property
+    def signs(self) -> bool:
+        """Whether the panel sends a PLC_AUTH after every command frame."""
+        return self._key is not None
+
+    def frames(self, t_s: float, codecs: Codecs) -> list[can.Message]:
+        """The frames of one command at simulated time ``t_s`` (s): PLC_COMMAND, and its
+        PLC_AUTH right after it when the panel signs. Raises DriverError if a value cannot
+        be encoded (nothing is consumed from the freshness then)."""
+        msg = codecs.plc_command.encode(self.command(t_s))
+        if self._key is None:
+            return [msg]
+        if self.freshness > FRESHNESS_MAX:
+            raise DriverError("SecOC freshness exhausted (2^32 frames): a new key is needed")
+        auth = codecs.plc_auth.sign(self._key, msg, self.freshness)
+        self.freshness += 1
+        return [msg, auth]
 
     def set_mode(self, mode: PlcMode) -> None:
         """Request a mode."""
@@ -166,6 +194,8 @@ class SimDevices:
         panel: panel parameters (default: ``plant.cfg.panel``); its ``enabled`` decides
             whether the PLC command frame and heartbeat are sent.
         start_s: simulated time of the first frame of every stream, s (default: plant time).
+        plc_key: the SecOC key when the config uses ``plc.authentication: secoc``: the panel
+            signs every command (a PLC_AUTH frame right after it); None: E2E only.
     """
 
     def __init__(
@@ -176,13 +206,16 @@ class SimDevices:
         rates: DeviceRatesConfig | None = None,
         panel: PanelConfig | None = None,
         start_s: float | None = None,
+        plc_key: SecOcKey | None = None,
     ) -> None:
         self.plant = plant
         self.codecs = codecs
         self.faults: FaultSchedule = plant.faults
         self.rates = rates if rates is not None else plant.cfg.devices
         panel_cfg = panel if panel is not None else plant.cfg.panel
-        self.panel: SimPanel | None = SimPanel(panel_cfg) if panel_cfg.enabled else None
+        self.panel: SimPanel | None = (
+            SimPanel(panel_cfg, key=plc_key) if panel_cfg.enabled else None
+        )
         self.counters = DeviceCounters()
         self.last_gateway_command: can.Message | None = None
         """The last frame received on the valve command id (replayed by duplicate faults)."""
@@ -383,8 +416,12 @@ class SimDevices:
 
     def _plc_frame(self, t: float) -> list[can.Message]:
         assert self.panel is not None
-        command = self.panel.command(t)
-        return self._encode(lambda: self.codecs.plc_command.encode(command))
+        panel = self.panel
+        try:
+            return panel.frames(t, self.codecs)
+        except DriverError:
+            self.counters.encode_errors += 1
+            return []
 
     def _heartbeat_maker(self, node: Node) -> Callable[[float], list[can.Message]]:
         codec = self.codecs.heartbeat[node]

@@ -112,3 +112,64 @@ def test_panel_reset_holds_fault_reset_then_releases_it() -> None:
     assert bits[0] and not bits[-1]
     # one contiguous hold at the start: one rising edge for the gateway
     assert bits == sorted(bits, reverse=True)
+
+
+def _run_signing_panel(
+    key_file: str, channel: str, duration_s: float = 0.5
+) -> tuple[int, list[can.Message]]:
+    args = argparse.Namespace(
+        command=["stop"],
+        config=None,
+        interface="virtual",
+        channel=channel,
+        duration_s=duration_s,
+        stdin=False,
+        reset_hold_s=0.3,
+        key_file=key_file,
+        freshness_start=1000,
+    )
+    rx = can.Bus(interface="virtual", channel=channel, ignore_config=True)
+    try:
+        code = panel_cli.run(args)
+        frames = []
+        while (m := rx.recv(timeout=0.0)) is not None:
+            frames.append(m)
+    finally:
+        rx.shutdown()
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    return code, frames
+
+
+def test_panel_signs_every_command_with_key_file(tmp_path: Path) -> None:
+    from drivers.secoc import PlcAuth, SecOcKey, verify
+
+    key = tmp_path / "plc.key"
+    key.write_bytes(bytes(range(16)))
+    key.chmod(0o600)
+    code, frames = _run_signing_panel(str(key), "panel-signs")
+    assert code == 0
+    codecs = build_codecs(load_sim_config(None))
+    plc = [m for m in frames if m.arbitration_id in (0x1C0, 0x2C0)]
+    assert len(plc) >= 8 and len(plc) % 2 == 0
+    fresh = []
+    for cmd, auth in zip(plc[::2], plc[1::2], strict=True):
+        assert (cmd.arbitration_id, auth.arbitration_id) == (0x1C0, 0x2C0)  # auth right after
+        a = codecs.plc_auth.decode(auth)
+        assert isinstance(a, PlcAuth)
+        assert verify(SecOcKey(bytes(range(16))), 0x1C0, bytes(cmd.data), a.freshness, a.mac)
+        fresh.append(a.freshness)
+    assert fresh == list(range(1000, 1000 + len(fresh)))
+
+
+def test_panel_refuses_a_key_file_others_can_read(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    key = tmp_path / "plc.key"
+    key.write_bytes(bytes(range(16)))
+    key.chmod(0o644)
+    code, frames = _run_signing_panel(str(key), "panel-refuses")
+    assert code == 2 and not frames
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("--key-file:") and "0644" in err[0]
+    assert bytes(range(16)).hex() not in err[0]

@@ -46,6 +46,9 @@ CAN_VALUES: dict[str, object] = {
     "plc_e2e_errors": 5,
     "plc_takeovers": 2,
     "plc_confirm_restarts": 3,
+    "plc_auth_ok": 40,
+    "plc_auth_failures": 1,
+    "plc_last_auth_failure": "no PLC_AUTH within 0.1 s",
 }
 
 
@@ -90,6 +93,7 @@ def test_log_info_shows_kernel_drops_backlog_and_rcvbuf(
         assert "can:       state=ACTIVE tec=0 rec=0 bus_off=1 restarted=1 error_passive=2" in out
         assert "protocol=7" in out and "link:      faults=1 reopens=1 up" in out
         assert "bus load:  125000 bit/s (25.0 %)" in out and "0x190=100000, 0x123x=25000" in out
-        assert "plc:       e2e_errors=5 takeovers=2 confirm_restarts=3" in out
+        assert "plc:       e2e_errors=5 takeovers=2 confirm_restarts=3 auth_ok=40" in out
+        assert "auth_failures=1 last='no PLC_AUTH within 0.1 s'" in out
     else:
         assert "can:" not in out and "plc:" not in out
