@@ -150,6 +150,16 @@ def takeover(
     return None
 
 
+def _follows(accepted: tuple[int, bytes] | None, counter: int) -> bool:
+    """``counter`` is the one after the last frame accepted as in sequence."""
+    return accepted is not None and (counter - accepted[0]) % COUNTER_MODULO == 1
+
+
+def _spans(frames: int, since_rx_s: float, rx_s: float, policy: ConfirmPolicy) -> bool:
+    """``frames`` agreeing frames from ``since_rx_s`` to ``rx_s`` (s) confirm a request."""
+    return frames >= policy.frames and rx_s - since_rx_s >= policy.min_span_s - 1e-9
+
+
 def _restart(st: ConfirmState) -> ConfirmState:
     if st.candidate is None:
         return st
@@ -178,9 +188,7 @@ def _mode_step(
             base = st.confirmed if st.confirmed is not None else command
             st = _restart(replace(st, confirmed=replace(base, mode=PlcMode.STOP)))
         return st, reason
-    consecutive = (
-        st.accepted is not None and (command.counter - st.accepted[0]) % COUNTER_MODULO == 1
-    )
+    consecutive = _follows(st.accepted, command.counter)
     st = replace(st, accepted=(command.counter, data))
     if stop or (st.confirmed is not None and agrees(command, st.confirmed, policy)):
         return replace(_restart(st), confirmed=command), None
@@ -188,7 +196,7 @@ def _mode_step(
         st = replace(st, frames=st.frames + 1)
     else:
         st = replace(_restart(st), candidate=command, frames=1, since_rx_s=rx_s)
-    if st.frames >= policy.frames and rx_s - st.since_rx_s >= policy.min_span_s - 1e-9:
+    if _spans(st.frames, st.since_rx_s, rx_s, policy):
         st = replace(st, confirmed=command, candidate=None, frames=0)
     return st, None
 
@@ -223,16 +231,13 @@ def on_frame(
     if command is None or e2e_error:
         frames = 0
     elif not reordered:  # a frame read out of order confirms nothing and breaks nothing
-        consecutive = (
-            st.accepted is not None and (command.counter - st.accepted[0]) % COUNTER_MODULO == 1
-        )
         if not command.fault_reset:
             frames = 0
-        elif frames > 0 and consecutive:
+        elif frames > 0 and _follows(st.accepted, command.counter):
             frames += 1
         else:
             frames, since = 1, rx_s
-    held = frames >= policy.frames and rx_s - since >= policy.min_span_s - 1e-9
+    held = _spans(frames, since, rx_s, policy)
     confirmed = new.confirmed
     if confirmed is not None and confirmed.fault_reset != held:
         confirmed = replace(confirmed, fault_reset=held)
