@@ -17,6 +17,7 @@ they are not counted. CAN FD frames are counted at their classic length (an esti
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -44,57 +45,79 @@ class FrameBits:
     stuffed: int
 
 
-def _crc15(bits: list[int]) -> int:
-    crc = 0
+def _crc15_bits(bits: str, crc: int = 0) -> int:
+    """The CRC-15 register after shifting in ``bits`` ("0"/"1", first bit first)."""
     for b in bits:
-        nxt = b ^ ((crc >> 14) & 1)
+        nxt = (b == "1") ^ ((crc >> 14) & 1)
         crc = (crc << 1) & 0x7FFF
         if nxt:
             crc ^= CRC15_POLY
     return crc
 
 
-def _push(bits: list[int], value: int, width: int) -> None:
-    for i in range(width - 1, -1, -1):
-        bits.append((value >> i) & 1)
+#: The CRC-15 register change for each byte shifted in (most significant bit first): the
+#: register after ``(crc << 8) & 0x7FFF ^ _CRC15_TABLE[((crc >> 7) ^ byte) & 0xFF]``.
+_CRC15_TABLE = tuple(_crc15_bits(f"{i:08b}") for i in range(256))
 
 
-def stuff_bits(bits: list[int]) -> int:
-    """How many stuff bits a transmitter inserts into ``bits`` (five equal bits, then one
-    of the other level, which starts the next run)."""
+def _stuff_run(state: int, bits: str) -> tuple[int, int]:
+    """Shift ``bits`` ("0"/"1") through the stuffing rule from ``state`` (0: no bit yet, else
+    ``1 + 5 x level + run``, the last bit's level and how many equal bits end the stream, a
+    stuff bit included): the new state and the stuff bits inserted."""
+    prev, run = (-1, 0) if state == 0 else divmod(state - 1, 5)
     n = 0
-    prev = -1
-    run = 0
-    for b in bits:
+    for c in bits:
+        b = 1 if c == "1" else 0
         if b == prev:
             run += 1
         else:
             prev, run = b, 1
-        if run == 5:
+        if run == 5:  # five equal bits: a stuff bit of the other level starts the next run
             n += 1
             prev, run = 1 - b, 1
-    return n
+    return 1 + 5 * prev + run if prev >= 0 else 0, n
+
+
+#: ``_STUFF_TABLE[state][byte]``: :func:`_stuff_run` of the byte's 8 bits, as ``(state, n)``.
+_STUFF_TABLE = tuple(
+    tuple(_stuff_run(state, f"{byte:08b}") for byte in range(256)) for state in range(11)
+)
+
+
+def stuff_bits(bits: Sequence[int]) -> int:
+    """How many stuff bits a transmitter inserts into ``bits`` (five equal bits, then one
+    of the other level, which starts the next run)."""
+    return _stuff_run(0, "".join("1" if b else "0" for b in bits))[1]
+
+
+@lru_cache(maxsize=1024)
+def _header(can_id: int, extended: bool, remote: bool, dlc: int) -> tuple[int, int, int]:
+    """SOF through DLC: its length in bits, the CRC-15 register and the stuffing state
+    after it, and the stuff bits in it."""
+    if extended:
+        head = f"0{can_id >> 18:011b}11{can_id & 0x3FFFF:018b}{int(remote)}00{dlc & 0xF:04b}"
+    else:
+        head = f"0{can_id:011b}{int(remote)}00{dlc & 0xF:04b}"
+    state, n = _stuff_run(0, head)
+    return len(head), _crc15_bits(head), state * 16 + n
 
 
 @lru_cache(maxsize=8192)
 def _bits(can_id: int, extended: bool, remote: bool, dlc: int, data: bytes) -> FrameBits:
+    # table-driven, a byte at a time: tests/test_can_faults.py checks it bit by bit
     n = 0 if remote else min(len(data), 8)
-    bits: list[int] = [0]  # SOF
-    if extended:
-        _push(bits, can_id >> 18, 11)
-        bits += [1, 1]  # SRR, IDE
-        _push(bits, can_id & 0x3FFFF, 18)
-        bits += [int(remote), 0, 0]  # RTR, r1, r0
-    else:
-        _push(bits, can_id, 11)
-        bits += [int(remote), 0, 0]  # RTR, IDE, r0
-    _push(bits, dlc & 0xF, 4)
+    length, crc, packed = _header(can_id, extended, remote, dlc)
+    state, stuffed = divmod(packed, 16)
+    crc_table, stuff_table = _CRC15_TABLE, _STUFF_TABLE
     for byte in data[:n]:
-        _push(bits, byte, 8)
-    _push(bits, _crc15(bits), 15)
+        crc = ((crc << 8) & 0x7FFF) ^ crc_table[((crc >> 7) ^ byte) & 0xFF]
+        state, k = stuff_table[state][byte]
+        stuffed += k
+    state, k = stuff_table[state][crc >> 7]  # the CRC's first 8 bits, then its last 7
+    stuffed += k + _stuff_run(state, f"{crc & 0x7F:07b}")[1]
     g = 54 if extended else 34
-    nominal = len(bits) + TAIL_BITS
-    return FrameBits(nominal, nominal + (g + 8 * n - 1) // 4, nominal + stuff_bits(bits))
+    nominal = length + 8 * n + 15 + TAIL_BITS
+    return FrameBits(nominal, nominal + (g + 8 * n - 1) // 4, nominal + stuffed)
 
 
 def frame_bits(msg: can.Message) -> FrameBits:

@@ -5,6 +5,7 @@ bus, and the bus-load arithmetic against hand-computed frames."""
 from __future__ import annotations
 
 import errno
+import random
 import socket
 import struct
 import time
@@ -453,6 +454,37 @@ def test_stuffing_and_crc_by_an_independent_computation() -> None:
     assert fb.nominal == 47 + 8 and fb.stuffed == fb.nominal + expected
     assert stuff_bits([0] * 5) == 1 and stuff_bits([1, 1, 1, 1, 1, 0, 0, 0, 0]) == 2
     assert stuff_bits([0, 1] * 20) == 0
+
+
+def _reference_stuffed_bits(can_id: int, extended: bool, data: bytes) -> int:
+    """A frame's stuffed length bit by bit: the bits written out, the CRC by polynomial
+    division, the stuffing by walking the stream (no tables, no caches)."""
+    head = f"0{can_id >> 18:011b}11{can_id & 0x3FFFF:018b}000" if extended else f"0{can_id:011b}000"
+    bits = head + f"{len(data):04b}" + "".join(f"{b:08b}" for b in data)
+    value = int(bits, 2) << 15
+    for shift in range(len(bits) - 1, -1, -1):
+        if value >> (shift + 15) & 1:
+            value ^= (0x4599 | 0x8000) << shift
+    stream = bits + f"{value:015b}"
+    stuffed, run, prev = 0, 0, ""
+    for c in stream:
+        run = run + 1 if c == prev else 1
+        prev = c
+        if run == 5:
+            stuffed += 1
+            prev, run = ("0" if c == "1" else "1"), 1
+    return len(stream) + stuffed + 13
+
+
+def test_frame_bits_match_a_bit_by_bit_computation_on_random_frames() -> None:
+    rng = random.Random(18)
+    for _ in range(3000):
+        extended = rng.random() < 0.3
+        can_id = rng.getrandbits(29 if extended else 11)
+        # runs of equal bytes stress the stuffing; random bytes the CRC
+        data = bytes(rng.choice((0x00, 0xFF, rng.getrandbits(8))) for _ in range(rng.randint(0, 8)))
+        msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=extended)
+        assert frame_bits(msg).stuffed == _reference_stuffed_bits(can_id, extended, data), msg
 
 
 def test_load_rates_per_id_and_total() -> None:
