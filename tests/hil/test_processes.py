@@ -16,6 +16,7 @@ local temporary folder (one write per frame; over the guest's 9p share that is s
 from __future__ import annotations
 
 import bisect
+import math
 import os
 import shutil
 import signal
@@ -106,6 +107,11 @@ class Monitor:
     frames: list[Frame] = field(default_factory=list)
     _offset: int = 0
     _partial: bytes = b""
+    #: the same frames per id, and each decoded once: the tests poll the same seconds of
+    #: frames ten times a second, and a slow guest's CPUs are the rig's (a cantools decode
+    #: costs ~0.3 ms there)
+    _by_id: dict[int, list[Frame]] = field(default_factory=dict)
+    _decoded_cache: dict[Frame, object] = field(default_factory=dict)
 
     def poll(self) -> None:
         """Parse what candump wrote since the last call."""
@@ -119,8 +125,9 @@ class Monitor:
         lines = (self._partial + chunk).split(b"\n")
         self._partial = lines.pop()
         new = _candump(b"\n".join(lines).decode(errors="replace"))
-        for f in new:  # nearly always at the end: stable, equal stamps keep candump's order
-            bisect.insort_right(self.frames, f, key=attrgetter("us"))
+        for frame in new:  # nearly always at the end: stable, equal stamps keep candump's order
+            bisect.insort_right(self.frames, frame, key=attrgetter("us"))
+            bisect.insort_right(self._by_id.setdefault(frame.id, []), frame, key=attrgetter("us"))
 
     def since(self, t: float = 0.0) -> list[Frame]:
         """Frames stamped at or after ``t`` (s, wall clock), in order."""
@@ -130,11 +137,17 @@ class Monitor:
     def _decoded(
         self, frame_id: int, decode: Callable[[can.Message], object], since: float
     ) -> list[tuple[float, object]]:
-        return [
-            (f.t, decode(can.Message(arbitration_id=f.id, data=f.data, is_extended_id=False)))
-            for f in self.since(since)
-            if f.id == frame_id
-        ]
+        self.poll()
+        frames = self._by_id.get(frame_id, [])
+        cache = self._decoded_cache
+        out: list[tuple[float, object]] = []
+        for f in frames[bisect.bisect_left(frames, since, key=attrgetter("t")) :]:
+            got = cache.get(f)
+            if got is None:
+                msg = can.Message(arbitration_id=f.id, data=f.data, is_extended_id=False)
+                got = cache[f] = decode(msg)
+            out.append((f.t, got))
+        return out
 
     def statuses(self, since: float = 0.0) -> list[tuple[float, GatewayStatus]]:
         """The gateway's status frames (state, trip, rates) since ``since``."""
@@ -186,6 +199,7 @@ class Rig:
     gateway_exit: int | None = None
     counters_after: dict[str, int] = field(default_factory=dict)
     after_read_s: tuple[float, float] = (0.0, 0.0)  # wall clock around the read, s
+    started_s: float = field(default_factory=time.time)  # wall clock, s
 
     def say(self, proc: Proc, command: str, ack: str, timeout_s: float = 60.0) -> str:
         """Write ``command`` to ``proc``'s stdin; its acknowledgement line (regex ``ack``)."""
@@ -272,9 +286,41 @@ def _settled(rig: Rig, setpoint: float, after: float) -> bool:
     return abs(mean - setpoint) <= SETTLE_TOL * setpoint
 
 
+def _cpu_line(rig: Rig) -> str:
+    """CPU time of each rig process and of the tests since the rig started (a starved guest
+    shows here: the sum near 2 s per s of wall time)."""
+    up = time.time() - rig.started_s
+    cpu = ", ".join(
+        f"{p.name} {c:.0f} s" for p in rig.procs.started if (c := _cpu_s(p)) is not None
+    )
+    own = os.times()
+    tests = own.user + own.system
+    return f"CPU in the {up:.0f} s since the rig started: {cpu}, the tests {tests:.0f} s"
+
+
+def _loop_context(rig: Rig, since: float) -> str:
+    """What a failed closed-loop wait saw: the last window's status frames (how many, the
+    states, the mean rate) and the gateway's log lines other than INFO since ``since``."""
+    recent = rig.monitor.statuses(time.time() - SETTLE_WINDOW_S)
+    states = sorted({State(s.state).name for _, s in recent})
+    mean = sum(s.measured_t_h for _, s in recent) / len(recent) if recent else math.nan
+    stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(since))
+    lines = [
+        ln for ln in rig.gateway.text().splitlines() if ln[:19] >= stamp and " INFO " not in ln
+    ]
+    return (
+        f"last {SETTLE_WINDOW_S:g} s: {len(recent)} status frames, states {states}, mean rate "
+        f"{mean:.0f} t/h; {_cpu_line(rig)}; gateway warnings "
+        "since: " + ("; ".join(lines[-12:]) or "none")
+    )
+
+
 def _wait_settled(rig: Rig, setpoint: float, after: float, what: str) -> float:
     """Wait (up to 300 s) for :func:`_settled`; returns how long it took from ``after``."""
-    wait_until(lambda: _settled(rig, setpoint, after), 300.0, what)
+    try:
+        wait_until(lambda: _settled(rig, setpoint, after), 300.0, what)
+    except AssertionError as e:
+        raise AssertionError(f"{e}; {_loop_context(rig, after)}") from None
     took = time.time() - after
     print(f"closed loop: {what}: {took:.1f} s")
     return took
@@ -307,8 +353,10 @@ def test_closed_loop_setpoint_step_and_density_change(rig: Rig) -> None:
     print(f"closed loop: the density step reached the load cell after {seen[0] - t_density:.1f} s")
     _wait_settled(rig, sp1, seen[0], f"settled at {sp1:g} t/h after the density step")
     trips = [s for _, s in rig.monitor.statuses(t_auto) if s.trip_code != 0]
-    assert trips == [], f"tripped: {trips[:3]}"
+    codes = sorted({TripCode(s.trip_code).name for s in trips})
+    assert trips == [], f"tripped: {codes}; {_loop_context(rig, t_auto)}"
     assert all(State(s.state) == State.AUTO for _, s in rig.monitor.statuses(t_auto + 30.0))
+    print(f"closed loop: {_cpu_line(rig)}")
 
 
 def test_second_master_on_the_command_id_trips(rig: Rig) -> None:
