@@ -91,23 +91,22 @@ def stuff_bits(bits: Sequence[int]) -> int:
 
 
 @lru_cache(maxsize=1024)
-def _header(can_id: int, extended: bool, remote: bool, dlc: int) -> tuple[int, int, int]:
-    """SOF through DLC: its length in bits, the CRC-15 register and the stuffing state
-    after it, and the stuff bits in it."""
+def _header(can_id: int, extended: bool, remote: bool, dlc: int) -> tuple[int, int, int, int]:
+    """SOF through DLC: its length in bits, the CRC-15 register and the stuffing state after
+    it, and the stuff bits in it."""
     if extended:
         head = f"0{can_id >> 18:011b}11{can_id & 0x3FFFF:018b}{int(remote)}00{dlc & 0xF:04b}"
     else:
         head = f"0{can_id:011b}{int(remote)}00{dlc & 0xF:04b}"
     state, n = _stuff_run(0, head)
-    return len(head), _crc15_bits(head), state * 16 + n
+    return len(head), _crc15_bits(head), state, n
 
 
 @lru_cache(maxsize=8192)
 def _bits(can_id: int, extended: bool, remote: bool, dlc: int, data: bytes) -> FrameBits:
     # table-driven, a byte at a time: tests/test_can_faults.py checks it bit by bit
     n = 0 if remote else min(len(data), 8)
-    length, crc, packed = _header(can_id, extended, remote, dlc)
-    state, stuffed = divmod(packed, 16)
+    length, crc, state, stuffed = _header(can_id, extended, remote, dlc)
     crc_table, stuff_table = _CRC15_TABLE, _STUFF_TABLE
     for byte in data[:n]:
         crc = ((crc << 8) & 0x7FFF) ^ crc_table[((crc >> 7) ^ byte) & 0xFF]
