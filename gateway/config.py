@@ -442,11 +442,12 @@ class ControllerConfig(_Section):
         20.0, gt=0.0, le=10_000.0, description="maximum rate of change of the command, mA/s"
     )
     gain_adaptation_s: float = Field(
-        60.0,
+        10.0,
         ge=0.0,
         le=3600.0,
         description="time constant of the Smith predictor's model-gain estimate (measured / "
-        "predicted in steady reclaiming), in s; 0 = fixed nominal gain",
+        "predicted, learnt only while the delayed prediction is still), in s; 0 = fixed "
+        "nominal gain",
     )
     delay_adaptation_range_s: float = Field(
         2.0,

@@ -10,11 +10,16 @@ Control law, one tick ``k`` at the loop period ``h``::
     e_p[k]        = y_meas[k] - yhat_d[k]                        (prediction error, t/h)
     y_fb[k]       = yhat_u[k] + F(e_p)[k]                        (fed back, t/h)
 
-Optionally (``gain_adaptation_s`` > 0) both predictions are scaled by a slowly adapted model
-gain ``g`` that follows ``y_meas / yhat_d`` in steady reclaiming: the rate map's gain error
+Optionally (``gain_adaptation_s`` > 0) both predictions are scaled by an adapted model gain
+``g`` that follows ``y_meas / yhat_d`` in steady reclaiming: the rate map's gain error
 (density, bench height, valve gain) is multiplicative, and an additive prediction error alone
 forgets it whenever the flow stops (every reversal) and acts on it only one delay after a
-step, so each step would overshoot by the gain error first.
+step, so each step would overshoot by the gain error first. The estimate learns only while
+the delayed prediction has been still for ``gain_quiet_s`` (the delay range plus the
+measurement lag): there the ratio is the gain whatever the delay error, and in a transient a
+delay error would read as a gain error. It holds through transients, so the delay regression
+below sees a constant gain error there; a change of ``g`` is handed to the regression's
+nuisance term so that the two never count the same error twice.
 
 Optionally (``delay_adaptation_range_s`` > 0) the delay is estimated online: when the true
 delay is longer by beta, the prediction error during a rate transient is about
@@ -22,7 +27,12 @@ delay is longer by beta, the prediction error during a rate transient is about
 about the step times ``ki K beta``. A two-parameter recursive least-squares fit of the error
 on ``(g yhat_d, -g dyhat_d/dt)`` (the first a nuisance term for the gain error) gives beta;
 the delay line (sized for the nominal delay plus the range) is read at the estimate, which
-moves by a fraction of beta per transient tick and stays within the range.
+moves on every tick by a fraction of the residual beta (so that a short transient's
+evidence is used in full) and stays within the range. The regression's ``b`` is
+``(1 + alpha) beta`` (the measurement's gain scales its lag), so the move is
+``b / (1 + alpha)``; ``b`` is bounded by the range (a sharp edge can throw the linearised
+regression far out), and between transients beta's variance grows back towards its start,
+so that each transient is weighed as news.
     u[k]          = K_o(r - y_fb)                                 (PID, mA, >= 0, limited)
 
 Distance-based delay (``belt_length_m`` > 0)
@@ -106,10 +116,10 @@ GAIN_ADAPT_LIMITS = (0.5, 2.0)
 #: Delay estimation: recursive least squares on e = alpha g y_d - beta g dy_d/dt, with
 #: forgetting DELAY_RLS_FORGET per updating tick; it updates only while the delayed
 #: prediction moves by at least DELAY_EXCITATION_FRACTION of the set-point per second, and
-#: moves the delay estimate by DELAY_STEP_FRACTION of beta (s) per tick.
+#: moves the delay estimate by DELAY_STEP_FRACTION of the residual beta (s) on every tick.
 DELAY_RLS_FORGET = 0.995
 DELAY_EXCITATION_FRACTION = 0.05
-DELAY_STEP_FRACTION = 0.05
+DELAY_STEP_FRACTION = 0.02
 #: RLS state (alpha, beta, P11, P12, P22) at start: no knowledge, P0 = diag(0.01, 1 s^2).
 DELAY_RLS_INIT = (0.0, 0.0, 0.01, 0.0, 1.0)
 #: A reported belt speed above this multiple of the nominal one is implausible.
@@ -144,6 +154,30 @@ def _adapt_delay(
     return (a, b, p11, p12, p22), b
 
 
+def _residual_scale(rls: tuple[float, ...]) -> float:
+    """``1 + alpha`` of the delay regression (at least ``GAIN_ADAPT_LIMITS[0]``): its ``b``
+    estimates ``(1 + alpha) beta``, the measurement's gain times its extra lag."""
+    return max(1.0 + rls[0], GAIN_ADAPT_LIMITS[0])
+
+
+def _residual_s(rls: tuple[float, ...]) -> float:
+    """The delay error (s) the regression still sees beyond the delay the line is read at."""
+    return rls[1] / _residual_scale(rls)
+
+
+def _age_delay_rls(rls: tuple[float, ...]) -> tuple[float, ...]:
+    """One tick without a regression update: beta's variance grows by ``1/DELAY_RLS_FORGET``
+    back towards its start (never beyond), so that the next transient is weighed as news and
+    not against a confidence the linearised regression never earned."""
+    a, b, p11, p12, p22 = rls
+    s = min(1.0 / DELAY_RLS_FORGET, DELAY_RLS_INIT[4] / p22)
+    if s <= 1.0:
+        return rls
+    # P <- D P D with D = diag(1, sqrt(s)): beta's variance grows, alpha's stays (the gain
+    # estimate keeps alpha near 0 at steady state), P stays positive definite.
+    return (a, b, p11, p12 * math.sqrt(s), p22 * s)
+
+
 @dataclass(frozen=True, eq=False)
 class SmithParams:
     """Parameters of the Smith predictor.
@@ -161,8 +195,9 @@ class SmithParams:
             it so that it has the measurement's shape, not only its delay (0 = none).
         gain_adaptation_s: time constant of the model-gain estimate, s (0 = fixed gain). The
             estimate g follows measured / delayed prediction while the delayed prediction is
-            at least ``GAIN_ADAPT_MIN_FRACTION`` of the set-point, clipped to
-            ``GAIN_ADAPT_LIMITS``; both predictions are scaled by it.
+            at least ``GAIN_ADAPT_MIN_FRACTION`` of the set-point and has been still for
+            :attr:`gain_quiet_s`, clipped to ``GAIN_ADAPT_LIMITS``; both predictions are
+            scaled by it.
         delay_adaptation_range_s: how far the delay estimate may move from the nominal
             delay, s (0 = fixed delay). See :func:`_adapt_delay`. With a distance-based
             line the belt-length trim may move ``L`` by this times the nominal speed.
@@ -342,6 +377,13 @@ class SmithParams:
         return 0.0
 
     @property
+    def gain_quiet_s(self) -> float:
+        """How long the delayed prediction must have been still before the gain estimate
+        learns, s: the delay range plus the measurement lag, so that the measurement, late by
+        up to the range, has arrived (a delay error then cannot read as a gain error)."""
+        return self.delay_adaptation_range_s + self.measurement_lag_s
+
+    @property
     def lag_pole(self) -> float:
         """``exp(-h/tau)`` of the measurement lag, 0 without one (dimensionless)."""
         if self.measurement_lag_s > 0.0:
@@ -352,7 +394,9 @@ class SmithParams:
 @dataclass(frozen=True)
 class SmithState:
     """State between ticks: PID state, model state (deg/s units), delay line of predicted
-    rates (t/h) and the filtered prediction error (t/h)."""
+    rates (t/h) and the filtered prediction error (t/h); ``quiet_s`` how long the delayed
+    prediction has been still (s); ``distance_read`` whether the last delayed prediction was
+    read by belt distance (a switch hands the prediction over bumplessly)."""
 
     pid: PidState
     model_x: tuple[float, ...]
@@ -364,6 +408,8 @@ class SmithState:
     delay_rls: tuple[float, ...] = DELAY_RLS_INIT
     belt_length_estimate_m: float | None = None
     belt_check: BeltCheckState = field(default_factory=BeltCheckState)
+    quiet_s: float = 0.0
+    distance_read: bool = False
 
 
 @dataclass(frozen=True)
@@ -462,6 +508,7 @@ class SmithPredictor:
             prediction_error_t_h=0.0,
             delayed_lagged_t_h=y,
             belt_length_estimate_m=p.belt_length_m if p.distance_based else None,
+            distance_read=p.distance_based,
         )
 
     def _initial_line(self, fill_t_h: float) -> DelayLineState:
@@ -500,7 +547,7 @@ class SmithPredictor:
                     speed_m_s=speed,
                     rate_t_h=inputs.measured_rate_t_h,
                     load_kg_m=inputs.belt_load_kg_m,
-                    data_delay_s=delay_s + rls[1],
+                    data_delay_s=delay_s + _residual_s(rls),
                     implied_delay_s=implied,
                 ),
                 p.belt_check,
@@ -516,7 +563,7 @@ class SmithPredictor:
                 # The time-based line restarts (see RESET_DELAY_FAULTS), with a fresh residual.
                 if verdict.fault is BeltSpeedFault.DELAY:
                     longest = p.longest_delay.delay_s - p.pid.period_s
-                    delay_s = min(max(delay_s + rls[1], 0.0), longest)
+                    delay_s = min(max(delay_s + _residual_s(rls), 0.0), longest)
                 else:
                     delay_s = p.delay.delay_s
                 rls = (rls[0], 0.0, *rls[2:])
@@ -529,51 +576,77 @@ class SmithPredictor:
         delay_state, y0_line = delay_line_step(spec, state.delay, y0)
         if inputs.conservative:
             speed = None
+        distance_read = False
         if length is not None and delay_state.track is not None:
             y0_line, delay_s, fallback = self._distance_read(
                 delay_state, y0_line, delay_s, length, speed
             )
+            distance_read = not fallback
             if inputs.conservative and fault is BeltSpeedFault.NONE:
                 # The supervisor chose the time-based line; the speed itself may be fine.
                 fallback = inputs.belt_speed_m_s is None
         b = p.lag_pole
         lagged = state.delayed_lagged_t_h
         g = state.gain_estimate
-        if restart and min(y0_line, lagged) >= GAIN_ADAPT_MIN_FRACTION * max(
+        switched = restart or distance_read != state.distance_read
+        if switched and min(y0_line, lagged) >= GAIN_ADAPT_MIN_FRACTION * max(
             inputs.setpoint_t_h, 1.0
         ):
-            # Bumpless: the gain estimate had absorbed the lie's v_now / v_cut scaling of the
-            # distance read; hand the delayed prediction g y_d over unchanged to the new read.
+            # Bumpless: the gain estimate may have absorbed a lying speed's v_now / v_cut
+            # scaling of the distance read (a restart, or a switch between the distance and
+            # the time-based read); hand the delayed prediction g y_d over unchanged to the
+            # new read.
             lo, hi = GAIN_ADAPT_LIMITS
             ratio = y0_line / lagged
             g = min(hi, max(lo, g / ratio))
             lagged *= ratio
         y0_d = b * lagged + (1.0 - b) * y0_line
+        sp = max(inputs.setpoint_t_h, 1.0)
+        slope = (y0_d - lagged) / p.pid.period_s
+        excited = abs(slope) >= DELAY_EXCITATION_FRACTION * sp
+        quiet_s = 0.0 if excited else state.quiet_s + p.pid.period_s
         if p.delay_adaptation_range_s > 0.0:
-            slope = (y0_d - lagged) / p.pid.period_s
-            if abs(slope) >= DELAY_EXCITATION_FRACTION * max(inputs.setpoint_t_h, 1.0):
-                rls, beta = _adapt_delay(
-                    rls, inputs.measured_rate_t_h - g * y0_d, g * y0_d, g * slope
-                )
-                move = DELAY_STEP_FRACTION * beta
-                if length is not None and not fallback and speed is not None:
-                    # Distance-based: trim the belt length by the delay error times the speed.
-                    lo_m, hi_m = p.belt_length_range_m
-                    new_length = min(hi_m, max(lo_m, length + move * speed))
-                    rls = (rls[0], rls[1] - (new_length - length) / speed, *rls[2:])
-                    length = new_length
-                else:
-                    nominal_s = p.delay.delay_s
-                    # Never jump: a fallback may start outside the range.
-                    lo = min(max(nominal_s - p.delay_adaptation_range_s, 0.0), delay_s)
-                    hi = max(nominal_s + p.delay_adaptation_range_s, delay_s)
-                    new_delay = min(hi, max(lo, delay_s + move))
-                    rls = (rls[0], rls[1] - (new_delay - delay_s), *rls[2:])
-                    delay_s = new_delay
+            if excited:
+                rls, _ = _adapt_delay(rls, inputs.measured_rate_t_h - g * y0_d, g * y0_d, g * slope)
+                # No delay error beyond the range is believed (the linearised regression can
+                # overshoot wildly on a sharp edge).
+                bound = p.delay_adaptation_range_s * _residual_scale(rls)
+                rls = (rls[0], min(bound, max(-bound, rls[1])), *rls[2:])
+            else:
+                rls = _age_delay_rls(rls)
+            # The estimate moves towards the regression's residual on every tick, so that a
+            # short transient's evidence is used in full (the residual holds in between).
+            # The regression's b is (1 + alpha) beta: the measurement's gain scales its lag.
+            scale = _residual_scale(rls)
+            move = DELAY_STEP_FRACTION * rls[1] / scale
+            if move == 0.0:
+                pass
+            elif length is not None and not fallback and speed is not None:
+                # Distance-based: trim the belt length by the delay error times the speed.
+                lo_m, hi_m = p.belt_length_range_m
+                new_length = min(hi_m, max(lo_m, length + move * speed))
+                rls = (rls[0], rls[1] - scale * (new_length - length) / speed, *rls[2:])
+                length = new_length
+            else:
+                nominal_s = p.delay.delay_s
+                # Never jump: a fallback may start outside the range.
+                lo = min(max(nominal_s - p.delay_adaptation_range_s, 0.0), delay_s)
+                hi = max(nominal_s + p.delay_adaptation_range_s, delay_s)
+                new_delay = min(hi, max(lo, delay_s + move))
+                rls = (rls[0], rls[1] - scale * (new_delay - delay_s), *rls[2:])
+                delay_s = new_delay
         rate = p.adaptation_rate
-        if rate > 0.0 and y0_d >= GAIN_ADAPT_MIN_FRACTION * max(inputs.setpoint_t_h, 1.0):
+        if inputs.conservative:
+            # The supervisor distrusts the loop: the gain estimate (an adapted loop gain) slows
+            # with the primary's gains.
+            rate *= p.conservative_factor
+        if rate > 0.0 and quiet_s >= p.gain_quiet_s and y0_d >= GAIN_ADAPT_MIN_FRACTION * sp:
             lo, hi = GAIN_ADAPT_LIMITS
             g += rate * (min(hi, max(lo, inputs.measured_rate_t_h / y0_d)) - g)
+            # The regression's nuisance alpha is the gain error beyond g seen in transients:
+            # as g learns the gain at steady state, alpha relaxes to 0 at the same rate, so
+            # that the next transient does not see the learnt error twice.
+            rls = (rls[0] * (1.0 - rate), *rls[1:])
         yhat_u = g * y0
         yhat_d = g * y0_d
         raw_error = inputs.measured_rate_t_h - yhat_d
@@ -607,6 +680,8 @@ class SmithPredictor:
             delay_rls=rls,
             belt_length_estimate_m=length,
             belt_check=check_state,
+            quiet_s=quiet_s,
+            distance_read=distance_read,
         )
         out = SmithOutputs(
             current_ma=u,

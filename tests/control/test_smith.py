@@ -299,10 +299,11 @@ def _adaptive_run(
     gain_adaptation_s: float = 60.0,
     delay_range_s: float = 0.0,
     step_at_s: float = 100.0,
+    high: tuple[tuple[float, float], ...] = (),
 ) -> tuple[SmithState, float]:
     """Ramp up to 1500 t/h in 5 s (the excitation), settle, step to 2000 t/h at
     ``step_at_s``; returns the final predictor state and the step's overshoot (fraction of
-    2000 t/h)."""
+    2000 t/h). Before, the set-point is 2000 t/h within each (start, end) of ``high`` (s)."""
     rate = 50.0
     params = replace(template_params(rate), setpoint_ramp_t_h_s=math.inf)
     smith = SmithPredictor(
@@ -327,6 +328,8 @@ def _adaptive_run(
         t = k / rate
         q, theta, _ = plant.measure()
         sp = 2000.0 if t >= step_at_s else 1500.0 * min(1.0, t / 5.0)
+        if any(t0 <= t < t1 for t0, t1 in high):
+            sp = 2000.0
         state, out = smith.step(state, SmithInputs(sp, q, theta))
         plant.apply(out.current_ma)
         if t >= step_at_s:
@@ -359,13 +362,29 @@ def test_gain_adaptation_learns_the_gain_error_and_removes_the_step_overshoot(
 def test_delay_adaptation_finds_a_longer_delay_and_removes_the_overshoot(
     model: NominalModel,
 ) -> None:
+    """The start-up and one step up and down are the transients the estimate learns from
+    (each takes about half of the error left); the next step no longer overshoots."""
     true_delay = 1.05 * model.delay_s
-    fixed, fixed_overshoot = _adaptive_run(model, plant_gain=1.08, true_delay_s=true_delay)
-    adapted, overshoot = _adaptive_run(
-        model, plant_gain=1.08, true_delay_s=true_delay, delay_range_s=2.0
-    )
+
+    def run(
+        delay_range_s: float, high: tuple[tuple[float, float], ...]
+    ) -> tuple[SmithState, float]:
+        return _adaptive_run(
+            model,
+            plant_gain=1.08,
+            true_delay_s=true_delay,
+            step_at_s=220.0,
+            delay_range_s=delay_range_s,
+            high=high,
+        )
+
+    fixed, fixed_overshoot = run(0.0, ((100.0, 160.0),))
+    adapted, overshoot = run(2.0, ((100.0, 160.0),))
+    once, _ = run(2.0, ())
     assert fixed.delay_estimate_s is None
     assert adapted.delay_estimate_s == pytest.approx(true_delay, abs=0.05)
+    assert once.delay_estimate_s is not None
+    assert abs(once.delay_estimate_s - true_delay) < 0.5 * (true_delay - model.delay_s)
     assert fixed_overshoot > 0.03
     assert overshoot < 0.01
 

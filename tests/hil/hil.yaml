@@ -63,7 +63,7 @@ controller:                   # Smith predictor + PID primary (gains: t/h error 
   setpoint_ramp_t_h_s: 50.0   # set-point ramp limit, t/h per s
   current_limit_ma: 10.0      # valve current command limit (magnitude), mA
   current_slew_ma_s: 20.0     # valve current command slew-rate limit, mA/s
-  gain_adaptation_s: 60.0     # model-gain estimate time constant (measured / predicted), s; 0 = off
+  gain_adaptation_s: 10.0     # model-gain estimate time constant (measured / predicted, learnt in steady reclaiming), s; 0 = off
   delay_adaptation_range_s: 2.0  # online delay estimate may move this far from plant.delay_s, s; 0 = off
   predictor: smith            # smith | filtered_smith (Normey-Rico prediction-error filter)
   prediction_filter_s: 2.0    # prediction-error filter time constant (filtered_smith), s
