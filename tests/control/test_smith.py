@@ -398,3 +398,102 @@ def test_delay_estimate_stays_put_with_a_perfect_model_and_within_its_range(
     far, _ = _adaptive_run(model, true_delay_s=model.delay_s + 3.0, delay_range_s=0.5)
     assert far.delay_estimate_s is not None
     assert far.delay_estimate_s <= model.delay_s + 0.5 + 1e-9
+
+
+def test_gain_estimate_learns_only_in_steady_reclaiming(model: NominalModel) -> None:
+    """Issue 19: with the true delay 1 s long, a gain estimate that learnt inside the step's
+    transient would read the late measurement as a gain error. It holds while the delayed
+    prediction moves (and for the delay range plus the lag after) and learns the true gain
+    (1.2) at steady state within a few of its 10 s time constants."""
+    rate = 50.0
+    params = replace(template_params(rate), setpoint_ramp_t_h_s=math.inf)
+    smith = SmithPredictor(
+        SmithParams.build(
+            model,
+            params,
+            gain_adaptation_s=10.0,
+            delay_adaptation_range_s=2.0,
+            measurement_lag_s=0.0,
+        )
+    )
+    assert smith.params.gain_quiet_s == pytest.approx(2.0)
+    plant = LinearPlant(
+        boom=model.discretise(rate),
+        nominal=model,
+        delay=model.delay(rate, model.delay_s + 1.0),
+        angle_deg=45.0,
+        fixed_angle=True,
+        gain=1.2,
+    )
+    state = smith.initial_state(angle_deg=45.0)
+    moving_changes: list[float] = []
+    g_before_step = math.nan
+    last_moving_t = -math.inf
+    for k in range(int(160.0 * rate)):
+        t = k / rate
+        q, theta, _ = plant.measure()
+        sp = 2000.0 if t >= 100.0 else 1500.0 * min(1.0, t / 5.0)
+        g_prev, lagged_prev = state.gain_estimate, state.delayed_lagged_t_h
+        state, out = smith.step(state, SmithInputs(sp, q, theta))
+        plant.apply(out.current_ma)
+        slope = abs(state.delayed_lagged_t_h - lagged_prev) * rate
+        if slope >= 0.05 * sp:
+            last_moving_t = t
+        if t - last_moving_t < smith.params.gain_quiet_s:
+            moving_changes.append(abs(state.gain_estimate - g_prev))
+        if k == int(100.0 * rate) - 1:
+            g_before_step = state.gain_estimate
+    assert moving_changes and max(moving_changes) == 0.0
+    assert g_before_step == pytest.approx(1.2, rel=0.01)
+    assert state.gain_estimate == pytest.approx(1.2, rel=0.01)
+
+
+def test_a_switch_to_the_time_based_read_is_bumpless(model: NominalModel) -> None:
+    """A reported belt speed drifting down (4 -> 3 m/s over 60 s on a 4 m/s belt) scales the
+    distance read by v_now / v_cut < 1 and the gain estimate absorbs it. When the supervisor
+    switches to the time-based read mid-drift, the gain estimate is rescaled by the two reads'
+    ratio so that the delayed prediction g y_d goes on where it was (without it, it would jump
+    by that ratio)."""
+    rate = 50.0
+    params = replace(template_params(rate), setpoint_ramp_t_h_s=math.inf)
+    smith = SmithPredictor(
+        SmithParams.build(
+            model,
+            params,
+            gain_adaptation_s=10.0,
+            belt_length_m=4.0 * model.delay_s,
+            belt_speed_min_m_s=1.0,
+        )
+    )
+    plant = LinearPlant(
+        boom=model.discretise(rate),
+        nominal=model,
+        delay=model.delay(rate),
+        angle_deg=45.0,
+        fixed_angle=True,
+    )
+    state = smith.initial_state(angle_deg=45.0)
+    switch_s = 110.0
+    outs, gains = [], []
+    for k in range(int(130.0 * rate)):
+        t = k / rate
+        q, theta, _ = plant.measure()
+        speed = 4.0 - min(max(t - 60.0, 0.0) / 60.0, 1.0)  # the drifting lie
+        state, out = smith.step(
+            state,
+            SmithInputs(
+                1500.0 * min(1.0, t / 5.0),
+                q,
+                theta,
+                belt_speed_m_s=speed,
+                conservative=t >= switch_s,
+            ),
+        )
+        plant.apply(out.current_ma)
+        outs.append(out)
+        gains.append(state.gain_estimate)
+    n = int(switch_s * rate)
+    before, after = outs[n - 1], outs[n]
+    assert gains[n - 1] > 1.03  # it had absorbed the lie's scaling
+    assert abs(gains[n] / gains[n - 1] - 1.0) > 0.03  # the handover rescaled it
+    assert after.predicted_delayed_t_h == pytest.approx(before.predicted_delayed_t_h, rel=0.005)
