@@ -395,8 +395,7 @@ class SmithParams:
 class SmithState:
     """State between ticks: PID state, model state (deg/s units), delay line of predicted
     rates (t/h) and the filtered prediction error (t/h); ``quiet_s`` how long the delayed
-    prediction has been still (s); ``distance_read`` whether the last delayed prediction was
-    read by belt distance (a switch hands the prediction over bumplessly)."""
+    prediction has been still (s)."""
 
     pid: PidState
     model_x: tuple[float, ...]
@@ -409,7 +408,6 @@ class SmithState:
     belt_length_estimate_m: float | None = None
     belt_check: BeltCheckState = field(default_factory=BeltCheckState)
     quiet_s: float = 0.0
-    distance_read: bool = False
 
 
 @dataclass(frozen=True)
@@ -508,7 +506,6 @@ class SmithPredictor:
             prediction_error_t_h=0.0,
             delayed_lagged_t_h=y,
             belt_length_estimate_m=p.belt_length_m if p.distance_based else None,
-            distance_read=p.distance_based,
         )
 
     def _initial_line(self, fill_t_h: float) -> DelayLineState:
@@ -576,26 +573,21 @@ class SmithPredictor:
         delay_state, y0_line = delay_line_step(spec, state.delay, y0)
         if inputs.conservative:
             speed = None
-        distance_read = False
         if length is not None and delay_state.track is not None:
             y0_line, delay_s, fallback = self._distance_read(
                 delay_state, y0_line, delay_s, length, speed
             )
-            distance_read = not fallback
             if inputs.conservative and fault is BeltSpeedFault.NONE:
                 # The supervisor chose the time-based line; the speed itself may be fine.
                 fallback = inputs.belt_speed_m_s is None
         b = p.lag_pole
         lagged = state.delayed_lagged_t_h
         g = state.gain_estimate
-        switched = restart or distance_read != state.distance_read
-        if switched and min(y0_line, lagged) >= GAIN_ADAPT_MIN_FRACTION * max(
+        if restart and min(y0_line, lagged) >= GAIN_ADAPT_MIN_FRACTION * max(
             inputs.setpoint_t_h, 1.0
         ):
-            # Bumpless: the gain estimate may have absorbed a lying speed's v_now / v_cut
-            # scaling of the distance read (a restart, or a switch between the distance and
-            # the time-based read); hand the delayed prediction g y_d over unchanged to the
-            # new read.
+            # Bumpless: the gain estimate had absorbed the lie's v_now / v_cut scaling of the
+            # distance read; hand the delayed prediction g y_d over unchanged to the new read.
             lo, hi = GAIN_ADAPT_LIMITS
             ratio = y0_line / lagged
             g = min(hi, max(lo, g / ratio))
@@ -636,10 +628,6 @@ class SmithPredictor:
                 rls = (rls[0], rls[1] - scale * (new_delay - delay_s), *rls[2:])
                 delay_s = new_delay
         rate = p.adaptation_rate
-        if inputs.conservative:
-            # The supervisor distrusts the loop: the gain estimate (an adapted loop gain) slows
-            # with the primary's gains.
-            rate *= p.conservative_factor
         if rate > 0.0 and quiet_s >= p.gain_quiet_s and y0_d >= GAIN_ADAPT_MIN_FRACTION * sp:
             lo, hi = GAIN_ADAPT_LIMITS
             g += rate * (min(hi, max(lo, inputs.measured_rate_t_h / y0_d)) - g)
@@ -681,7 +669,6 @@ class SmithPredictor:
             belt_length_estimate_m=length,
             belt_check=check_state,
             quiet_s=quiet_s,
-            distance_read=distance_read,
         )
         out = SmithOutputs(
             current_ma=u,
