@@ -63,11 +63,16 @@ Metrics per run (on the noise-free delivered rate, from the event on)
     current's <= 0.5 mA and the valve never at its limit (pass: rms error while cutting <= 5 %
     of the set-point, current ripple about its 5 s mean <= 0.5 mA, valve never at its limit).
 
-Targets (issue 12 s2; measured values, verdicts and reasons in ``targets`` of the JSON)
-    shipped settling <= 1.2x the ideal's at the nominal point and <= 1.5x over +-10 % delay
-    error x +-20 % gain error; shipped beats ``pid`` in settling *and* IAE in every scenario
-    and at every sweep point; the paper's predictor is reported beside the shipped one (a
-    report, no verdict).
+Targets (issues 12 s2 and 19; measured values, verdicts and reasons in ``targets`` of the JSON)
+    shipped settling <= 1.05x the ideal's at the nominal point; <= 1.5x at every point of
+    +-10 % delay error x +-20 % gain error; <= 2x and stable over the full grid (beside it,
+    the grid before issue 19, ``bench/control_sweep_before.json``, also drawn in the sweep
+    figure); shipped beats both fair PIDs (rows 1 and 2) in settling *and* IAE in every
+    scenario and at every sweep point; the density step's IAE over its floor (``delta x true
+    delay``, a report); the equal-Ms comparison of :mod:`bench._equal_ms` (PID and predictor
+    tuned to the same peak sensitivity, linear, nominal plant: ``equal_ms.json`` and
+    ``equal_ms_pareto.png``) at three Ms values; the paper's predictor beside the shipped one
+    (a report, no verdict).
 
 Run: ``python -m bench.control`` (two worker processes; the wall time is in the JSON).
 """
@@ -78,6 +83,7 @@ import itertools
 import json
 import math
 import platform
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -126,6 +132,8 @@ ComplexArray = npt.NDArray[np.complex128]
 OUT_JSON = Path("logs/bench/control.json")
 OUT_PNG = Path("logs/bench/control_fig7.png")
 OUT_SWEEP_PNG = Path("logs/bench/control_sweep.png")
+#: The sweep before issue 19's predictor changes (main 429d6b5), drawn beside the current one.
+BEFORE_JSON = Path(__file__).with_name("control_sweep_before.json")
 
 TRUE_DELAY_FACTOR = 1.05
 THETA_OP_DEG = 45.0
@@ -1243,6 +1251,13 @@ def _beats(a: dict[str, Any], b: dict[str, Any]) -> tuple[bool, bool]:
     return bool(sa < sb), bool(a["iae_t_h_s"] < b["iae_t_h_s"])
 
 
+def _where(loss: dict[str, Any]) -> str:
+    """A loss's place: its scenario, or its sweep point."""
+    if "scenario" in loss:
+        return str(loss["scenario"])
+    return f"delay {_pct(loss['delay_error'])} gain {_pct(loss['gain_error'])}"
+
+
 def _pct(x: float) -> str:
     return f"{100 * x:+.0f} %"
 
@@ -1295,85 +1310,190 @@ def _losses(
     return losses
 
 
-def targets(
-    runs: list[Run], sweep: list[dict[str, Any]], scs: dict[str, Scenario]
-) -> list[dict[str, Any]]:
-    """The three targets of the issue, measured, with their verdicts."""
-    out: list[dict[str, Any]] = []
-    # 1. shipped within 1.2x ideal at the nominal point, 1.5x over +-10 % delay, +-20 % gain
-    nom_ship = _find(runs, "step", "shipped_sp").metrics["settling_s"]
-    nom_ideal = _find(runs, "step", "ideal_sp").metrics["settling_s"]
-    nominal_ratio = _ratio(nom_ship, nom_ideal)
-    inner = [
-        p
-        for p in sweep
-        if abs(p["delay_error"]) <= 0.10 + 1e-9 and abs(p["gain_error"]) <= 0.20 + 1e-9
-    ]
-    ratios = []
-    for p in inner:
-        r = _ratio(p["shipped_sp"]["settling_s"], p["ideal_sp"]["settling_s"])
-        ratios.append((math.inf if r is None else r, p))
+def _sweep_ratios(
+    sweep: list[dict[str, Any]], inside: Callable[[dict[str, Any]], bool]
+) -> list[tuple[float, dict[str, Any]]]:
+    """(shipped settling / ideal settling, point) for the sweep points ``inside`` selects;
+    never settling counts as infinity."""
+    out = []
+    for p in sweep:
+        if inside(p):
+            r = _ratio(p["shipped_sp"]["settling_s"], p["ideal_sp"]["settling_s"])
+            out.append((math.inf if r is None else r, p))
+    return out
+
+
+def _ratio_target(
+    name: str, ratios: list[tuple[float, dict[str, Any]]], limit: float, note: str
+) -> dict[str, Any]:
+    """A settling-ratio target over sweep points: the worst ratio, where, the failing points."""
     worst, wp = max(ratios, key=lambda x: x[0])
-    ok1 = nominal_ratio is not None and nominal_ratio <= 1.2
-    ok2 = math.isfinite(worst) and worst <= 1.5
-    t1: dict[str, Any] = {
-        "name": "shipped_settling_within_1.2x_ideal_nominal_and_1.5x_over_10pct_delay_20pct_gain",
+    failing = [
+        {
+            "delay_error": p["delay_error"],
+            "gain_error": p["gain_error"],
+            "ratio": None if not math.isfinite(r) else r,
+            "shipped_settling_s": p["shipped_sp"]["settling_s"],
+            "shipped_overshoot": p["shipped_sp"]["overshoot"],
+        }
+        for r, p in ratios
+        if not r <= limit
+    ]
+    t: dict[str, Any] = {
+        "name": name,
         "measured": {
-            "nominal_ratio": nominal_ratio,
-            "nominal_shipped_settling_s": nom_ship,
-            "nominal_ideal_settling_s": nom_ideal,
-            "worst_sweep_ratio": None if not math.isfinite(worst) else worst,
+            "worst_ratio": None if not math.isfinite(worst) else worst,
             "worst_at": {
                 "delay_error": wp["delay_error"],
                 "gain_error": wp["gain_error"],
                 "shipped_settling_s": wp["shipped_sp"]["settling_s"],
                 "ideal_settling_s": wp["ideal_sp"]["settling_s"],
             },
-            "sweep_points": len(inner),
-            "failing_points": [
-                {
-                    "delay_error": p["delay_error"],
-                    "gain_error": p["gain_error"],
-                    "ratio": None if not math.isfinite(r) else r,
-                }
-                for r, p in ratios
-                if not r <= 1.5
-            ],
+            "points": len(ratios),
+            "failing_points": failing,
+            "note": note,
         },
-        "limit": {"nominal_ratio": 1.2, "sweep_ratio": 1.5},
-        "passed": ok1 and ok2,
+        "limit": limit,
+        "passed": not failing,
     }
-    if not (ok1 and ok2):
-        parts = []
-        if not ok1:
-            parts.append(f"nominal ratio {nominal_ratio} > 1.2")
-        if not ok2:
-            parts.append(
-                f"worst sweep ratio {worst} > 1.5 at delay {_pct(wp['delay_error'])}, "
-                f"gain {_pct(wp['gain_error'])}"
-            )
-        t1["reason"] = "; ".join(parts)
-    out.append(t1)
-    # 2. shipped beats the fair PID (row 1) in settling and IAE, every scenario and the sweep
-    losses = _losses(runs, sweep, scs, "pid")
-    comparisons = len(scs) + len(sweep)
-    t2: dict[str, Any] = {
-        "name": "shipped_beats_fair_pid_in_settling_and_iae_in_every_scenario_and_the_sweep",
-        "measured": {"comparisons": comparisons, "won": comparisons - len(losses), "lost": losses},
-        "limit": "every comparison won (settling and IAE)",
-        "passed": not losses,
-    }
-    if losses:
-        t2["reason"] = (
-            f"{len(losses)} of {comparisons} comparisons not won in both settling and IAE"
+    if failing:
+        t["reason"] = (
+            f"{len(failing)} of {len(ratios)} points above {limit:g}x the ideal; worst "
+            f"{t['measured']['worst_ratio']} at delay {_pct(wp['delay_error'])}, gain "
+            f"{_pct(wp['gain_error'])}"
         )
-    eq18_losses = _losses(runs, sweep, scs, "pid_eq18")
-    t2["measured"]["beside_against_pid_eq18"] = {
-        "note": "the same comparison against row 2 (reported, not part of the verdict)",
-        "won": comparisons - len(eq18_losses),
-        "lost": eq18_losses,
+    return t
+
+
+def density_iae_floor_t_h_s(delta_t_h: float, delay_s: float) -> float:
+    """The least IAE ((t/h) s) any causal controller leaves after a step of ``delta_t_h``
+    (t/h) in the rate cut at the wheel (a density step), the true delay ``delay_s`` (s) ahead
+    of the scale: the step reaches the scale one delay later, and a correction made at once
+    from then on reaches it another delay later; through unit-gain lags the error between the
+    two arrivals integrates to ``delta * delay`` whatever the lags (perfect knowledge, no
+    current or slew limit)."""
+    return abs(delta_t_h) * delay_s
+
+
+def targets(
+    runs: list[Run],
+    sweep: list[dict[str, Any]],
+    scs: dict[str, Scenario],
+    *,
+    true_delay_s: float,
+    before: dict[str, Any] | None = None,
+) -> list[dict[str, Any]]:
+    """The targets of issues 12 and 19, measured, with their verdicts; ``before``: the
+    sweep before issue 19 (``bench/control_sweep_before.json``), put beside the grid."""
+    out: list[dict[str, Any]] = []
+    # 1. nominal: shipped within 1.05x the ideal
+    nom_ship = _find(runs, "step", "shipped_sp").metrics["settling_s"]
+    nom_ideal = _find(runs, "step", "ideal_sp").metrics["settling_s"]
+    nominal_ratio = _ratio(nom_ship, nom_ideal)
+    t0: dict[str, Any] = {
+        "name": "shipped_settling_within_1.05x_ideal_at_the_nominal_point",
+        "measured": {
+            "ratio": nominal_ratio,
+            "shipped_settling_s": nom_ship,
+            "ideal_settling_s": nom_ideal,
+        },
+        "limit": 1.05,
+        "passed": nominal_ratio is not None and nominal_ratio <= 1.05,
     }
+    if not t0["passed"]:
+        t0["reason"] = f"nominal ratio {nominal_ratio} > 1.05"
+    out.append(t0)
+    # 2. +-10 % delay x +-20 % gain: within 1.5x the ideal at every point
+    out.append(
+        _ratio_target(
+            "shipped_settling_within_1.5x_ideal_over_10pct_delay_20pct_gain",
+            _sweep_ratios(
+                sweep,
+                lambda p: (
+                    abs(p["delay_error"]) <= 0.10 + 1e-9 and abs(p["gain_error"]) <= 0.20 + 1e-9
+                ),
+            ),
+            1.5,
+            "every point with |delay error| <= 10 % and |gain error| <= 20 %",
+        )
+    )
+    # 3. the full grid: within 2x the ideal and stable everywhere
+    t_grid = _ratio_target(
+        "shipped_settling_within_2x_ideal_and_stable_over_the_full_grid",
+        _sweep_ratios(sweep, lambda p: True),
+        2.0,
+        GRID_NOTE,
+    )
+    unstable = [
+        {"delay_error": p["delay_error"], "gain_error": p["gain_error"]}
+        for p in sweep
+        if not p["shipped_sp"]["stable"]
+    ]
+    t_grid["measured"]["unstable_points"] = unstable
+    if unstable:
+        t_grid["passed"] = False
+        t_grid["reason"] = "; ".join(
+            x for x in (t_grid.get("reason"), f"{len(unstable)} points not stable") if x
+        )
+    if before is not None:
+        old = _sweep_ratios(before["points"], lambda p: True)
+        old_inner = [
+            r
+            for r, p in old
+            if abs(p["delay_error"]) <= 0.10 + 1e-9 and abs(p["gain_error"]) <= 0.20 + 1e-9
+        ]
+        new = [r for r, _ in _sweep_ratios(sweep, lambda p: True)]
+        t_grid["measured"]["before_issue_19"] = {
+            "commit": before.get("commit"),
+            "worst_ratio": max(r for r, _ in old),
+            "points_above_1.5x": sum(1 for r, _ in old if r > 1.5),
+            "inner_points_above_1.5x": sum(1 for r in old_inner if r > 1.5),
+            "now_points_above_1.5x": sum(1 for r in new if r > 1.5),
+        }
+    out.append(t_grid)
+    # 4. shipped beats both fair PIDs (rows 1 and 2) in settling and IAE everywhere
+    comparisons = len(scs) + len(sweep)
+    measured: dict[str, Any] = {"comparisons_per_row": comparisons}
+    reasons = []
+    for row in ("pid", "pid_eq18"):
+        losses = _losses(runs, sweep, scs, row)
+        measured[row] = {"won": comparisons - len(losses), "lost": losses}
+        if losses:
+            reasons.append(
+                f"{len(losses)} of {comparisons} not won against {row} "
+                f"({', '.join(_where(x) for x in losses)})"
+            )
+    t2: dict[str, Any] = {
+        "name": "shipped_beats_both_fair_pids_in_settling_and_iae_in_every_scenario_and_the_sweep",
+        "measured": measured,
+        "limit": "every comparison won against rows 1 and 2 (settling and IAE)",
+        "passed": not reasons,
+    }
+    if reasons:
+        t2["reason"] = "; ".join(reasons)
     out.append(t2)
+    # 5. load-disturbance rejection against its floor (a report)
+    dens = scs["density"]
+    delta = (DENSITY_FACTOR - 1.0) * dens.r1
+    floor_iae = density_iae_floor_t_h_s(delta, true_delay_s)
+    rows_iae = {c: _find(runs, "density", c).metrics["iae_t_h_s"] for c in ROWS}
+    out.append(
+        {
+            "name": "density_step_iae_over_its_floor",
+            "measured": {
+                "density_step_t_h": delta,
+                "true_delay_s": true_delay_s,
+                "floor_iae_t_h_s": round(floor_iae, 1),
+                "floor_is": "delta x true delay: the step reaches the scale one delay late and "
+                "a correction made at once another delay later (perfect knowledge, no limits)",
+                "iae_t_h_s": rows_iae,
+                "iae_over_floor": {c: _ratio(v, floor_iae) for c, v in rows_iae.items()},
+            },
+            "limit": None,
+            "passed": None,
+            "verdict": "reported, no pass/fail (the issue asks for the ratio)",
+        }
+    )
     # 3. the paper's predictor reported beside the shipped one
     beside: dict[str, Any] = {}
     for scname in scs:
@@ -1422,8 +1542,10 @@ def build_report(
     sweep: list[dict[str, Any]],
     wall_s: float,
     runs_wall_s: float,
+    before: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The JSON report: plant, rows, the table, the Eq 32 step, the sweep, targets."""
+    """The JSON report: plant, rows, the table, the Eq 32 step, the sweep, targets;
+    ``before``: the sweep before issue 19, for the targets' comparison."""
     table: dict[str, Any] = {}
     for c in ROWS:
         table[c] = {}
@@ -1450,7 +1572,7 @@ def build_report(
         }
         for c in ROWS
     }
-    report_targets = targets(runs, sweep, scs)
+    report_targets = targets(runs, sweep, scs, true_delay_s=truth.delay_s, before=before)
     return {
         "benchmark": "control",
         "description": __doc__.split("\n\n")[0] if __doc__ else "",
@@ -1624,15 +1746,90 @@ def plot_fig7(
     plt.close(fig)
 
 
-def plot_sweep(sweep: list[dict[str, Any]], out: Path) -> None:
-    """Settling time and IAE of each row along the delay-error axis (gain error 0) and the
+def _ratio_grid(points: list[dict[str, Any]]) -> FloatArray:
+    """Shipped settling over ideal settling on the (delay error x gain error) grid; NaN where
+    a point is missing, inf where the shipped predictor never settles."""
+    grid = np.full((len(DELAY_ERRORS), len(GAIN_ERRORS)), np.nan)
+    for p in points:
+        i = next(
+            (
+                k
+                for k, d in enumerate(DELAY_ERRORS)
+                if math.isclose(d, p["delay_error"], abs_tol=1e-6)
+            ),
+            None,
+        )
+        j = next(
+            (
+                k
+                for k, g in enumerate(GAIN_ERRORS)
+                if math.isclose(g, p["gain_error"], abs_tol=1e-6)
+            ),
+            None,
+        )
+        if i is not None and j is not None:
+            r = _ratio(p["shipped_sp"]["settling_s"], p["ideal_sp"]["settling_s"])
+            grid[i, j] = np.inf if r is None else r
+    return grid
+
+
+def _plot_ratio_grid(ax: Any, grid: FloatArray, title: str) -> Any:
+    """One heat map of settling ratios, each cell labelled, the +-10 % x +-20 % box drawn."""
+    shown = np.where(np.isinf(grid), 3.0, grid)
+    im = ax.imshow(shown, cmap="RdYlGn_r", vmin=1.0, vmax=2.5, origin="lower", aspect="auto")
+    for i in range(grid.shape[0]):
+        for j in range(grid.shape[1]):
+            v = grid[i, j]
+            text = "-" if np.isnan(v) else ("never" if np.isinf(v) else f"{v:.2f}")
+            ax.text(j, i, text, ha="center", va="center", fontsize=8)
+    ax.set_xticks(range(len(GAIN_ERRORS)), [_pct(g) for g in GAIN_ERRORS])
+    ax.set_yticks(range(len(DELAY_ERRORS)), [_pct(d) for d in DELAY_ERRORS])
+    ax.set_xlabel("true output-gain error")
+    ax.set_ylabel("true delay error")
+    rows = [i for i, d in enumerate(DELAY_ERRORS) if abs(d) <= 0.10 + 1e-9]
+    cols = [j for j, g in enumerate(GAIN_ERRORS) if abs(g) <= 0.20 + 1e-9]
+    from matplotlib.patches import Rectangle
+
+    ax.add_patch(
+        Rectangle(
+            (cols[0] - 0.5, rows[0] - 0.5),
+            len(cols),
+            len(rows),
+            fill=False,
+            lw=2,
+            ec="k",
+        )
+    )
+    ax.set_title(title, fontsize=10)
+    return im
+
+
+def plot_sweep(
+    sweep: list[dict[str, Any]], out: Path, before: dict[str, Any] | None = None
+) -> None:
+    """Top: the shipped predictor's settling over the ideal's on the whole grid, before issue
+    19 (``before``) and now (box: +-10 % delay x +-20 % gain, target 1.5x; elsewhere 2x).
+    Below: settling time and IAE of each row along the delay-error axis (gain error 0) and the
     gain-error axis (the benchmark's delay error), with the floors."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axs = plt.subplots(2, 2, figsize=(13, 9))
+    fig = plt.figure(figsize=(13, 14))
+    top = fig.subplots(1, 2, gridspec_kw={"bottom": 0.68, "top": 0.95})
+    if before is not None:
+        _plot_ratio_grid(
+            top[0],
+            _ratio_grid(before["points"]),
+            f"before issue 19 ({before.get('commit', '?')}): shipped / ideal settling",
+        )
+    else:
+        top[0].set_axis_off()
+        top[0].text(0.5, 0.5, "no earlier sweep", ha="center")
+    im = _plot_ratio_grid(top[1], _ratio_grid(sweep), "now: shipped / ideal settling")
+    fig.colorbar(im, ax=list(top), shrink=0.8)
+    axs = fig.subplots(2, 2, gridspec_kw={"bottom": 0.05, "top": 0.6})
     de0, ge0 = NOMINAL_POINT
     axes = (
         (
@@ -1668,7 +1865,6 @@ def plot_sweep(sweep: list[dict[str, Any]], out: Path) -> None:
             axs[r, col].legend(fontsize=8)
         axs[0, col].set_ylim(0, 150)
     fig.suptitle("Robustness sweep: 500 t/h set-point step on the nonlinear simulator", fontsize=13)
-    fig.tight_layout(rect=(0, 0, 1, 0.97))
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=90)
     plt.close(fig)
@@ -1676,6 +1872,81 @@ def plot_sweep(sweep: list[dict[str, Any]], out: Path) -> None:
 
 # ------------------------------------------------------------------------------------------
 # main
+
+
+def equal_ms_target(eq: dict[str, Any]) -> dict[str, Any]:
+    """The equal-Ms comparison (:mod:`bench._equal_ms`, linear, nominal plant) as a target:
+    reported at each of its three Ms values with the PID and the predictor each tuned to that
+    Ms; passes when all three are there with the constraint active (Ms on target)."""
+    designs = eq["designs"]
+    per_ms = {round(r["ms"], 3): r for r in eq["summary"]["per_ms"]}
+    sens = {round(r["ms"], 3): r for r in eq["summary"]["delay_sensitivity"]}
+    rows: dict[str, Any] = {}
+    missing = []
+    for ms in eq_report_ms(eq):
+        key = round(ms, 3)
+        found = {
+            k: next((d for d in designs[k] if math.isclose(d["target_ms"], ms)), None)
+            for k in ("pid", "sp_pid")
+        }
+        pid, sp = found["pid"], found["sp_pid"]
+        if pid is None or sp is None or key not in per_ms or key not in sens:
+            missing.append(ms)
+            continue
+        on_target = all(
+            d["constraint_active"] and abs(d["ms"] - ms) <= 0.01 * ms for d in (pid, sp)
+        )
+        if not on_target:
+            missing.append(ms)
+        rows[f"{ms:g}"] = {
+            "j": {"pid": pid["j"], "sp_pid": sp["j"]},
+            "lower_j": per_ms[key]["pid_vs_sp_pid"]["lower_j"],
+            "sp_advantage_pct": per_ms[key]["pid_vs_sp_pid"]["sp_advantage_pct"],
+            "more_sensitive_to_delay_error": sens[key]["more_sensitive_by_iae_pm20"],
+            "delay_margin_increase_rel": sens[key]["delay_margin_increase_rel"],
+            "ms_on_target": on_target,
+        }
+    t: dict[str, Any] = {
+        "name": "equal_ms_comparison_reported_at_three_ms_values",
+        "measured": {
+            "per_ms": rows,
+            "shipped_primary_in_sp": {
+                k: eq["shipped"].get(k)
+                for k in (
+                    "ms",
+                    "iae_setpoint_t_h_s",
+                    "iae_input_t_h_s",
+                    "density_over_floor",
+                    "delay_margin_increase_s",
+                    "delay_margin_decrease_s",
+                )
+            },
+            "details": "logs/bench/equal_ms.json, logs/bench/equal_ms_pareto.png",
+        },
+        "limit": "PID and Smith predictor tuned to each Ms, the constraint active",
+        "passed": not missing and len(rows) == 3,
+    }
+    if not t["passed"]:
+        t["reason"] = f"not reported on target at Ms {missing or 'all'}"
+    return t
+
+
+def eq_report_ms(eq: dict[str, Any]) -> list[float]:
+    """The Ms values the comparison reports in full (from its ``evaluated`` keys)."""
+    out = sorted({float(k.split("@")[1]) for k in eq["evaluated"] if k.startswith("pid@")})
+    return out
+
+
+def load_before(path: Path = BEFORE_JSON) -> dict[str, Any] | None:
+    """The sweep before issue 19 (None, with a line on stderr, if it cannot be read)."""
+    try:
+        data: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(data["points"], list):
+            raise TypeError("points is not a list")
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"control: no earlier sweep to compare with ({path}: {e})", file=sys.stderr)
+        return None
+    return data
 
 
 def main() -> None:
@@ -1696,6 +1967,7 @@ def main() -> None:
     runs = run_all(ctx, tasks)
     runs_wall = time.perf_counter() - t_runs
     sweep = sweep_table(runs, truth.lags_s, base, scs["step"])
+    before = load_before()
     report = build_report(
         cfg=cfg,
         truth=truth,
@@ -1705,9 +1977,14 @@ def main() -> None:
         sweep=sweep,
         wall_s=0.0,
         runs_wall_s=runs_wall,
+        before=before,
     )
     plot_fig7(runs, scs, report["floor_nominal"], OUT_PNG)
-    plot_sweep(sweep, OUT_SWEEP_PNG)
+    plot_sweep(sweep, OUT_SWEEP_PNG, before)
+    from bench import _equal_ms  # it imports this module: here, not at the top
+
+    print("equal-Ms comparison (linear, nominal plant) ...", flush=True)
+    report["targets"].append(equal_ms_target(_equal_ms.run_comparison(log=lambda _: None)))
     report["wall_s"] = round(time.perf_counter() - t_start, 1)
     OUT_JSON.parent.mkdir(parents=True, exist_ok=True)
     OUT_JSON.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
