@@ -18,8 +18,8 @@ step, so each step would overshoot by the gain error first. The estimate learns 
 the delayed prediction has been still for ``gain_quiet_s`` (the delay range plus the
 measurement lag): there the ratio is the gain whatever the delay error, and in a transient a
 delay error would read as a gain error. It holds through transients, so the delay regression
-below sees a constant gain error there; a change of ``g`` is handed to the regression's
-nuisance term so that the two never count the same error twice.
+below sees a constant gain error there; as ``g`` learns, the regression's nuisance term
+relaxes to 0 at the same rate, so that the two never count the same error twice.
 
 Optionally (``delay_adaptation_range_s`` > 0) the delay is estimated online: when the true
 delay is longer by beta, the prediction error during a rate transient is about
