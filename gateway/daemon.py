@@ -232,6 +232,10 @@ class Gateway:
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.codecs = codecs if codecs is not None else build_codecs(cfg)
         self.recorder = recorder
+        set_log_clock = getattr(recorder, "set_log_clock", None)
+        if set_log_clock is not None:
+            # The recorder dates the log times this gateway gives it by its clock.
+            set_log_clock(self.clock.now_ns)
         self.on_tick = on_tick
         self.on_event = on_event
         self.threaded_rx = threaded_rx

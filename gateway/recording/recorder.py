@@ -278,7 +278,17 @@ class Recorder:
         self._write_failed = False
         self.recovered: list[RecoveryReport] = []
         self.last_reject = ""
-        self._mono_offset_ns = self._wall() - time.monotonic_ns()
+        self._log_clock: Callable[[], int] = time.monotonic_ns
+        self._mono_offset_ns = self._wall() - self._log_clock()
+        self._mono_offset_s = self._mono_offset_ns / 1e9
+
+    def set_log_clock(self, now_ns: Callable[[], int]) -> None:
+        """The clock (ns) of the log times given below the UNIX epoch range: they are
+        mapped to UNIX time by ``wall_ns() - now_ns()`` (default the real monotonic clock;
+        the gateway sets its own, so that a run in simulated time is dated from its start,
+        not shifted by the host's uptime)."""
+        self._log_clock = now_ns
+        self._mono_offset_ns = self._wall() - now_ns()
         self._mono_offset_s = self._mono_offset_ns / 1e9
 
     # ------------------------------------------------------------------ topics
@@ -328,7 +338,7 @@ class Recorder:
         """
         if not self.settings.enabled or self._started:
             return
-        self._mono_offset_ns = self._wall() - time.monotonic_ns()
+        self._mono_offset_ns = self._wall() - self._log_clock()
         self._mono_offset_s = self._mono_offset_ns / 1e9
         s = self.settings
         if s.recover_on_start:

@@ -240,6 +240,30 @@ def test_recorder_process_round_trip(tmp_path: Path) -> None:
     assert _nan_eq([v for _, v in ticks], [_tick(i) for i in range(50)])
 
 
+def test_a_simulated_clock_is_dated_from_its_start_not_by_the_hosts_uptime(
+    tmp_path: Path,
+) -> None:
+    """A run in simulated time (``experiment --sim``, ``demo --fast``) stamps its ticks on a
+    clock that starts at 0: with the gateway's clock set as the log clock they are dated from
+    the wall time at the start plus the simulated time, whatever the machine's uptime (they
+    were shifted back by it, a day back once the host had been up longer than the hour of
+    the day)."""
+    import time
+
+    sim_now = [0]
+    wall0 = time.time_ns()
+    rec = Recorder(RecordingSettings(directory=tmp_path, fsync=False, writer="thread"))
+    rec.register(CONTROL_TOPIC, CONTROL_TICK_SCHEMA)
+    rec.start()
+    rec.set_log_clock(lambda: sim_now[0])
+    sim_now[0] = 7_000_000_000
+    rec.record(CONTROL_TOPIC, _tick(0), sim_now[0])
+    rec.stop()
+    (path,) = tmp_path.glob("*.mcap")
+    (t,) = [m.log_time for _c, m in RecordingReader(path).messages([CONTROL_TOPIC])]
+    assert abs(t - (wall0 + 7_000_000_000)) < 1_000_000_000
+
+
 def test_monotonic_times_are_moved_to_the_unix_time_base(tmp_path: Path) -> None:
     """The daemon stamps tx frames and ticks with its monotonic clock: one time base in the file."""
     import time
