@@ -85,6 +85,8 @@ from bench.control import (
     PID_TUNE_HORIZON_S,
     PID_TUNE_STEP_T_H,
     THETA_OP_DEG,
+    ComplexArray,
+    FloatArray,
     bench_config,
     with_lag,
 )
@@ -93,8 +95,6 @@ from gateway.control.model import DelaySpec, NominalModel
 from gateway.control.pid import PidGains, PidParams
 from gateway.sim.composed import SimGatewayConfig, load_sim_config
 
-FloatArray = npt.NDArray[np.float64]
-ComplexArray = npt.NDArray[np.complex128]
 Structure = Literal["pid", "sp"]
 Kind = Literal["pid", "pi", "sp_pid", "sp_pi"]
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from typing import Any
 
 import control
 import numpy as np
@@ -291,6 +292,30 @@ def test_controllers_from_the_shipped_config() -> None:
     assert s_out.direction == 1 and not s_out.hold
 
 
+def _predictor_and_plant(
+    model: NominalModel,
+    *,
+    plant_gain: float = 1.0,
+    true_delay_s: float | None = None,
+    **smith: Any,
+) -> tuple[SmithPredictor, LinearPlant]:
+    """A predictor at 50 Hz (set-point ramp off; ``smith``: keywords of
+    :meth:`SmithParams.build`) and a linear plant at 45 deg with ``plant_gain`` and the true
+    delay ``true_delay_s`` (s, default the nominal)."""
+    rate = 50.0
+    params = replace(template_params(rate), setpoint_ramp_t_h_s=math.inf)
+    predictor = SmithPredictor(SmithParams.build(model, params, **smith))
+    plant = LinearPlant(
+        boom=model.discretise(rate),
+        nominal=model,
+        delay=model.delay(rate, true_delay_s),
+        angle_deg=45.0,
+        fixed_angle=True,
+        gain=plant_gain,
+    )
+    return predictor, plant
+
+
 def _adaptive_run(
     model: NominalModel,
     *,
@@ -305,22 +330,12 @@ def _adaptive_run(
     ``step_at_s``; returns the final predictor state and the step's overshoot (fraction of
     2000 t/h). Before, the set-point is 2000 t/h within each (start, end) of ``high`` (s)."""
     rate = 50.0
-    params = replace(template_params(rate), setpoint_ramp_t_h_s=math.inf)
-    smith = SmithPredictor(
-        SmithParams.build(
-            model,
-            params,
-            gain_adaptation_s=gain_adaptation_s,
-            delay_adaptation_range_s=delay_range_s,
-        )
-    )
-    plant = LinearPlant(
-        boom=model.discretise(rate),
-        nominal=model,
-        delay=model.delay(rate, true_delay_s),
-        angle_deg=45.0,
-        fixed_angle=True,
-        gain=plant_gain,
+    smith, plant = _predictor_and_plant(
+        model,
+        plant_gain=plant_gain,
+        true_delay_s=true_delay_s,
+        gain_adaptation_s=gain_adaptation_s,
+        delay_adaptation_range_s=delay_range_s,
     )
     state = smith.initial_state(angle_deg=45.0)
     peak = 0.0
@@ -406,25 +421,15 @@ def test_gain_estimate_learns_only_in_steady_reclaiming(model: NominalModel) -> 
     prediction moves (and for the delay range plus the lag after) and learns the true gain
     (1.2) at steady state within a few of its 10 s time constants."""
     rate = 50.0
-    params = replace(template_params(rate), setpoint_ramp_t_h_s=math.inf)
-    smith = SmithPredictor(
-        SmithParams.build(
-            model,
-            params,
-            gain_adaptation_s=10.0,
-            delay_adaptation_range_s=2.0,
-            measurement_lag_s=0.0,
-        )
+    smith, plant = _predictor_and_plant(
+        model,
+        plant_gain=1.2,
+        true_delay_s=model.delay_s + 1.0,
+        gain_adaptation_s=10.0,
+        delay_adaptation_range_s=2.0,
+        measurement_lag_s=0.0,
     )
     assert smith.params.gain_quiet_s == pytest.approx(2.0)
-    plant = LinearPlant(
-        boom=model.discretise(rate),
-        nominal=model,
-        delay=model.delay(rate, model.delay_s + 1.0),
-        angle_deg=45.0,
-        fixed_angle=True,
-        gain=1.2,
-    )
     state = smith.initial_state(angle_deg=45.0)
     moving_changes: list[float] = []
     g_before_step = math.nan
