@@ -2,11 +2,15 @@
 
 Continuous law (error ``e = r - y`` in t/h, output ``u`` in mA)::
 
-    u = kp (b r - y) + ki * integral(r - y) dt + D,   D = -kd s / (1 + Tf s) y
+    u = kp (b r - y) + ki * integral(r - y) dt + D + u_ff,   D = -kd s / (1 + Tf s) y
 
 i.e. the parallel form ``u = kp e + ki int e + kd de/dt`` of Eq 31 with set-point weight ``b``
 on the proportional term, weight 0 on the derivative term (derivative on the measurement) and a
-first-order derivative filter of time constant ``Tf``.
+first-order derivative filter of time constant ``Tf``. ``u_ff`` is an optional feedforward
+current (mA) from the caller (the Smith predictor's set-point feedforward, a 2-DOF primary);
+it is 0 unless given, and it is inside the limits and the anti-windup like the other terms.
+Behind a reference model (``reference_model``: ``r`` is the model's response to ``u_ff``)
+both weights are 1, ``u = kp e + ki int e + kd s/(1 + Tf s) e + u_ff``.
 
 Discretisation at the loop period ``h`` (Astrom & Hagglund form):
 
@@ -14,9 +18,9 @@ Discretisation at the loop period ``h`` (Astrom & Hagglund form):
 * derivative, **backward Euler** (stable for every ``Tf >= 0``, no ringing):
   ``D[k] = Tf/(Tf+h) D[k-1] - kd/(Tf+h) (y[k] - y[k-1])``;
 * integral, forward Euler with **back-calculation** anti-windup:
-  ``I[k+1] = I[k] + h ki e[k] + min(1, h/Tt) (u[k] - v[k])`` where ``v = P + I + D`` is the
-  unlimited output and ``u`` the output *actually applied* after the current limit, the
-  caller's current cap and the slew-rate limit (``Tt`` = tracking time constant).
+  ``I[k+1] = I[k] + h ki e[k] + min(1, h/Tt) (u[k] - v[k])`` where ``v = P + I + D + u_ff``
+  is the unlimited output and ``u`` the output *actually applied* after the current limit,
+  the caller's current cap and the slew-rate limit (``Tt`` = tracking time constant).
 
 Limits, in this order: the set-point ramp (``|r[k] - r[k-1]| <= ramp h``), the magnitude
 ``0 <= u <= min(current_limit, cap)`` (the controller regulates the *magnitude* of the slew
@@ -179,6 +183,12 @@ class PidInputs:
         integrate: False = conditional integration: the output follows P + I + D but the
             integral term only back-calculates (e.g. while the boom accelerates again after
             a hold, so the transient error is not integrated into an overshoot).
+        feedforward_ma: feedforward current added to P + I + D before the limits, mA (AUTO
+            only; ignored in MANUAL and during a hold).
+        reference_model: the set-point is a reference model's output (smooth and reachable,
+            with ``feedforward_ma`` its input): P and D act on the whole error ``r - y``
+            (set-point weights 1), so that the PID sees only the deviation from the
+            reference and the feedforward alone shapes the set-point response.
     """
 
     setpoint_t_h: float
@@ -188,6 +198,8 @@ class PidInputs:
     current_cap_ma: float = math.inf
     hold: bool = False
     integrate: bool = True
+    feedforward_ma: float = 0.0
+    reference_model: bool = False
 
 
 @dataclass(frozen=True)
@@ -208,10 +220,18 @@ class PidOutputs:
     setpoint_ramped_t_h: float
     error_t_h: float
     limited: bool
+    feedforward_ma: float = 0.0
 
 
 def _clamp(x: float, lo: float, hi: float) -> float:
     return lo if x < lo else hi if x > hi else x
+
+
+def ramp_setpoint(params: PidParams, previous_t_h: float, setpoint_t_h: float) -> float:
+    """The ramped set-point one tick on (t/h): ``previous_t_h`` moved towards ``setpoint_t_h``
+    by at most ``setpoint_ramp_t_h_s`` times the period."""
+    step_max = params.setpoint_ramp_t_h_s * params.period_s
+    return previous_t_h + _clamp(setpoint_t_h - previous_t_h, -step_max, step_max)
 
 
 @dataclass(frozen=True)
@@ -248,27 +268,24 @@ class Pid:
         h = p.period_s
         y = inputs.feedback_t_h
 
-        # Derivative on the measurement, backward Euler.
-        d = p.derivative_pole * state.derivative_ma - p.derivative_gain * (
-            y - state.feedback_prev_t_h
-        )
-
         # Set-point ramp (tracks the feedback outside AUTO for a bumpless start).
-        if inputs.auto:
-            step_max = p.setpoint_ramp_t_h_s * h
-            r = state.setpoint_ramped_t_h + _clamp(
-                inputs.setpoint_t_h - state.setpoint_ramped_t_h, -step_max, step_max
-            )
-        else:
-            r = y
+        r = ramp_setpoint(p, state.setpoint_ramped_t_h, inputs.setpoint_t_h) if inputs.auto else y
         e = r - y
-        prop = g.kp_ma_per_t_h * (p.setpoint_weight * r - y)
+        # Derivative on the measurement (on the error behind a reference model), backward
+        # Euler.
+        dy = y - state.feedback_prev_t_h
+        if inputs.reference_model and inputs.auto:
+            dy -= r - state.setpoint_ramped_t_h
+        d = p.derivative_pole * state.derivative_ma - p.derivative_gain * dy
+        weight = 1.0 if inputs.reference_model else p.setpoint_weight
+        prop = g.kp_ma_per_t_h * (weight * r - y)
 
+        ff = inputs.feedforward_ma if inputs.auto and not inputs.hold else 0.0
         integral = state.integral_ma
         if inputs.auto and state.tracking and not inputs.hold:
             # Bumpless MANUAL -> AUTO: start from the current actually applied.
-            integral = state.current_ma - prop - d
-        v = prop + integral + d
+            integral = state.current_ma - prop - d - ff
+        v = prop + integral + d + ff
 
         upper = min(p.current_limit_ma, max(0.0, inputs.current_cap_ma))
         if inputs.hold:
@@ -309,8 +326,17 @@ class Pid:
             setpoint_ramped_t_h=r,
             error_t_h=e,
             limited=u != v,
+            feedforward_ma=ff,
         )
         return new_state, out
 
 
-__all__ = ["Pid", "PidGains", "PidInputs", "PidOutputs", "PidParams", "PidState"]
+__all__ = [
+    "Pid",
+    "PidGains",
+    "PidInputs",
+    "PidOutputs",
+    "PidParams",
+    "PidState",
+    "ramp_setpoint",
+]

@@ -154,3 +154,44 @@ def test_invalid_parameters_are_rejected() -> None:
         _params(period_s=0.0)
     with pytest.raises(ControlError):
         PidParams(gains=PidGains(-1.0, 0.0, 0.0, 0.1), period_s=0.02)
+
+
+def test_feedforward_adds_inside_the_limits_and_does_not_wind_up() -> None:
+    """The feedforward current is added to P + I + D before the limits: it moves the output
+    one for one, it is clamped like any term, and the back-calculation keeps the integral from
+    winding up while the feedforward alone holds the output at the limit."""
+    params = _params(current_limit_ma=5.0, antiwindup_tracking_s=0.02)
+    pid = Pid(params)
+    at_900 = PidState(1.0, 0.0, 900.0, 1000.0, 1.0, tracking=False)
+    _, plain = pid.step(at_900, PidInputs(1000.0, 900.0))
+    _, fed = pid.step(at_900, PidInputs(1000.0, 900.0, feedforward_ma=1.5))
+    assert 0.0 < plain.current_ma < 2.0
+    assert fed.current_ma == pytest.approx(plain.current_ma + 1.5)
+    assert fed.feedforward_ma == 1.5
+    state = PidState(0.0, 0.0, 1000.0, 1000.0, 0.0, tracking=False)
+    for _ in range(500):  # 10 s with the feedforward beyond the limit and the error at 0
+        state, out = pid.step(state, PidInputs(1000.0, 1000.0, feedforward_ma=8.0))
+        assert out.current_ma == 5.0
+    # Tracking pulled the integral down by the excess (the unlimited output is back at the
+    # limit), so the output leaves the limit at once when the feedforward drops back.
+    assert out.unlimited_ma == pytest.approx(5.0, abs=1e-9)
+    assert state.integral_ma == pytest.approx(5.0 - 8.0 - out.proportional_ma, abs=1e-9)
+    _, out = pid.step(state, PidInputs(1000.0, 1000.0, feedforward_ma=4.0))
+    assert out.current_ma == pytest.approx(5.0 - 4.0, abs=1e-9)  # 8 -> 4 mA: 4 mA off the limit
+
+
+def test_feedforward_is_ignored_outside_auto_and_bumpless_into_auto() -> None:
+    """In MANUAL and during a hold the feedforward does not reach the valve; the first AUTO
+    tick starts from the applied current whatever the feedforward (the integral takes the
+    difference)."""
+    pid = Pid(_params())
+    state = pid.initial_state(current_ma=3.0, feedback_t_h=1500.0)
+    state, out = pid.step(
+        state, PidInputs(2000.0, 1500.0, auto=False, manual_current_ma=3.0, feedforward_ma=9.0)
+    )
+    assert out.current_ma == 3.0 and out.feedforward_ma == 0.0
+    _, out = pid.step(state, PidInputs(2000.0, 1500.0, hold=True, feedforward_ma=9.0))
+    assert out.current_ma == 0.0 and out.feedforward_ma == 0.0
+    _, out = pid.step(state, PidInputs(1500.0, 1500.0, feedforward_ma=2.5))
+    assert out.current_ma == pytest.approx(3.0, abs=1e-9)
+    assert out.integral_ma == pytest.approx(3.0 - 2.5 - out.proportional_ma - out.derivative_ma)
