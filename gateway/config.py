@@ -459,6 +459,13 @@ class ControllerConfig(_Section):
     predictor: PredictorKind = Field(
         PredictorKind.SMITH, description="'smith' or 'filtered_smith' (Normey-Rico)"
     )
+    setpoint_feedforward: bool = Field(
+        False,
+        description="feed the set-point forward through the boom model (two degrees of "
+        "freedom): the primary sees the error to a reference that the model can follow, so a "
+        "ramp is tracked without the integral's lag; the feedback loop, and so Eq 18, is "
+        "unchanged",
+    )
     prediction_filter_s: float = Field(
         2.0,
         gt=0.0,

@@ -35,6 +35,21 @@ regression far out), and between transients beta's variance grows back towards i
 so that each transient is weighed as news.
     u[k]          = K_o(r - y_fb)                                 (PID, mA, >= 0, limited)
 
+Set-point feedforward (``setpoint_feedforward``; a two-degree-of-freedom primary)
+    With an integrating primary the undelayed loop follows a ramp ``a`` with a lag of
+    ``1 / (ki K)``, on top of the delay (shipped: about 0.95 s). The feedforward current is
+    the ramped set-point, led by the lags' mean time ``T_l`` (``feedforward_lead_s``, default
+    the measurement lag), over the model's static gain,
+    ``u_ff = (r + T_l dr/dt) / (g k(theta) G_o(1))`` (within the current limit, the
+    sequencer's cap and the slew limit: a step is not led, a ramp is), and a copy of the
+    model driven by ``u_ff`` alone (the reference model) gives the response the model would
+    make to it, ``r_m = g k(theta) |G_o u_ff|``; the PID regulates the model's prediction to
+    ``r_m`` instead of ``r``, so on the nominal model it has nothing to correct and only the
+    prediction error and the model's errors reach it. The feedback loop (and so Eq 18's
+    ``max|T_o Delta|``) is unchanged: this only shapes the response to the set-point. In
+    MANUAL and during a hold the reference model tracks the predictor's model and ``u_ff``
+    the applied current, so that the next AUTO tick is bumpless.
+
 Distance-based delay (``belt_length_m`` > 0)
     The transport delay is the belt's length over its speed, and the belt scale reports the
     speed. With a valid speed each tick advances the belt position by ``v h``; the delayed
@@ -85,6 +100,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TYPE_CHECKING
 
 from gateway.control import beltcheck
@@ -98,7 +114,15 @@ from gateway.control.model import (
     delay_line_init,
     delay_line_step,
 )
-from gateway.control.pid import Pid, PidGains, PidInputs, PidOutputs, PidParams, PidState
+from gateway.control.pid import (
+    Pid,
+    PidGains,
+    PidInputs,
+    PidOutputs,
+    PidParams,
+    PidState,
+    ramp_setpoint,
+)
 from gateway.errors import ControlError
 
 if TYPE_CHECKING:
@@ -208,6 +232,10 @@ class SmithParams:
         belt_check: the belt-speed plausibility checks (None = range check only).
         conservative_factor: the primary's gains are scaled by this in conservative mode
             (dimensionless, 0 < f <= 1).
+        setpoint_feedforward: the set-point feedforward through a reference model (see the
+            module docstring; needs a model with a positive static gain).
+        feedforward_lead_s: the lead of the feedforward over the set-point, s (the mean time
+            of the lags between the cut and the measured rate; None = ``measurement_lag_s``).
     """
 
     pid: PidParams
@@ -223,6 +251,8 @@ class SmithParams:
     belt_speed_min_m_s: float = 1.0
     belt_check: BeltCheckParams | None = None
     conservative_factor: float = 1.0
+    setpoint_feedforward: bool = False
+    feedforward_lead_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.predictor not in (SMITH, FILTERED_SMITH):
@@ -263,6 +293,7 @@ class SmithParams:
         belt_speed_min_m_s: float = 1.0,
         belt_check: BeltCheckParams | None = None,
         conservative_factor: float = 1.0,
+        setpoint_feedforward: bool = False,
     ) -> SmithParams:
         """Discretise ``nominal`` at ``pid.period_s``; ``delay_s`` (s) defaults to the nominal."""
         rate = 1.0 / pid.period_s
@@ -280,6 +311,7 @@ class SmithParams:
             belt_speed_min_m_s=belt_speed_min_m_s,
             belt_check=belt_check,
             conservative_factor=conservative_factor,
+            setpoint_feedforward=setpoint_feedforward,
         )
 
     @staticmethod
@@ -320,7 +352,19 @@ class SmithParams:
             belt_speed_min_m_s=float(cfg.plant.belt_speed_min_m_s),
             belt_check=check if check.enabled else None,
             conservative_factor=factor,
+            setpoint_feedforward=bool(c.setpoint_feedforward),
         )
+
+    @property
+    def lead_s(self) -> float:
+        """The set-point feedforward's lead, s (``feedforward_lead_s`` or the lag)."""
+        lead = self.feedforward_lead_s
+        return self.measurement_lag_s if lead is None else lead
+
+    @cached_property
+    def model_dc_gain(self) -> float:
+        """The model's static gain G_o(1), deg/s per mA."""
+        return self.boom.dc_gain()
 
     @property
     def conservative_pid(self) -> PidParams:
@@ -395,7 +439,10 @@ class SmithParams:
 class SmithState:
     """State between ticks: PID state, model state (deg/s units), delay line of predicted
     rates (t/h) and the filtered prediction error (t/h); ``quiet_s`` how long the delayed
-    prediction has been still (s)."""
+    prediction has been still (s); the set-point feedforward's reference-model state
+    ``reference_x`` (None: start from the model's), its last current ``feedforward_ma`` (mA)
+    and its ramped set-point ``feedforward_setpoint_t_h`` (t/h; None: start from the
+    feedback)."""
 
     pid: PidState
     model_x: tuple[float, ...]
@@ -408,6 +455,9 @@ class SmithState:
     belt_length_estimate_m: float | None = None
     belt_check: BeltCheckState = field(default_factory=BeltCheckState)
     quiet_s: float = 0.0
+    reference_x: tuple[float, ...] | None = None
+    feedforward_ma: float = 0.0
+    feedforward_setpoint_t_h: float | None = None
 
 
 @dataclass(frozen=True)
@@ -642,22 +692,67 @@ class SmithPredictor:
         err = a * state.prediction_error_t_h + (1.0 - a) * raw_error
         y_fb = yhat_u + err
         pid_params = p.conservative_pid if inputs.conservative else p.pid
+        setpoint = inputs.setpoint_t_h
+        ff = 0.0
+        ref_x = state.reference_x
+        ref_r = state.feedforward_setpoint_t_h
+        k_ff = g * gain * p.model_dc_gain  # t/h per mA
+        feeding = (
+            p.setpoint_feedforward
+            and inputs.auto
+            and not inputs.hold
+            and k_ff > 0.0
+            and math.isfinite(k_ff)
+        )
+        if feeding:
+            ref_x = state.model_x if ref_x is None else ref_x
+            ref_r_prev = y_fb if ref_r is None else ref_r
+            ref_r = ramp_setpoint(pid_params, ref_r_prev, inputs.setpoint_t_h)
+            limit = pid_params.current_limit_ma
+            upper = min(limit, max(0.0, inputs.current_cap_ma))
+            slew = pid_params.current_slew_ma_s * pid_params.period_s
+            # The lead: the ramped set-point's slope times the lags' mean time, so that the
+            # measured rate follows a ramp one delay late but not one lag later.
+            rise = 0.0 if state.feedforward_setpoint_t_h is None else ref_r - ref_r_prev
+            ff = min(max((ref_r + p.lead_s * rise / pid_params.period_s) / k_ff, 0.0), upper)
+            # From the applied current on the first tick (a start, or after a switch-off).
+            last = state.pid.current_ma if state.reference_x is None else state.feedforward_ma
+            ff = min(max(ff, last - slew, 0.0), last + slew, limit)
+            setpoint = g * gain * abs(p.boom.output(ref_x))  # as y_fb: no feedthrough
         pid_state, pid_out = Pid(pid_params).step(
             state.pid,
             PidInputs(
-                setpoint_t_h=inputs.setpoint_t_h,
+                setpoint_t_h=setpoint,
                 feedback_t_h=y_fb,
                 auto=inputs.auto,
                 manual_current_ma=inputs.manual_current_ma,
                 current_cap_ma=inputs.current_cap_ma,
                 hold=inputs.hold,
                 integrate=inputs.integrate,
+                feedforward_ma=ff,
+                reference_model=feeding,
             ),
         )
         u = pid_out.current_ma
+        model_next = p.boom.advance(state.model_x, u)
+        if not p.setpoint_feedforward:
+            ref_next, ff_next, ref_r_next = None, 0.0, None
+        elif feeding:
+            assert ref_x is not None
+            ref_next, ff_next, ref_r_next = p.boom.advance(ref_x, ff), ff, ref_r
+        else:
+            # MANUAL or hold: the reference model tracks the model and the feedforward the
+            # applied current (a bumpless next AUTO tick); the ramped set-point tracks the
+            # feedback in MANUAL and ramps on through a hold, as the PID's does.
+            ref_r_next = (
+                ramp_setpoint(pid_params, y_fb if ref_r is None else ref_r, inputs.setpoint_t_h)
+                if inputs.auto
+                else y_fb
+            )
+            ref_next, ff_next = model_next, u
         new_state = SmithState(
             pid=pid_state,
-            model_x=p.boom.advance(state.model_x, u),
+            model_x=model_next,
             delay=delay_state,
             prediction_error_t_h=err,
             delayed_lagged_t_h=y0_d,
@@ -669,6 +764,9 @@ class SmithPredictor:
             belt_length_estimate_m=length,
             belt_check=check_state,
             quiet_s=quiet_s,
+            reference_x=ref_next,
+            feedforward_ma=ff_next,
+            feedforward_setpoint_t_h=ref_r_next,
         )
         out = SmithOutputs(
             current_ma=u,

@@ -215,12 +215,15 @@ def test_robust_design_survives_eq32_and_a_longer_delay(model: NominalModel) -> 
     assert np.ptp(q[t > 120.0]) > 0.5 * 2000.0  # sustained oscillation / limit cycle
 
 
-def test_prediction_tracks_the_plant_through_a_cap_and_a_hold(model: NominalModel) -> None:
+@pytest.mark.parametrize("feedforward", [False, True])
+def test_prediction_tracks_the_plant_through_a_cap_and_a_hold(
+    model: NominalModel, feedforward: bool
+) -> None:
     """The model is driven by the applied current: after caps and holds the prediction error
-    is still zero for a perfect model."""
+    is still zero for a perfect model (with or without the set-point feedforward)."""
     rate = 50.0
     params = template_params(rate)
-    smith = SmithPredictor(SmithParams.build(model, params))
+    smith = SmithPredictor(SmithParams.build(model, params, setpoint_feedforward=feedforward))
     plant = LinearPlant(
         boom=model.discretise(rate), nominal=model, delay=model.delay(rate), angle_deg=10.0
     )
@@ -451,3 +454,119 @@ def test_gain_estimate_learns_only_in_steady_reclaiming(model: NominalModel) -> 
     assert moving_changes and max(moving_changes) == 0.0
     assert g_before_step == pytest.approx(1.2, rel=0.01)
     assert state.gain_estimate == pytest.approx(1.2, rel=0.01)
+
+
+def _feedforward_run(
+    model: NominalModel,
+    feedforward: bool,
+    setpoint: Any,
+    duration_s: float,
+    *,
+    current_ma: float = 0.0,
+    auto: Any = lambda t: True,
+    plant_gain: Any = lambda t: 1.0,
+) -> tuple[FloatArray, FloatArray, FloatArray, int]:
+    """(t, measured rate, current, delay ticks) of the predictor (set-point ramp off) on a
+    perfect linear plant at 45 deg, both starting at rest at ``current_ma``; ``setpoint``,
+    ``auto`` and ``plant_gain`` are functions of the time (s)."""
+    smith, plant = _predictor_and_plant(model, setpoint_feedforward=feedforward)
+    plant.x = smith.params.boom.steady_state(current_ma)
+    rate = 1.0 / smith.params.pid.period_s
+    state = smith.initial_state(current_ma=current_ma, angle_deg=45.0)
+    plant.line = smith.initial_state(current_ma=current_ma, angle_deg=45.0).delay
+    n = round(duration_s * rate)
+    q_out, u_out = np.empty(n), np.empty(n)
+    for k in range(n):
+        t = k / rate
+        plant.gain = plant_gain(t)
+        q, theta, _ = plant.measure()
+        state, out = smith.step(
+            state,
+            SmithInputs(setpoint(t), q, theta, auto=auto(t), manual_current_ma=current_ma),
+        )
+        plant.apply(out.current_ma)
+        q_out[k], u_out[k] = q, out.current_ma
+    return np.arange(n) / rate, q_out, u_out, smith.params.delay.ticks
+
+
+def test_setpoint_feedforward_follows_a_ramp_one_delay_late(model: NominalModel) -> None:
+    """A 1500 -> 2500 t/h ramp at 20 t/h/s on a perfect model: the 1-DOF primary follows it
+    one delay late plus its velocity lag 1/(ki K) (~20 t/h behind); with the feedforward the
+    measured rate is the set-point one delay late, within a few t/h (the slew limit)."""
+
+    def ramp(t: float) -> float:
+        return min(2500.0, 1500.0 + 20.0 * max(0.0, t - 10.0))
+
+    current_1500 = 1500.0 / (model.output_gain(45.0) * model.discretise(50.0).dc_gain())
+    err = {}
+    for ff in (False, True):
+        t, q, _, d = _feedforward_run(model, ff, ramp, 100.0, current_ma=current_1500)
+        delayed = np.array([ramp(x - d / 50.0) for x in t])
+        during = (t > 20.0 + d / 50.0) & (t < 60.0 + d / 50.0)
+        err[ff] = float(np.max(np.abs(q - delayed)[during]))
+        assert q[-1] == pytest.approx(2500.0, rel=1e-4)
+        assert np.max(q) <= 2500.0 * 1.005  # no overshoot at the ramp's end
+    assert err[False] > 15.0
+    assert err[True] < 2.0
+
+
+def test_setpoint_feedforward_leaves_the_feedback_loop_unchanged(model: NominalModel) -> None:
+    """At a constant set-point the feedforward is a constant: the response to a plant gain
+    change (the output disturbance the feedback is designed for, Eq 18) is the same current,
+    tick for tick, with and without it."""
+    k_dc = model.output_gain(45.0) * model.discretise(50.0).dc_gain()
+    u0 = 2000.0 / k_dc
+    runs = [
+        _feedforward_run(
+            model,
+            ff,
+            lambda t: 2000.0,
+            60.0,
+            current_ma=u0,
+            plant_gain=lambda t: 1.15 if t >= 5.0 else 1.0,
+        )
+        for ff in (False, True)
+    ]
+    (_, q0, u_plain, _), (_, _, u_fed, _) = runs
+    assert np.ptp(u_plain) > 0.1  # the disturbance was rejected ...
+    assert q0[-1] == pytest.approx(2000.0, rel=1e-3)
+    np.testing.assert_allclose(u_fed, u_plain, atol=1e-9)  # ... alike
+
+
+def test_setpoint_feedforward_is_bumpless_from_manual(model: NominalModel) -> None:
+    """MANUAL at 3 mA, then AUTO at the rate that current gives: the current does not move
+    (the feedforward starts at the applied current and the integral takes the rest). Then a
+    set-point step: the feedforward's current steps at the slew limit, so the rate settles
+    (2 %) one delay plus about the model's own settling after it, where the 1-DOF primary
+    needs its integral's seconds more."""
+    k_dc = model.output_gain(45.0) * model.discretise(50.0).dc_gain()
+
+    def settled_after_s(ff: bool) -> float:
+        t, q, u, d = _feedforward_run(
+            model,
+            ff,
+            lambda t: 3.0 * k_dc if t < 40.0 else 3.5 * k_dc,
+            80.0,
+            current_ma=3.0,
+            auto=lambda t: t >= 20.0,
+        )
+        np.testing.assert_allclose(u[t < 40.0], 3.0, atol=1e-9)
+        assert u[-1] == pytest.approx(3.5, rel=1e-4)
+        outside = np.abs(q / (3.5 * k_dc) - 1.0) > 0.02
+        return float(t[np.nonzero(outside)[0][-1] + 1] - 40.0 - d / 50.0)
+
+    fed, plain = settled_after_s(True), settled_after_s(False)
+    assert fed < 1.0
+    assert plain > fed + 1.5
+
+
+def test_setpoint_feedforward_is_read_from_the_config() -> None:
+    """Off unless the config turns it on; a non-boolean is refused with the key named."""
+    from gateway.config import parse_config
+    from gateway.errors import ConfigError
+
+    assert not SmithParams.from_config(parse_config({})).setpoint_feedforward
+    on = parse_config({"controller": {"setpoint_feedforward": True}})
+    assert SmithParams.from_config(on).setpoint_feedforward
+    with pytest.raises(ConfigError, match="setpoint_feedforward"):
+        parse_config({"controller": {"setpoint_feedforward": "sometimes"}})
