@@ -560,6 +560,7 @@ def ideal_spec(ship: SmithParams, truth: Truth) -> ControllerSpec:
         belt_length_m=0.0,  # the true delay, time-based (the belt speed is constant here)
         gain_adaptation_s=0.0,
         delay_adaptation_range_s=0.0,
+        feedforward_lead_s=sum(truth.lags_s),  # the exact lags' mean time
     )
     return ControllerSpec(
         name="ideal_sp",
@@ -992,15 +993,21 @@ def build_specs(
     dT = float(cfg.controller.design_delay_mismatch_s)
     specs = build_pid_specs(cfg, ship)
     primary = robust_check_pid(ship.pid, nominal, THETA_OP_DEG, dT, measurement_lag_s=lag)
-    paper = replace(ship, gain_adaptation_s=0.0, delay_adaptation_range_s=0.0, belt_length_m=0.0)
+    paper = replace(
+        ship,
+        gain_adaptation_s=0.0,
+        delay_adaptation_range_s=0.0,
+        belt_length_m=0.0,
+        setpoint_feedforward=False,  # the paper's primary is one degree of freedom
+    )
     specs.update(
         {
             "paper_sp": ControllerSpec(
                 name="paper_sp",
                 row=3,
                 description="the paper's Smith predictor: fixed nominal model (with the 0.7 s "
-                "lag), time-based nominal delay, no gain or delay adaptation, the shipped robust "
-                "primary",
+                "lag), time-based nominal delay, no gain or delay adaptation, no set-point "
+                "feedforward, the shipped robust primary",
                 smith=paper,
                 scheduled=False,
                 lags=(),
@@ -1011,7 +1018,8 @@ def build_specs(
                 name="shipped_sp",
                 row=4,
                 description="the shipped predictor as the daemon runs it: distance-based delay "
-                "line with the belt-length trim, gain adaptation, the robust primary",
+                "line with the belt-length trim, gain adaptation, the set-point feedforward "
+                "through the model, the robust primary",
                 smith=ship,
                 scheduled=False,
                 lags=(),
@@ -1022,6 +1030,7 @@ def build_specs(
                     "gain_adaptation_s": ship.gain_adaptation_s,
                     "delay_adaptation_range_s": ship.delay_adaptation_range_s,
                     "belt_length_m": ship.belt_length_m,
+                    "setpoint_feedforward": ship.setpoint_feedforward,
                 },
             ),
             "ideal_sp": ideal_spec(ship, truth),

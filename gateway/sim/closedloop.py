@@ -288,12 +288,17 @@ def without_predictor(smith: SmithParams) -> SmithParams:
 
     With a model whose output is always 0 the predictions are 0, so the fed-back signal
     ``y_fb = yhat_u + (y_meas - yhat_d)`` is ``y_meas`` exactly: the Smith predictor reduces to
-    its primary PID, with the same limits, anti-windup, bumpless transfer and sequencing.
+    its primary PID, with the same limits, anti-windup, bumpless transfer and sequencing (and
+    no set-point feedforward: there is no model to feed through).
     """
     h = smith.pid.period_s
     null = DiscreteBoomModel(period_s=h, A=((0.0,),), B=(0.0,), C=(0.0,), D=0.0)
     return replace(
-        smith, boom=null, delay=DelaySpec(ticks=0, fraction=0.0, period_s=h), belt_length_m=0.0
+        smith,
+        boom=null,
+        delay=DelaySpec(ticks=0, fraction=0.0, period_s=h),
+        belt_length_m=0.0,
+        setpoint_feedforward=False,
     )
 
 
