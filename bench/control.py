@@ -74,7 +74,9 @@ Targets (issues 12 s2 and 19; measured values, verdicts and reasons in ``targets
     ``equal_ms_pareto.png``) at three Ms values; the paper's predictor beside the shipped one
     (a report, no verdict).
 
-Run: ``python -m bench.control`` (two worker processes; the wall time is in the JSON).
+Run: ``python -m bench.control`` (two worker processes; the wall time is in the JSON);
+``--feedforward``: the same with the set-point feedforward on (``controller.setpoint_feedforward``,
+off in the shipped config), into ``control_feedforward.json`` and its figures.
 """
 
 from __future__ import annotations
@@ -1958,10 +1960,32 @@ def load_before(path: Path = BEFORE_JSON) -> dict[str, Any] | None:
     return data
 
 
-def main() -> None:
-    """Run the benchmark and write the JSON and the two figures."""
+def _with_feedforward(d: dict[str, Any]) -> None:
+    d["controller"]["setpoint_feedforward"] = True
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Run the benchmark and write the JSON and the two figures (``--feedforward``: the same
+    with ``controller.setpoint_feedforward`` on, into ``*_feedforward.*`` beside them, without
+    the equal-Ms comparison, which is linear and one degree of freedom)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m bench.control", description=__doc__)
+    parser.add_argument(
+        "--feedforward",
+        action="store_true",
+        help="turn controller.setpoint_feedforward on (outputs *_feedforward.*)",
+    )
+    args = parser.parse_args(argv)
     t_start = time.perf_counter()
     base = load_sim_config()
+    out_json, out_png, out_sweep = OUT_JSON, OUT_PNG, OUT_SWEEP_PNG
+    if args.feedforward:
+        base = _variant(base, _with_feedforward)
+        out_json, out_png, out_sweep = (
+            p.with_name(f"{p.stem}_feedforward{p.suffix}")
+            for p in (OUT_JSON, OUT_PNG, OUT_SWEEP_PNG)
+        )
     cfg = bench_config(base)
     nominal = NominalModel.from_config(cfg)
     shipped = ReclaimController(ReclaimParams.from_config(cfg))
@@ -1988,19 +2012,21 @@ def main() -> None:
         runs_wall_s=runs_wall,
         before=before,
     )
-    plot_fig7(runs, scs, report["floor_nominal"], OUT_PNG)
-    plot_sweep(sweep, OUT_SWEEP_PNG, before)
-    from bench import _equal_ms  # it imports this module: here, not at the top
+    report["setpoint_feedforward"] = bool(cfg.controller.setpoint_feedforward)
+    plot_fig7(runs, scs, report["floor_nominal"], out_png)
+    plot_sweep(sweep, out_sweep, before)
+    if not args.feedforward:
+        from bench import _equal_ms  # it imports this module: here, not at the top
 
-    print("equal-Ms comparison (linear, nominal plant) ...", flush=True)
-    report["targets"].append(equal_ms_target(_equal_ms.run_comparison(log=lambda _: None)))
+        print("equal-Ms comparison (linear, nominal plant) ...", flush=True)
+        report["targets"].append(equal_ms_target(_equal_ms.run_comparison(log=lambda _: None)))
     report["wall_s"] = round(time.perf_counter() - t_start, 1)
-    OUT_JSON.parent.mkdir(parents=True, exist_ok=True)
-    OUT_JSON.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    out_json.parent.mkdir(parents=True, exist_ok=True)
+    out_json.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     for tgt in report["targets"]:
         verdict = {True: "PASS", False: "FAIL", None: "REPORTED"}[tgt["passed"]]
         print(f"target {tgt['name']}: {verdict} {tgt.get('reason', '')}")
-    print(f"wrote {OUT_JSON}, {OUT_PNG}, {OUT_SWEEP_PNG} in {report['wall_s']:.1f} s wall")
+    print(f"wrote {out_json}, {out_png}, {out_sweep} in {report['wall_s']:.1f} s wall")
 
 
 if __name__ == "__main__":
