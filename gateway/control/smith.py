@@ -696,14 +696,10 @@ class SmithPredictor:
         ff = 0.0
         ref_x = state.reference_x
         ref_r = state.feedforward_setpoint_t_h
-        k_ff = g * gain * p.model_dc_gain  # t/h per mA
-        feeding = (
-            p.setpoint_feedforward
-            and inputs.auto
-            and not inputs.hold
-            and k_ff > 0.0
-            and math.isfinite(k_ff)
-        )
+        # The feedforward's gain, t/h per mA (0: not feeding; computed only when it is on).
+        on = p.setpoint_feedforward and inputs.auto and not inputs.hold
+        k_ff = g * gain * p.model_dc_gain if on else 0.0
+        feeding = k_ff > 0.0 and math.isfinite(k_ff)
         if feeding:
             ref_x = state.model_x if ref_x is None else ref_x
             ref_r_prev = y_fb if ref_r is None else ref_r
