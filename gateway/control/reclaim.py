@@ -181,6 +181,7 @@ class ReclaimController:
                     belt_speed_m_s=inp.belt_speed_m_s,
                     belt_load_kg_m=inp.belt_load_kg_m,
                     conservative=inp.conservative,
+                    free_slew=seq.phase is Phase.SLEW and restart == 0,
                 ),
             )
             if restart > 0:

@@ -33,6 +33,21 @@ evidence is used in full) and stays within the range. The regression's ``b`` is
 ``b / (1 + alpha)``; ``b`` is bounded by the range (a sharp edge can throw the linearised
 regression far out), and between transients beta's variance grows back towards its start,
 so that each transient is weighed as news.
+
+Learning only from the free slew (``SmithInputs.free_slew``)
+    Eq 10's ``q = k(theta) |omega|`` holds while the wheel cuts in free slew. Through the
+    sequencer's decelerations, advance holds and restarts it does not: the boom stops against
+    the cutting force and starts from standstill unlike the linear model, and the wheel leaves
+    and re-enters the face, so the prediction error there is a shape error of hundreds of t/h.
+    Learnt from, the regression reads it as a delay error (measured on simulated plants whose
+    drive or lags differ from the model: the belt length trimmed by 6-8 m, a quarter of the
+    belt, at one reversal, and the hold after it oscillating) and the gain estimate as a gain
+    error; fed back, the PID answers it with an overshoot after every reversal. So while the
+    material cut outside free slew passes the scale (``blackout_window_s``: from one delay
+    less the adaptation range after the first such tick, until one delay plus the range plus
+    ``LAG_SETTLED_TIME_CONSTANTS`` measurement lags after the last one), neither estimate
+    learns, the delay estimate moves on only towards the residual it had, and the prediction
+    error holds its last value: the primary acts on the model, as it does through the gap.
     u[k]          = K_o(r - y_fb)                                 (PID, mA, >= 0, limited)
 
 Set-point feedforward (``setpoint_feedforward``; a two-degree-of-freedom primary)
@@ -146,6 +161,8 @@ DELAY_EXCITATION_FRACTION = 0.05
 DELAY_STEP_FRACTION = 0.02
 #: RLS state (alpha, beta, P11, P12, P22) at start: no knowledge, P0 = diag(0.01, 1 s^2).
 DELAY_RLS_INIT = (0.0, 0.0, 0.01, 0.0, 1.0)
+#: A first-order lag has passed its input after this many time constants (e^-5 < 1 %).
+LAG_SETTLED_TIME_CONSTANTS = 5.0
 #: A reported belt speed above this multiple of the nominal one is implausible.
 BELT_SPEED_MAX_FACTOR = 4.0
 #: A fallback latched by these checks restarts the time-based line (an acceleration fault is a
@@ -439,7 +456,9 @@ class SmithParams:
 class SmithState:
     """State between ticks: PID state, model state (deg/s units), delay line of predicted
     rates (t/h) and the filtered prediction error (t/h); ``quiet_s`` how long the delayed
-    prediction has been still (s); the set-point feedforward's reference-model state
+    prediction has been still (s); ``blackout_window_s`` the (start, end) from now (s) of
+    the window in which the scale sees material cut outside free slew (learning stops and the
+    prediction error holds; (0, 0): none); the set-point feedforward's reference-model state
     ``reference_x`` (None: start from the model's), its last current ``feedforward_ma`` (mA)
     and its ramped set-point ``feedforward_setpoint_t_h`` (t/h; None: start from the
     feedback)."""
@@ -455,6 +474,7 @@ class SmithState:
     belt_length_estimate_m: float | None = None
     belt_check: BeltCheckState = field(default_factory=BeltCheckState)
     quiet_s: float = 0.0
+    blackout_window_s: tuple[float, float] = (0.0, 0.0)
     reference_x: tuple[float, ...] | None = None
     feedforward_ma: float = 0.0
     feedforward_setpoint_t_h: float | None = None
@@ -479,6 +499,10 @@ class SmithInputs:
             the belt-speed check compares the speed with rate / (3.6 load).
         conservative: read the time-based line whatever the speed, with the primary's gains
             scaled by ``conservative_factor`` (the supervisor's fallback action).
+        free_slew: the wheel cuts in free slew (the sequencer's SLEW phase, no restart), where
+            the output equation holds; False (decelerating, holding, restarting): while that
+            cut passes the scale the gain and delay estimates do not learn and the prediction
+            error holds.
     """
 
     setpoint_t_h: float
@@ -492,6 +516,7 @@ class SmithInputs:
     belt_speed_m_s: float | None = None
     belt_load_kg_m: float | None = None
     conservative: bool = False
+    free_slew: bool = True
 
 
 @dataclass(frozen=True)
@@ -647,8 +672,22 @@ class SmithPredictor:
         slope = (y0_d - lagged) / p.pid.period_s
         excited = abs(slope) >= DELAY_EXCITATION_FRACTION * sp
         quiet_s = 0.0 if excited else state.quiet_s + p.pid.period_s
+        starts_s, ends_s = state.blackout_window_s
+        starts_s, ends_s = starts_s - p.pid.period_s, ends_s - p.pid.period_s
+        if not inputs.free_slew:
+            # This tick's cut reaches the scale one delay later, give or take the range, and
+            # has passed it after the lags too.
+            first = max(0.0, delay_s - p.delay_adaptation_range_s)
+            last = (
+                delay_s
+                + p.delay_adaptation_range_s
+                + LAG_SETTLED_TIME_CONSTANTS * p.measurement_lag_s
+            )
+            starts_s, ends_s = (first, last) if ends_s <= 0.0 else (min(starts_s, first), last)
+        blocked = starts_s <= 0.0 < ends_s
+        learn = not blocked
         if p.delay_adaptation_range_s > 0.0:
-            if excited:
+            if excited and learn:
                 rls, _ = _adapt_delay(rls, inputs.measured_rate_t_h - g * y0_d, g * y0_d, g * slope)
                 # No delay error beyond the range is believed (the linearised regression can
                 # overshoot wildly on a sharp edge).
@@ -678,7 +717,12 @@ class SmithPredictor:
                 rls = (rls[0], rls[1] - scale * (new_delay - delay_s), *rls[2:])
                 delay_s = new_delay
         rate = p.adaptation_rate
-        if rate > 0.0 and quiet_s >= p.gain_quiet_s and y0_d >= GAIN_ADAPT_MIN_FRACTION * sp:
+        if (
+            rate > 0.0
+            and learn
+            and quiet_s >= p.gain_quiet_s
+            and y0_d >= GAIN_ADAPT_MIN_FRACTION * sp
+        ):
             lo, hi = GAIN_ADAPT_LIMITS
             g += rate * (min(hi, max(lo, inputs.measured_rate_t_h / y0_d)) - g)
             # The regression's nuisance alpha is the gain error beyond g seen in transients:
@@ -689,7 +733,12 @@ class SmithPredictor:
         yhat_d = g * y0_d
         raw_error = inputs.measured_rate_t_h - yhat_d
         a = p.filter_pole
-        err = a * state.prediction_error_t_h + (1.0 - a) * raw_error
+        if blocked:
+            # The cut reaching the scale now was made outside free slew: its error is the
+            # model's shape error there, not news about the plant (see the module doc).
+            err = state.prediction_error_t_h
+        else:
+            err = a * state.prediction_error_t_h + (1.0 - a) * raw_error
         y_fb = yhat_u + err
         pid_params = p.conservative_pid if inputs.conservative else p.pid
         setpoint = inputs.setpoint_t_h
@@ -760,6 +809,7 @@ class SmithPredictor:
             belt_length_estimate_m=length,
             belt_check=check_state,
             quiet_s=quiet_s,
+            blackout_window_s=(max(starts_s, 0.0), max(ends_s, 0.0)),
             reference_x=ref_next,
             feedforward_ma=ff_next,
             feedforward_setpoint_t_h=ref_r_next,

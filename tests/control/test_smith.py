@@ -328,10 +328,13 @@ def _adaptive_run(
     delay_range_s: float = 0.0,
     step_at_s: float = 100.0,
     high: tuple[tuple[float, float], ...] = (),
+    not_free: tuple[tuple[float, float], ...] = (),
 ) -> tuple[SmithState, float]:
     """Ramp up to 1500 t/h in 5 s (the excitation), settle, step to 2000 t/h at
     ``step_at_s``; returns the final predictor state and the step's overshoot (fraction of
-    2000 t/h). Before, the set-point is 2000 t/h within each (start, end) of ``high`` (s)."""
+    2000 t/h). Before, the set-point is 2000 t/h within each (start, end) of ``high`` (s);
+    within each (start, end) of ``not_free`` (s) the sequencer says the cut is not in free
+    slew."""
     rate = 50.0
     smith, plant = _predictor_and_plant(
         model,
@@ -348,7 +351,8 @@ def _adaptive_run(
         sp = 2000.0 if t >= step_at_s else 1500.0 * min(1.0, t / 5.0)
         if any(t0 <= t < t1 for t0, t1 in high):
             sp = 2000.0
-        state, out = smith.step(state, SmithInputs(sp, q, theta))
+        free = not any(t0 <= t < t1 for t0, t1 in not_free)
+        state, out = smith.step(state, SmithInputs(sp, q, theta, free_slew=free))
         plant.apply(out.current_ma)
         if t >= step_at_s:
             peak = max(peak, q)
@@ -405,6 +409,36 @@ def test_delay_adaptation_finds_a_longer_delay_and_removes_the_overshoot(
     assert abs(once.delay_estimate_s - true_delay) < 0.5 * (true_delay - model.delay_s)
     assert fixed_overshoot > 0.03
     assert overshoot < 0.01
+
+
+def test_nothing_is_learnt_from_a_cut_outside_free_slew(model: NominalModel) -> None:
+    """The output equation holds only in free slew: what is cut while the sequencer
+    decelerates, holds or restarts teaches neither the delay nor the gain, nor moves the
+    prediction error, while it passes the scale; the same transients in free slew teach both."""
+    true_delay = 1.05 * model.delay_s
+    run: dict[str, Any] = {
+        "model": model,
+        "plant_gain": 1.08,
+        "true_delay_s": true_delay,
+        "gain_adaptation_s": 30.0,
+        "delay_range_s": 2.0,
+        "high": ((100.0, 160.0),),
+        "step_at_s": 220.0,
+    }
+    free, _ = _adaptive_run(**run)
+    assert free.delay_estimate_s == pytest.approx(true_delay, abs=0.05)
+    assert free.gain_estimate == pytest.approx(1.08, rel=0.01)
+    # Nothing in free slew: nothing learnt, and the prediction error holds its start (0)
+    # although the plant's gain is 8 % off the model's.
+    blind, _ = _adaptive_run(**run, not_free=((0.0, 300.0),))
+    assert blind.delay_estimate_s == model.delay_s
+    assert blind.gain_estimate == 1.0
+    assert blind.prediction_error_t_h == 0.0
+    # Only the start-up marked: the blackout ends one delay + range + 5 lags after it, and
+    # the later steps teach as before.
+    late, _ = _adaptive_run(**run, not_free=((0.0, 40.0),))
+    assert late.delay_estimate_s == pytest.approx(true_delay, abs=0.05)
+    assert late.gain_estimate == pytest.approx(1.08, rel=0.01)
 
 
 def test_delay_estimate_stays_put_with_a_perfect_model_and_within_its_range(
