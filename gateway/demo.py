@@ -90,22 +90,78 @@ class ErrorStats:
         ]
 
 
+SETTLE_BAND = 0.02
+"""A set-point change has settled once the delivered rate stays within this fraction of the
+new set-point."""
+SETTLED_FOR_S = 5.0
+"""... and has stayed there this long before the next change (or the end), s."""
+RAMP_GAP_S = 1.0
+"""A set-point that moves again after this long still is a new change, s."""
+
+
+@dataclass
+class SetpointChange:
+    """One change of the (ramped) set-point in AUTO: from ``from_t_h`` to ``to_t_h`` (t/h),
+    its ramp starting at ``at_s`` (s); ``last_out_s`` the last tick (s) with the delivered rate
+    outside ``SETTLE_BAND`` of ``to_t_h`` (None: none yet), ``until_s`` the last tick it was
+    followed (s); ``closed_by`` what ended the window before the next change, if anything (a
+    slew reversal or a disturbance reaching the scale), and ``closes_at_s`` when (s)."""
+
+    at_s: float
+    from_t_h: float
+    to_t_h: float
+    last_out_s: float | None = None
+    until_s: float = 0.0
+    closed_by: str = ""
+    closes_at_s: float = math.inf
+
+    def settling_s(self) -> float | None:
+        """Time from the change to the last tick outside the band (s), None if the rate had
+        not stayed in the band for ``SETTLED_FOR_S`` when the window closed."""
+        end = self.at_s if self.last_out_s is None else self.last_out_s
+        if self.until_s - end < SETTLED_FOR_S:
+            return None
+        return end - self.at_s
+
+    def row(self) -> tuple[str, str]:
+        """The summary row."""
+        key = f"set-point {self.from_t_h:.0f} -> {self.to_t_h:.0f} t/h at {self.at_s:.1f} s"
+        settled = self.settling_s()
+        band = f"+-{100 * SETTLE_BAND:g} %"
+        if settled is not None:
+            return key, f"settled to {band} in {settled:.1f} s"
+        if self.closed_by:
+            return key, f"not settled to {band} when {self.closed_by} reached the scale"
+        return key, f"not settled to {band} by {self.until_s:.1f} s"
+
+
 @dataclass
 class Tracker:
     """Accumulates what the summary reports, one tick at a time.
 
     The tracking error is the rate the sinter plant gets (measured) against the set-point, in
     AUTO after ``settle_s``. "Between reversals" leaves out each slew reversal's unavoidable
-    gap: from the deceleration until one transport delay plus ``settle_s`` after slewing
-    resumes.
+    gap: from the deceleration until one transport delay plus ``settle_s``/3 after slewing
+    resumes. "Holding the set-point" leaves out, in the same way, each set-point change (its
+    ramp and one delay plus ``settle_s``/3 after it): what is left is how well the rate is held
+    against the pile's variation and the ``disturbances``. Each set-point change in AUTO (the
+    start-up ramp included) gets its settling time to +-``SETTLE_BAND`` of the new set-point,
+    judged until the next change, a slew reversal or a disturbance reaches the scale (one
+    delay after it happens). ``delay_s`` is the true transport delay (s), ``settle_s`` the
+    start-up allowance (s), ``disturbances`` the scheduled ``(time s, name)`` pairs.
     """
 
     delay_s: float = 7.8
     settle_s: float = 30.0
+    disturbances: tuple[tuple[float, str], ...] = ()
     auto_since_s: float | None = None
     last_reversal_s: float = -math.inf
+    last_setpoint_move_s: float = -math.inf
+    last_setpoint_t_h: float | None = None
     all: ErrorStats = field(default_factory=ErrorStats)
     steady: ErrorStats = field(default_factory=ErrorStats)
+    holding: ErrorStats = field(default_factory=ErrorStats)
+    changes: list[SetpointChange] = field(default_factory=list)
     max_current_ma: float = 0.0
     states: dict[str, int] = field(default_factory=dict)
 
@@ -115,17 +171,68 @@ class Tracker:
         self.max_current_ma = max(self.max_current_ma, abs(r.command_ma))
         if r.state != State.AUTO:
             self.auto_since_s = None
+            self.last_setpoint_t_h = None
             return
         if r.phase not in ("SLEW", ""):
             self.last_reversal_s = r.time_s
         if self.auto_since_s is None:
             self.auto_since_s = r.time_s
+        self._follow_change(r)
         if r.time_s - self.auto_since_s < self.settle_s or r.setpoint_t_h <= 0:
             return
         e = r.measured_t_h - r.setpoint_t_h
         self.all.add(e, r.setpoint_t_h)
-        if r.time_s - self.last_reversal_s > self.delay_s + self.settle_s / 3:
+        after = self.delay_s + self.settle_s / 3
+        if r.time_s - self.last_reversal_s > after:
             self.steady.add(e, r.setpoint_t_h)
+            if r.time_s - self.last_setpoint_move_s > after:
+                self.holding.add(e, r.setpoint_t_h)
+
+    def _follow_change(self, r: TickReport) -> None:
+        """Follow the set-point changes and their settling (see the class doc)."""
+        sp = r.setpoint_t_h
+        prev = self.last_setpoint_t_h
+        self.last_setpoint_t_h = sp
+        if prev is not None and abs(sp - prev) > 1e-6:
+            if r.time_s - self.last_setpoint_move_s > RAMP_GAP_S or not self.changes:
+                # A new change (a ramp's every tick continues the one it belongs to).
+                self.changes.append(SetpointChange(r.time_s, prev, sp))
+            self.last_setpoint_move_s = r.time_s
+            ch = self.changes[-1]
+            ch.to_t_h = sp
+            ch.until_s = r.time_s
+            ch.last_out_s = r.time_s
+            return
+        if not self.changes:
+            return
+        ch = self.changes[-1]
+        if r.time_s >= ch.closes_at_s:
+            return
+        if r.phase not in ("SLEW", ""):
+            self._close(ch, r.time_s + self.delay_s, "a slew reversal")
+        for at_s, name in self.disturbances:
+            if ch.at_s < at_s <= r.time_s:
+                self._close(ch, at_s + self.delay_s, f"the {name}")
+        if r.time_s >= ch.closes_at_s:
+            return
+        ch.until_s = r.time_s
+        if ch.to_t_h > 0 and abs(r.measured_t_h - ch.to_t_h) > SETTLE_BAND * ch.to_t_h:
+            ch.last_out_s = r.time_s
+
+    @staticmethod
+    def _close(ch: SetpointChange, at_s: float, by: str) -> None:
+        if at_s < ch.closes_at_s:
+            ch.closes_at_s, ch.closed_by = at_s, by
+
+
+def demo_tracker(cfg: SimGatewayConfig, duration_s: float) -> Tracker:
+    """The demo's tracker: judged on the simulated plant's true delay (one yardstick for every
+    config run on the same plant) and its scheduled disturbances."""
+    faults = demo_faults(duration_s)
+    return Tracker(
+        delay_s=cfg.sim.belt.delay_s,
+        disturbances=tuple((f.at_s, "density step") for f in faults.of_type(DensityStep)),
+    )
 
 
 @dataclass
@@ -164,7 +271,7 @@ def run_fast(
     """The demo in simulated time (as fast as the machine goes)."""
     from gateway.cosim import cosim
 
-    tracker = Tracker(delay_s=cfg.plant.delay_s)
+    tracker = demo_tracker(cfg, duration_s)
     tty = out.isatty()
     events: list[SafetyEvent] = []
     next_status = [0.0]
@@ -219,7 +326,7 @@ def run_realtime(
     stop = stop if stop is not None else threading.Event()
     codecs = build_codecs(cfg)
     channel = f"demo-{id(stop)}"
-    tracker = Tracker(delay_s=cfg.plant.delay_s)
+    tracker = demo_tracker(cfg, duration_s)
     events: list[SafetyEvent] = []
     plant = SimulatedReclaimer(cfg.sim, demo_faults(duration_s))
     devices = SimDevices(plant, codecs, plc_key=load_plc_key(cfg))
@@ -307,6 +414,8 @@ def summary_rows(result: DemoResult) -> list[tuple[str, str]]:
     ]
     rows += t.all.rows("in AUTO")
     rows += t.steady.rows("between reversals")
+    rows += t.holding.rows("holding the set-point")
+    rows += [c.row() for c in t.changes]
     trips = [e for e in result.events if e.kind == EventKind.TRIP]
     rows += [
         (
