@@ -733,9 +733,10 @@ class SmithPredictor:
         yhat_d = g * y0_d
         raw_error = inputs.measured_rate_t_h - yhat_d
         a = p.filter_pole
-        if blocked:
+        if blocked and p.model_dc_gain != 0.0:
             # The cut reaching the scale now was made outside free slew: its error is the
-            # model's shape error there, not news about the plant (see the module doc).
+            # model's shape error there, not news about the plant (see the module doc). A
+            # null model (a plain PID) has no shape to be wrong: its "error" is the measurement.
             err = state.prediction_error_t_h
         else:
             err = a * state.prediction_error_t_h + (1.0 - a) * raw_error

@@ -441,6 +441,20 @@ def test_nothing_is_learnt_from_a_cut_outside_free_slew(model: NominalModel) -> 
     assert late.gain_estimate == pytest.approx(1.08, rel=0.01)
 
 
+def test_a_plain_pid_keeps_its_feedback_outside_free_slew(model: NominalModel) -> None:
+    """With the null model (a plain PID, the benchmark's rows 1 and 2) the prediction error is
+    the measurement itself: it is fed back whatever the sequencer's phase."""
+    from gateway.sim.closedloop import without_predictor
+
+    smith, _ = _predictor_and_plant(model, delay_adaptation_range_s=2.0)
+    plain = SmithPredictor(without_predictor(smith.params))
+    state = plain.initial_state(angle_deg=45.0)
+    for k in range(int(30.0 * 50)):
+        measured = 1500.0 + 300.0 * math.sin(k / 50.0)
+        state, out = plain.step(state, SmithInputs(2000.0, measured, 45.0, free_slew=k > 500))
+        assert out.feedback_t_h == pytest.approx(measured)
+
+
 def test_delay_estimate_stays_put_with_a_perfect_model_and_within_its_range(
     model: NominalModel,
 ) -> None:
