@@ -30,6 +30,12 @@ A proposal (``proposed.yaml``) is written only when every check below holds, unl
 ``closed_loop``
     The controller that runs, with the new gains, is stable (and does not reach the overspeed
     trip) in closed loop on the identified plant at every delay where the gains in force are.
+``closed_loop_performance``
+    Not slower for nothing: on the identified plant at the identified delay, the new gains'
+    IAE of the set-point step is at most ``IAE_TOLERANCE`` times that of the gains in force;
+    or else the gains in force are not robust there (max|T_o Delta| over the wider
+    uncertainty above ``controller.design_margin``), and the slower response is the price of
+    robustness, said in the figures (``price_of_robustness``).
 
 Units: s, dimensionless ratios.
 """
@@ -45,6 +51,10 @@ if TYPE_CHECKING:
 
 RECORD_PER_LAG = 4.0
 """Record length per longest correlation lag (Box and Jenkins: lags up to N/4)."""
+IAE_TOLERANCE = 1.10
+"""The new gains' step IAE on the identified plant may exceed the old's by 10 % (the
+closed-loop runs are noise free; this is the slack for a re-tune that trades a little speed
+for robustness where the gains in force are robust too)."""
 
 
 def _check(ok: bool, reason: str, **figures: Any) -> dict[str, Any]:
@@ -157,6 +167,7 @@ def decide(row: dict[str, Any], options: AnalysisOptions, *, force: bool = False
             worse_at=worse,
             run=not skipped,
         )
+        checks["closed_loop_performance"] = _performance_check(old, new, skipped, margin)
     passed, tests = residuals_passed(row)
     checks["residual_tests"] = _check(
         passed,
@@ -186,6 +197,38 @@ def decide(row: dict[str, Any], options: AnalysisOptions, *, force: bool = False
     }
 
 
+def _performance_check(
+    old: dict[str, Any], new: dict[str, Any], skipped: bool, margin: float
+) -> dict[str, Any]:
+    """The ``closed_loop_performance`` check (see the module doc)."""
+    o = old.get("closed_loop", {}).get("identified_delay", {})
+    n = new.get("closed_loop", {}).get("identified_delay", {})
+    if skipped or not o or not n:
+        # Nothing to compare: the ``closed_loop`` check refuses for it.
+        return _check(True, "", run=False)
+    figures = {
+        f"{who}_{key}": float(run[key])
+        for who, run in (("old", o), ("new", n))
+        for key in ("iae_t_h_s", "settling_2pct_s", "overshoot_percent")
+        if run.get(key) is not None
+    }
+    old_iae, new_iae = o.get("iae_t_h_s"), n.get("iae_t_h_s")
+    if not o.get("stable") or old_iae is None or new_iae is None:
+        return _check(bool(n.get("stable")), "the new gains are not stable", **figures)
+    ratio = float(new_iae) / max(float(old_iae), 1e-9)
+    old_wider = old.get("eq18_fixed_linear_part", {}).get("wider", {}).get("worst_t_delta")
+    price = old_wider is not None and float(old_wider) > margin
+    return _check(
+        ratio <= IAE_TOLERANCE or price,
+        f"slower than the config in force for no robustness gained: on the identified plant "
+        f"the set-point step's IAE is {ratio:.2f} x that of the gains in force (tolerance "
+        f"{IAE_TOLERANCE:g}), and the gains in force are robust there too",
+        iae_ratio=ratio,
+        price_of_robustness=bool(price and ratio > IAE_TOLERANCE),
+        **figures,
+    )
+
+
 def figures_lines(decision: dict[str, Any]) -> list[str]:
     """The decision as ``# ...`` comment lines (head of the diff files)."""
     lines = []
@@ -211,6 +254,7 @@ def figures_lines(decision: dict[str, Any]) -> list[str]:
 
 
 __all__ = [
+    "IAE_TOLERANCE",
     "RECORD_PER_LAG",
     "decide",
     "figures_lines",

@@ -200,6 +200,30 @@ def test_less_robust_refuses(collapsed: dict[str, Any]) -> None:
     assert lines[0] == "# REFUSED:" and any("in_force" in line for line in lines)
 
 
+def test_slower_for_no_robustness_refuses(collapsed: dict[str, Any]) -> None:
+    """New gains slower on the identified plant than robust gains in force: refused; the same
+    slowdown where the gains in force violate Eq 18 over the wider uncertainty is the price
+    of robustness and is proposed, with the figures."""
+    row = copy.deepcopy(collapsed)
+    rc = row["recheck"]
+    old_run = rc["old"]["closed_loop"]["identified_delay"]
+    new_run = rc["new"]["closed_loop"]["identified_delay"]
+    assert proposal.decide(row, OPTS)["checks"]["closed_loop_performance"]["ok"]
+    new_run["iae_t_h_s"] = 1.2 * old_run["iae_t_h_s"]
+    margin = float(rc.get("design_margin", rc["new"].get("design_margin")))
+    rc["old"]["eq18_fixed_linear_part"]["wider"]["worst_t_delta"] = 0.9 * margin
+    d = proposal.decide(row, OPTS)
+    c = d["checks"]["closed_loop_performance"]
+    assert not d["written"] and not c["ok"]
+    assert c["iae_ratio"] == pytest.approx(1.2)
+    assert "slower than the config in force" in c["reason"]
+    rc["old"]["eq18_fixed_linear_part"]["wider"]["worst_t_delta"] = 1.3 * margin
+    d = proposal.decide(row, OPTS)
+    c = d["checks"]["closed_loop_performance"]
+    assert c["ok"] and c["price_of_robustness"]
+    assert "closed_loop_performance" not in " ".join(d["refused_because"])
+
+
 def test_without_the_closed_loop_recheck_nothing_is_proposed(
     cfg: SimGatewayConfig, collapsed: dict[str, Any]
 ) -> None:
