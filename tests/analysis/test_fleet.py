@@ -221,6 +221,58 @@ def test_cli_fleet_lists_failures_and_bad_arguments(
         discover([str(tmp_path / "*.nothing")])
 
 
+@pytest.fixture
+def not_a_scheduler() -> Iterator[str]:
+    """A server of our own on 127.0.0.1 that answers every connection with an HTTP error
+    (nothing here ever sends traffic to any other address)."""
+    import socket
+    import threading
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(8)
+    srv.settimeout(0.2)
+    stop = threading.Event()
+
+    def serve() -> None:
+        while not stop.is_set():
+            try:
+                conn, _ = srv.accept()
+            except OSError:
+                continue
+            with conn:
+                conn.settimeout(1.0)
+                try:
+                    conn.recv(65536)
+                    conn.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n")
+                except OSError:
+                    pass
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        yield f"tcp://127.0.0.1:{srv.getsockname()[1]}"
+    finally:
+        stop.set()
+        thread.join(timeout=2.0)
+        srv.close()
+
+
+def test_an_address_that_is_not_a_dask_scheduler_is_one_clean_line(
+    small_fleet: Path, tmp_path: Path, not_a_scheduler: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 20: an HTTP server at the address used to end in a 46-line traceback (its reply
+    read as a 3 EiB frame); now it is one line and exit 2, and no table is written."""
+    out = tmp_path / "out"
+    with pytest.raises(FleetError, match="answered, but not as a Dask scheduler"):
+        run_fleet([small_fleet.parent], out, scheduler=not_a_scheduler)
+    args = ["fleet", str(small_fleet.parent), "--out", str(out), "--scheduler", not_a_scheduler]
+    assert main([*args, "--no-identify"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not as a Dask scheduler" in err[0] and "Traceback" not in err[0]
+    assert not list(out.glob("*.parquet"))
+
+
 # ------------------------------------------------------------------ bands and flags (pure)
 
 

@@ -179,6 +179,14 @@ def run_fleet(
                     client = Client(scheduler, timeout="10s")
                 except OSError as e:
                     raise FleetError(f"cannot reach the Dask scheduler {scheduler}: {e}") from e
+                except Exception as e:
+                    # Something answered that does not speak Dask's protocol: its first bytes
+                    # read as a frame header (an HTTP reply reads as an exabyte frame; other
+                    # replies fail in struct, msgpack or an assertion).
+                    raise FleetError(
+                        f"{scheduler} answered, but not as a Dask scheduler "
+                        f"({type(e).__name__}); is it the scheduler's address and port?"
+                    ) from e
             with client:
                 run.dashboard = str(client.dashboard_link or "")
                 run.workers = len(client.scheduler_info().get("workers", {}))
