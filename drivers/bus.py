@@ -58,10 +58,20 @@ def open_bus(
 
     On socketcan the receive buffer (SO_RCVBUF) is raised to ``cfg.receive_buffer_bytes``.
 
+    The config's channel belongs to the config's interface: an ``interface`` that differs
+    from it needs its own ``channel`` (``--interface socketcan`` alone would otherwise open
+    the virtual bus's channel name as a kernel device).
+
     Raises:
-        BusError: the interface is unknown or the device is missing, naming both.
+        BusError: the interface is unknown or the device is missing, naming both; or another
+            interface than the config's without a channel.
     """
     iface = interface or cfg.interface
+    if channel is None and iface != cfg.interface:
+        raise BusError(
+            f"interface {iface!r} needs a channel (--channel): the config's channel "
+            f"{cfg.channel!r} is for its interface {cfg.interface!r}"
+        )
     chan = channel or cfg.channel
     kwargs: dict[str, Any] = {
         "interface": iface,

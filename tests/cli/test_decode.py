@@ -83,3 +83,12 @@ def test_cli_missing_bus_is_clear(capsys: pytest.CaptureFixture[str]) -> None:
     assert code == 2
     err = capsys.readouterr().err
     assert "socketcan" in err and "can_nonexistent0" in err and "Traceback" not in err
+
+
+def test_cli_another_interface_needs_its_channel(capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 20: `--interface socketcan` alone used to open the config's virtual channel name
+    ('reclaimer0') as a kernel device; now it is one line naming what is missing."""
+    assert main(["decode", "--interface", "socketcan", "--count", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert "'socketcan' needs a channel (--channel)" in err[0] and "reclaimer0" in err[0]
