@@ -1178,8 +1178,52 @@ _SIM_SECTION_HINT = (
 )
 
 
-def _describe(err: Any) -> list[str]:
-    """Turn one pydantic error into ``path: message`` lines."""
+def _model_at(schema: type[BaseModel], loc: tuple[Any, ...]) -> type[BaseModel] | None:
+    """The section model that ``loc`` (a pydantic error location, keys and list indices)
+    points into, or None when it leads elsewhere."""
+    import typing
+
+    model: Any = schema
+    for part in loc:
+        if isinstance(part, int):
+            continue  # a list item: the annotation was unwrapped to the item's type
+        if not (isinstance(model, type) and issubclass(model, BaseModel)):
+            return None
+        field = model.model_fields.get(str(part))
+        if field is None:
+            return None
+        todo, model = [field.annotation], None
+        while todo:  # unwrap Optional, Annotated, list/tuple/dict to the first model
+            t = todo.pop(0)
+            if isinstance(t, type) and issubclass(t, BaseModel):
+                model = t
+                break
+            todo.extend(a for a in typing.get_args(t) if a is not type(None))
+        if model is None:
+            return None
+    return model if isinstance(model, type) and issubclass(model, BaseModel) else None
+
+
+def _did_you_mean(schema: type[BaseModel] | None, loc: tuple[Any, ...]) -> str:
+    """`` (did you mean x?)`` for an unknown key close to one the section has, else ''."""
+    import difflib
+
+    if schema is None or not loc:
+        return ""
+    model = _model_at(schema, loc[:-1])
+    if model is None:
+        return ""
+    key, known = str(loc[-1]), list(model.model_fields)
+    with_unit = [k for k in known if k.startswith(key + "_")]
+    if len(with_unit) == 1:
+        return f" (did you mean {with_unit[0]}? keys carry their unit)"
+    close = difflib.get_close_matches(key, known, n=1, cutoff=0.75)
+    return f" (did you mean {close[0]}?)" if close else ""
+
+
+def _describe(err: Any, schema: type[BaseModel] | None = None) -> list[str]:
+    """Turn one pydantic error into ``path: message`` lines (``schema``: the model validated,
+    to suggest the key an unknown one is close to)."""
     kind: str = err["type"]
     ctx: dict[str, Any] = err.get("ctx") or {}
     path = _format_loc(tuple(err["loc"]))
@@ -1229,18 +1273,21 @@ def _describe(err: Any) -> list[str]:
             message = template.format(**ctx)
         except (KeyError, IndexError):
             message = " ".join(str(err["msg"]).split())[:200]
-    if kind not in ("extra_forbidden", "missing"):
+    if kind == "extra_forbidden":
+        message += _did_you_mean(schema, tuple(err["loc"]))
+    elif kind != "missing":
         message += f" (got {_shown(value)})"
     return [f"{path}: {message}"]
 
 
-def validation_problems(exc: ValidationError) -> list[str]:
+def validation_problems(exc: ValidationError, schema: type[BaseModel] | None = None) -> list[str]:
     """One ``yaml.path: message`` line per problem in a pydantic ValidationError (at most
-    :data:`MAX_PROBLEMS`, then one line counting the rest)."""
+    :data:`MAX_PROBLEMS`, then one line counting the rest); with the ``schema`` validated, an
+    unknown key close to a known one says which."""
     lines: list[str] = []
     errors = exc.errors(include_url=False, include_context=True, include_input=True)
     for err in errors:
-        lines.extend(_describe(err))
+        lines.extend(_describe(err, schema))
     if len(lines) > MAX_PROBLEMS:
         rest = len(lines) - MAX_PROBLEMS
         lines = [*lines[:MAX_PROBLEMS], f"(top level): {rest} more problem(s) not shown"]
@@ -1296,7 +1343,7 @@ def parse_config(
     try:
         cfg = schema.model_validate_json(document, strict=True)
     except ValidationError as e:
-        raise ConfigError(validation_problems(e)) from e
+        raise ConfigError(validation_problems(e, schema)) from e
     cfg = cfg.with_base_dir(base_dir if base_dir is not None else DEFAULT_CONFIG_PATH.parent)
     if cfg.plc.authentication == PlcAuthentication.SECOC:
         try:

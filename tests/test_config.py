@@ -130,8 +130,36 @@ def test_unknown_keys_are_rejected_with_path() -> None:
     data = mutated("controller.kp", 1.0)
     data["extra_section"] = {}
     problems = problems_of(data)
-    assert "controller.kp: unknown key" in problems
+    assert "controller.kp: unknown key (did you mean kp_ma_per_t_h? keys carry their unit)" in (
+        problems
+    )
     assert "extra_section: unknown key" in problems
+
+
+def test_a_mistyped_key_gets_the_key_it_is_close_to() -> None:
+    """Issue 20: a typo names the key meant (in any section, the simulator's too, and in list
+    items); a key like no other gets no guess."""
+    data = mutated("controller.kp_ma_pr_t_h", 1.0)
+    data["controler"] = {}
+    data["safety"]["zzz"] = 1
+    problems = problems_of(data)
+    assert "controller.kp_ma_pr_t_h: unknown key (did you mean kp_ma_per_t_h?)" in problems
+    assert "controler: unknown key (did you mean controller?)" in problems
+    assert "safety.zzz: unknown key" in problems
+    from gateway.sim.composed import parse_sim_config
+
+    sim = yaml.safe_load(DEFAULT_CONFIG_PATH.read_text())
+    sim["sim"]["belt"]["delay"] = 7.8
+    sim["face"]["opcua"]["users"] = [{"nam": "scada", "password_hash": "x"}]
+    with pytest.raises(ConfigError) as exc:
+        parse_sim_config(sim)
+    assert "sim.belt.delay: unknown key (did you mean delay_s? keys carry their unit)" in (
+        exc.value.problems
+    )
+    assert any(
+        p.startswith("face.opcua.users[0].nam: unknown key (did you mean name?)")
+        for p in exc.value.problems
+    ), exc.value.problems
 
 
 def test_production_schema_names_the_sim_section_loader() -> None:

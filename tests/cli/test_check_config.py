@@ -28,7 +28,7 @@ def test_bad_file_exit_2_with_paths(tmp_path: Path, capsys: pytest.CaptureFixtur
     f.write_text("controller:\n  kp_ma_per_t_h: -3\n  kp: 1\nloop:\n  rate_hz: fast\n")
     assert main(["check-config", str(f)]) == 2
     err = capsys.readouterr().err.splitlines()
-    assert "controller.kp: unknown key" in err
+    assert any(e.startswith("controller.kp: unknown key") for e in err)
     assert any(e.startswith("controller.kp_ma_per_t_h: must be >= 0") for e in err)
     assert any(e.startswith("loop.rate_hz: must be a number") for e in err)
 
