@@ -173,11 +173,12 @@ class Tracker:
             self.auto_since_s = None
             self.last_setpoint_t_h = None
             return
-        if r.phase not in ("SLEW", ""):
+        reversing = r.phase not in ("SLEW", "")
+        if reversing:
             self.last_reversal_s = r.time_s
         if self.auto_since_s is None:
             self.auto_since_s = r.time_s
-        self._follow_change(r)
+        self._follow_change(r, reversing)
         if r.time_s - self.auto_since_s < self.settle_s or r.setpoint_t_h <= 0:
             return
         e = r.measured_t_h - r.setpoint_t_h
@@ -188,7 +189,7 @@ class Tracker:
             if r.time_s - self.last_setpoint_move_s > after:
                 self.holding.add(e, r.setpoint_t_h)
 
-    def _follow_change(self, r: TickReport) -> None:
+    def _follow_change(self, r: TickReport, reversing: bool) -> None:
         """Follow the set-point changes and their settling (see the class doc)."""
         sp = r.setpoint_t_h
         prev = self.last_setpoint_t_h
@@ -208,7 +209,7 @@ class Tracker:
         ch = self.changes[-1]
         if r.time_s >= ch.closes_at_s:
             return
-        if r.phase not in ("SLEW", ""):
+        if reversing:
             self._close(ch, r.time_s + self.delay_s, "a slew reversal")
         for at_s, name in self.disturbances:
             if ch.at_s < at_s <= r.time_s:

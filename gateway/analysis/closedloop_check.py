@@ -41,6 +41,7 @@ import numpy.typing as npt
 
 from gateway.control.model import NominalModel
 from gateway.control.pid import PidParams
+from gateway.control.smith import LAG_SETTLED_TIME_CONSTANTS
 from gateway.errors import ControlError
 
 if TYPE_CHECKING:
@@ -56,8 +57,8 @@ TUNE_HORIZON_S = 60.0
 the closed loop gets it after the delay and the set-point ramp."""
 SETTLE_BAND = 0.02
 """Settling band, fraction of the step."""
-LAG_SETTLED = 5.0
-"""A first-order lag has settled after this many time constants (e^-5 < 1 %)."""
+LAG_SETTLED = LAG_SETTLED_TIME_CONSTANTS
+"""A first-order lag has settled after this many time constants (the predictor's own)."""
 PLANT_STEPS_PER_TICK = 2
 """Plant steps per loop tick (the held current makes the boom's ZOH step exact)."""
 

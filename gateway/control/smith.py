@@ -685,9 +685,8 @@ class SmithPredictor:
             )
             starts_s, ends_s = (first, last) if ends_s <= 0.0 else (min(starts_s, first), last)
         blocked = starts_s <= 0.0 < ends_s
-        learn = not blocked
         if p.delay_adaptation_range_s > 0.0:
-            if excited and learn:
+            if excited and not blocked:
                 rls, _ = _adapt_delay(rls, inputs.measured_rate_t_h - g * y0_d, g * y0_d, g * slope)
                 # No delay error beyond the range is believed (the linearised regression can
                 # overshoot wildly on a sharp edge).
@@ -719,7 +718,7 @@ class SmithPredictor:
         rate = p.adaptation_rate
         if (
             rate > 0.0
-            and learn
+            and not blocked
             and quiet_s >= p.gain_quiet_s
             and y0_d >= GAIN_ADAPT_MIN_FRACTION * sp
         ):
