@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import logging
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -336,3 +337,49 @@ def systemd_verify(unit_path: Path, tmp_path: Path) -> None:
 
 def test_unit_file_passes_systemd_analyze_verify(tmp_path: Path) -> None:
     systemd_verify(UNIT, tmp_path)
+
+
+EXPOSURE_LIMIT = 2.0
+"""``systemd-analyze security`` exposure both units must stay at or below (0 best, 10 worst)."""
+
+
+def systemd_exposure(unit_path: Path) -> float:
+    """The overall exposure level ``systemd-analyze security --offline=yes`` gives the unit.
+
+    Skips the calling test when systemd-analyze is not installed or too old for --offline.
+    """
+    tool = shutil.which("systemd-analyze")
+    if tool is None:
+        pytest.skip("systemd-analyze not installed (apt-get install systemd)")
+    proc = subprocess.run(
+        [tool, "security", "--offline=yes", "--no-pager", str(unit_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    out = proc.stdout + proc.stderr
+    if "--offline" in out and "unrecognized" in out:
+        pytest.skip("this systemd-analyze has no --offline (systemd < 250)")
+    m = re.search(r"Overall exposure level for \S+: ([0-9.]+)", out)
+    assert m, out
+    return float(m.group(1))
+
+
+@pytest.mark.parametrize(
+    "unit", [UNIT, UNIT.with_name("reclaimer-gateway-face.service")], ids=lambda p: p.stem
+)
+def test_unit_exposure_is_at_most_the_limit(unit: Path) -> None:
+    exposure = systemd_exposure(unit)
+    assert exposure <= EXPOSURE_LIMIT, f"{unit.name}: exposure {exposure} > {EXPOSURE_LIMIT}"
+
+
+def test_gateway_unit_filters_system_calls_and_keeps_what_the_loop_needs() -> None:
+    svc = parse_unit(UNIT)["Service"]
+    assert svc["SystemCallFilter"][0] == "@system-service"
+    denied = set(words(svc, "SystemCallFilter")) - {"@system-service"}
+    assert {"~@privileged", "@mount", "@debug", "@module", "@raw-io"} <= denied
+    # SCHED_FIFO, affinity and mlockall live in @resources and @memlock: never denied here.
+    assert not {"@resources", "@memlock", "~@resources", "~@memlock"} & denied
+    assert one(svc, "MemoryDenyWriteExecute") == "yes"
+    assert one(svc, "ProtectProc") == "invisible"
