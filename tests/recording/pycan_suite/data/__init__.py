@@ -1,0 +1,1 @@
+"""python-can 4.6.1 test/data (vendored, LGPL-3.0)."""
