@@ -16,10 +16,13 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
 from gateway.errors import RecordingError
+from gateway.recording.canframe import FRAMES_TOPIC
 from gateway.recording.canio import McapReader, McapWriter
-from tests.recording.conftest import frame_key, make_frames, standard_frame_keys
+from gateway.recording.reader import RecordingReader
+from tests.recording.conftest import T0_S, frame_key, make_frames, standard_frame_keys
 
 PY = sys.executable
+T0 = T0_S  # s since the UNIX epoch
 
 
 def test_entry_points_register_the_plugin(tmp_path: Path) -> None:
@@ -184,4 +187,130 @@ def test_can_player_main_replays_onto_a_virtual_bus(
     expected = sorted(frames, key=lambda m: m.timestamp)
     assert [(m.arbitration_id, bytes(m.data), m.is_fd, m.dlc) for m in got] == [
         (m.arbitration_id, bytes(m.data), m.is_fd, m.dlc) for m in expected
+    ]
+
+
+def _read(path: Path, **kwargs: object) -> list[can.Message]:
+    with can.LogReader(path, **kwargs) as r:
+        return list(r)
+
+
+def _cut_summary(path: Path) -> None:
+    """Drop the last byte: no valid footer, so the reader must scan the file sequentially."""
+    path.write_bytes(path.read_bytes()[:-1])
+
+
+def test_zero_timestamp_is_kept(tmp_path: Path) -> None:
+    path = tmp_path / "z.mcap"
+    with can.Logger(path) as w:
+        for t in (0.0, 0.5, 1.0):
+            w.on_message_received(can.Message(timestamp=t, arbitration_id=1))
+    assert [m.timestamp for m in _read(path)] == [0.0, 0.5, 1.0]
+
+
+@pytest.mark.parametrize("finished", [True, False], ids=["indexed", "sequential"])
+def test_quiet_channels_come_back_in_time_order(tmp_path: Path, finished: bool) -> None:
+    """Buses that send once and go quiet are not pushed behind the busy bus's frames."""
+    frames = [
+        can.Message(timestamp=(1000 + 100 * i) / 1e6, arbitration_id=i, channel=ch)
+        for i, ch in enumerate(["a", 0, "b", 42, None])
+    ]
+    frames += [  # 200 s of a busy bus in 2025, in many chunks
+        can.Message(timestamp=T0 + i * 0.01, arbitration_id=0x100, channel="busy", data=[i & 255])
+        for i in range(20_000)
+    ]
+    path = tmp_path / "q.mcap"
+    with McapWriter(path, chunk_size=16_384) as w:
+        for m in frames:
+            w.on_message_received(m)
+    if not finished:
+        _cut_summary(path)
+    got = _read(path)
+    assert [(m.timestamp, m.channel, m.arbitration_id) for m in got] == [
+        (m.timestamp, m.channel, m.arbitration_id) for m in frames
+    ]
+    # the file itself is in time order batch by batch (what other MCAP tools show)
+    times = [m.log_time for _, m in RecordingReader(path, strict=False).messages([FRAMES_TOPIC])]
+    assert times == sorted(times)
+
+
+def test_finished_file_is_time_ordered_whatever_the_write_order(tmp_path: Path) -> None:
+    """Two logs merged bus after bus (hours apart, in reverse): read back in time order."""
+    late = [
+        can.Message(timestamp=T0 + 3600 + i * 0.001, arbitration_id=1, channel="can1")
+        for i in range(3000)
+    ]
+    early = [
+        can.Message(timestamp=T0 + i * 0.0013, arbitration_id=2, channel="can0")
+        for i in range(3000)
+    ]
+    mixed = [
+        can.Message(timestamp=T0 + 1 + i * 0.0007, arbitration_id=3, channel="can2")
+        for i in range(3000)
+    ]
+    path = tmp_path / "m.mcap"
+    with McapWriter(path, chunk_size=8192) as w:
+        for m in late + early + mixed[::-1]:  # even a bus written backwards
+            w.on_message_received(m)
+    got = _read(path)
+    expected = sorted(late + early + mixed, key=lambda m: m.timestamp)
+    assert [(m.timestamp, m.channel) for m in got] == [(m.timestamp, m.channel) for m in expected]
+
+
+@pytest.mark.parametrize("finished", [True, False], ids=["indexed", "sequential"])
+def test_channels_and_timestamps_round_trip_exactly(tmp_path: Path, finished: bool) -> None:
+    chans: list[str | int | None] = [None, 0, 42, "0x", "vcan0", 7, None]
+    frames = [
+        can.Message(timestamp=T0 + i * 0.123456789, arbitration_id=i, channel=ch)
+        for i, ch in enumerate(chans)
+    ]
+    path = tmp_path / "c.mcap"
+    with McapWriter(path) as w:
+        for m in frames:
+            w.on_message_received(m)
+    if not finished:
+        _cut_summary(path)
+    got = _read(path)
+    assert [(m.timestamp, m.channel) for m in got] == [(m.timestamp, m.channel) for m in frames]
+    assert [type(m.channel) for m in got] == [type(c) for c in chans]
+
+
+def test_default_channel_for_frames_without_one(tmp_path: Path) -> None:
+    path = tmp_path / "d.mcap"
+    with McapWriter(path, channel="can3") as w:
+        w.on_message_received(can.Message(timestamp=T0, arbitration_id=5))
+        w.on_message_received(can.Message(timestamp=T0 + 1, arbitration_id=6, channel="can1"))
+    assert [m.channel for m in _read(path)] == ["can3", "can1"]
+
+
+def test_logconvert_mcap_to_blf_and_back(tmp_path: Path) -> None:
+    frames = [m for m in make_frames(400, seed=9) if not m.is_error_frame]
+    for m in frames:
+        m.channel = {"can0": 0, "can1": 1, "vcan-test": 2}[str(m.channel)]
+    src = tmp_path / "rec.mcap"
+    _write(src, frames)
+    blf = tmp_path / "rec.blf"
+    subprocess.run(
+        [PY, "-m", "can.logconvert", str(src), str(blf)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    with can.BLFReader(blf) as r:
+        got = list(r)
+    expected = sorted(frames, key=lambda m: m.timestamp)
+    assert len(got) == len(expected)
+    for a, b in zip(got, expected, strict=True):
+        assert a.equals(b, timestamp_delta=1e-5, check_channel=False)
+    back = tmp_path / "back.mcap"
+    subprocess.run(
+        [PY, "-m", "can.logconvert", str(blf), str(back)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    assert [(m.arbitration_id, bytes(m.data), m.is_fd) for m in _read(back)] == [
+        (m.arbitration_id, bytes(m.data), m.is_fd) for m in expected
     ]
