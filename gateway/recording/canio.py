@@ -290,23 +290,26 @@ class McapReader(BinaryIOMessageReader):
 
     def __iter__(self) -> Iterator[can.Message]:
         f = cast(BinaryIO, self.file)
-        if _has_summary(f):
-            frames, ints = self._indexed(f)
-        else:
-            frames, ints = self._sequential(f)
+        indexed = self._indexed(f) if _has_summary(f) else None
+        frames, ints = indexed if indexed is not None else self._sequential(f)
         dirs = self._dirs
         for fr in frames:
             if dirs is None or fr.direction in dirs:
                 yield _to_message(fr, ints)
 
-    def _indexed(self, f: BinaryIO) -> tuple[Iterator[DecodedFrame], set[str]]:
-        """A finished file: batches in log-time order through the chunk index (mcap)."""
+    def _indexed(self, f: BinaryIO) -> tuple[Iterator[DecodedFrame], set[str]] | None:
+        """A finished file: batches in log-time order through the chunk index (mcap); None
+        when the summary cannot be read (the file is then scanned sequentially)."""
         try:
             f.seek(0)
             reader = SeekingReader(f, validate_crcs=True)
+            summary = reader.get_summary()
             ints = _int_channels((m.name, m.metadata) for m in reader.iter_metadata())
         except _MCAP_ERRORS as e:
-            raise RecordingError(f"{self._name()}: cannot read the MCAP summary: {e}") from e
+            _log.warning("%s: unreadable MCAP summary (%s): reading sequentially", self._name(), e)
+            return None
+        if summary is None or not summary.chunk_indexes:
+            return None
 
         def batches() -> Iterator[tuple[int, list[DecodedFrame]]]:
             try:
@@ -314,8 +317,11 @@ class McapReader(BinaryIOMessageReader):
                     topics=[FRAMES_TOPIC], log_time_order=True
                 ):
                     yield msg.log_time, _frames_of(schema.name if schema else "", msg.data)
-            except _MCAP_ERRORS as e:
-                raise RecordingError(f"{self._name()}: {e}") from e
+            except _MCAP_ERRORS as e:  # a damaged chunk: as the sequential scanner does
+                problem = f"{self._name()}: damaged chunk: {e}"
+                if self._strict:
+                    raise RecordingError(problem) from e
+                _log.warning("%s", problem)
 
         # a batch's frames lie within MAX_OFFSET_NS of its log time (its first frame's), so
         # with batches in log-time order no later batch has a frame before this bound
@@ -357,13 +363,10 @@ class McapReader(BinaryIOMessageReader):
                 for fr in frames:
                     heapq.heappush(heap, (fr.sec * _NS + fr.nanosec, n, fr))
                     n += 1
-        except RecordingError as e:
-            while heap:  # everything readable first, then the error (or a warning)
+        except RecordingError:
+            while heap:  # everything readable first, then the error
                 yield heapq.heappop(heap)[2]
-            if self._strict:
-                raise
-            _log.warning("%s", e)
-            return
+            raise
         while heap:
             yield heapq.heappop(heap)[2]
 

@@ -18,8 +18,17 @@ from mcap_ros2.decoder import DecoderFactory
 from gateway.errors import RecordingError
 from gateway.recording.canframe import FRAMES_TOPIC
 from gateway.recording.canio import McapReader, McapWriter
-from gateway.recording.reader import RecordingReader
-from tests.recording.conftest import T0_S, frame_key, make_frames, standard_frame_keys
+from gateway.recording.reader import ChunkRecord, McapScanner, RecordingReader
+from gateway.recording.settings import RecordingSettings
+from tests.recording.conftest import (
+    T0_S,
+    FakeClock,
+    LaneEncoder,
+    frame_key,
+    make_frames,
+    new_sink,
+    standard_frame_keys,
+)
 
 PY = sys.executable
 T0 = T0_S  # s since the UNIX epoch
@@ -314,3 +323,83 @@ def test_logconvert_mcap_to_blf_and_back(tmp_path: Path) -> None:
     assert [(m.arbitration_id, bytes(m.data), m.is_fd) for m in _read(back)] == [
         (m.arbitration_id, bytes(m.data), m.is_fd) for m in expected
     ]
+
+
+def test_gateway_recording_reads_and_converts_through_the_plugin(
+    settings: RecordingSettings, clocks: tuple[FakeClock, FakeClock], tmp_path: Path
+) -> None:
+    """A file the gateway's recorder wrote (two lanes, batched per bus): can.LogReader gives
+    its frames in time order, and ``can.logconvert`` turns it into a BLF."""
+    frames = make_frames(3000, seed=8, fd=False)
+    sink = new_sink(settings, clocks)
+    assert sink.open()
+    for lane, part in enumerate((frames[:1500], frames[1500:])):
+        stream = LaneEncoder().frames(part)
+        assert sink.feed(lane, stream) == len(stream)
+    sink.close()
+    path = Path(sink.stats.files[0])
+    got = _read(path)
+    assert [frame_key(m) for m in got] == sorted((frame_key(m) for m in frames), key=itemgetter(0))
+    blf = tmp_path / "gw.blf"
+    subprocess.run(
+        [PY, "-m", "can.logconvert", str(path), str(blf)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    with can.BLFReader(blf) as r:
+        conv = list(r)
+    assert [(m.arbitration_id, bytes(m.data), m.is_error_frame) for m in conv] == [
+        (m.arbitration_id, bytes(m.data), m.is_error_frame) for m in got
+    ]
+
+
+def _chunks(path: Path) -> list[tuple[int, int]]:
+    """(offset, length) of each chunk record."""
+    with McapScanner(path) as scan:
+        return [
+            (c.offset, c.length) for c in scan.chunks_and_messages() if isinstance(c, ChunkRecord)
+        ]
+
+
+def test_damaged_chunk_of_a_finished_file_warns_or_raises(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "bad.mcap"
+    frames = make_frames(2000, seed=2)
+    with McapWriter(path, chunk_size=4096) as w:
+        for m in frames:
+            w.on_message_received(m)
+    chunks = _chunks(path)
+    assert len(chunks) > 4
+    off, length = chunks[len(chunks) // 2]
+    data = bytearray(path.read_bytes())
+    for k in range(off + length // 2, off + length // 2 + 16):
+        data[k] ^= 0xFF
+    path.write_bytes(bytes(data))
+    got = _read(path)  # lenient: the frames before the damage, in order, and a warning
+    assert 0 < len(got) < 2000
+    assert [m.timestamp for m in got] == sorted(m.timestamp for m in frames)[: len(got)]
+    assert "damaged chunk" in caplog.text
+    with (
+        pytest.raises(RecordingError, match="damaged chunk"),
+        can.LogReader(path, strict=True) as r,
+    ):
+        for _ in r:
+            pass
+
+
+def test_unreadable_summary_falls_back_to_a_sequential_scan(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "sum.mcap"
+    frames = make_frames(1000, seed=6)
+    _write(path, frames)
+    data = bytearray(path.read_bytes())
+    summary_start = int.from_bytes(data[-28:-20], "little")  # footer: start, offset, crc; magic
+    data[summary_start : summary_start + 9] = b"\xff" * 9  # a garbage record header
+    path.write_bytes(bytes(data))
+    got = _read(path)
+    assert [frame_key(m) for m in got] == sorted((frame_key(m) for m in frames), key=itemgetter(0))
+    assert "reading sequentially" in caplog.text
