@@ -11,7 +11,8 @@ does); the gateway itself uses :class:`gateway.recording.Recorder`, which keeps 
 the control loop. Timestamps: s since the UNIX epoch (python-can's), kept exactly (to the
 ns; 0.0 stays 0.0). Channels come back as written: None stays None (stored as an empty
 ``frame_id``), ints stay ints (their decimal string is stored, and a ``python_can.channels``
-Metadata record marks it as an int), strings stay strings.
+Metadata record marks it as an int), strings stay strings (an int and a str of the same
+decimal name in one file both come back as the int).
 
 :class:`McapReader` yields the frames in time order across buses, whatever order the batches
 are in the file: a finished file is read through its chunk index in log-time order (mcap's
