@@ -65,6 +65,7 @@ bench: $(STAMP)
 		echo "== bench $$name"; \
 		$(PY) -m bench.$$name || exit 1; \
 	done
+	$(PY) -m bench._report
 
 clean:
 	rm -rf $(VENV) build *.egg-info .mypy_cache .ruff_cache .pytest_cache
