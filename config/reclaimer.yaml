@@ -59,7 +59,7 @@ controller:                   # Smith predictor + PID primary (gains: t/h error 
   setpoint_weight: 1.0        # set-point weight b on the proportional term, 0..1
   antiwindup_tracking_s: 0.2478  # back-calculation tracking time constant, s (tuned; > 0.99 s winds up)
   setpoint_ramp_t_h_s: 50.0   # set-point ramp limit, t/h per s
-  setpoint_feedforward: false  # 2-DOF: feed the ramped set-point forward through the boom model (Eq 18 unchanged; README: why off)
+  setpoint_feedforward: false  # 2-DOF: feed the ramped set-point forward through the boom model (Eq 18 unchanged; docs/control.md: why off)
   current_limit_ma: 10.0      # valve current command limit (magnitude), mA
   current_slew_ma_s: 20.0     # valve current command slew-rate limit, mA/s
   gain_adaptation_s: 10.0     # model-gain estimate time constant (measured / predicted, learnt in steady reclaiming), s; 0 = off

@@ -3,8 +3,9 @@
 ``analyze_file(path, config) -> dict`` reads one recording (MCAP or CSV), estimates the delay,
 lag, output gain, boom ARX model, Laguerre form and stochastic-embedding bound, re-checks Eq 18
 for the controller in use and re-tunes. It returns plain JSON-ready data (the ``result.json``
-row, keys in the README) plus, under ``"_arrays"``, the series the report plots (dropped by
-:func:`gateway.analysis.result.json_ready`). It never raises for bad data: the row carries
+row, keys in docs/reference/result-json.md) plus, under ``"_arrays"``, the series the report
+plots (dropped by :func:`gateway.analysis.result.json_ready`). It never raises for bad data:
+the row carries
 ``"status": "ok" | "not_identifiable" | "no_stable_model" | "error"`` and a ``"reason"``;
 stages that could not be computed are absent, never faked.
 

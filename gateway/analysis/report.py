@@ -347,7 +347,8 @@ def write_report(
         "text-align:left}figure{margin:1em 0}img{max-width:100%}</style></head><body>",
         "<h1>Re-identification report</h1>",
         "<p>Paper Sections 2 and 4 on this machine's data. Numbers: result.json "
-        "(keys in the README). Bounds are 2-sigma stochastic-embedding bounds.</p>",
+        "(keys in docs/reference/result-json.md). "
+        "Bounds are 2-sigma stochastic-embedding bounds.</p>",
     ]
     if proposal is not None:
         parts.append(_proposal(proposal))

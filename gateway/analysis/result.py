@@ -1,4 +1,5 @@
-"""``result.json``: every number computed, per file and pooled (keys in the README).
+"""``result.json``: every number computed, per file and pooled (keys in
+docs/reference/result-json.md).
 
 Layout::
 

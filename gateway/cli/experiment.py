@@ -4,7 +4,7 @@ Runs the real gateway (daemon, safety fully active) in MANUAL and adds an excita
 operator's manual base current; the recording marks the excitation segments on
 ``/gateway/experiment``. With ``--sim`` against the simulated reclaimer in simulated time
 (fast, recording into ``--out``); otherwise on the configured bus (the operator holds MANUAL
-and the base current on the PLC; see README "Identification experiment").
+and the base current on the PLC; see docs/commissioning.md).
 """
 
 from __future__ import annotations
