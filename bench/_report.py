@@ -294,6 +294,10 @@ def render(bench_dir: Path) -> tuple[str, list[str]]:
         *summary,
         "",
     ]
+    figures = sorted(p.name for p in bench_dir.glob("*.png"))
+    if figures:
+        names = ", ".join(f"`{n}`" for n in figures)
+        head += [f"Figures beside them in `logs/bench/` (not in the repository): {names}.", ""]
     return "\n".join(head + sections), warnings
 
 
