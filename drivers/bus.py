@@ -1,7 +1,13 @@
 """Opening python-can buses from the config, and nothing else.
 
 Buses are opened only with ``can.Bus(interface=..., channel=..., ignore_config=True)`` so that
-no environment variable or ``~/can.conf`` leaks in. There is no wrapper around BusABC.
+no environment variable or ``~/can.conf`` leaks in. There is no wrapper around BusABC; the one
+exception is ``udp_multicast``, opened as :class:`drivers.udp_multicast.HostUdpMulticastBus`
+(python-can's bus, minus its own frames looped back, kept on this host).
+
+``virtual`` is python-can's in-process bus: only buses of one process see each other (the
+demo, the tests). Separate processes (``sim``, ``run``, ``face``, ``decode``) need socketcan
+(vcan) or ``udp_multicast`` (``config/udp_multicast.yaml``).
 """
 
 from __future__ import annotations
@@ -87,7 +93,17 @@ def open_bus(
     if can_filters is not None:
         kwargs["can_filters"] = list(can_filters)
     try:
-        bus = can.Bus(**kwargs)
+        if iface == "udp_multicast":
+            from drivers.udp_multicast import HostUdpMulticastBus
+
+            bus: can.BusABC = HostUdpMulticastBus(
+                chan,
+                receive_own_messages=receive_own_messages,
+                fd=cfg.fd,
+                can_filters=kwargs.get("can_filters"),
+            )
+        else:
+            bus = can.Bus(**kwargs)
     except (can.CanError, OSError, ValueError, ImportError, NotImplementedError) as e:
         raise BusError(f"cannot open CAN bus interface={iface!r} channel={chan!r}: {e}") from e
     sock = getattr(bus, "socket", None)

@@ -6,7 +6,8 @@ against the machine, so that ``check-config`` exiting 0 means ``run`` will start
 - the DBC file is a regular file that loads and carries every message and signal the codecs
   speak (:func:`drivers.codecs.build_codecs` is the check: the very codecs ``run`` builds);
 - the bus interface is one python-can knows (``can.interfaces.VALID_INTERFACES``) and, on
-  socketcan, the channel names a network interface of this machine;
+  socketcan, the channel names a network interface of this machine; on udp_multicast, it is
+  a multicast group address;
 - the recording directory, when recording, is a directory or can be created as one, and is
   writable.
 
@@ -15,6 +16,7 @@ Each problem is one ``"yaml.path: message"`` line.
 
 from __future__ import annotations
 
+import ipaddress
 import os
 import socket
 from pathlib import Path
@@ -77,12 +79,25 @@ def channel_problems(
     cfg: GatewayConfig, interface: str | None = None, channel: str | None = None
 ) -> list[str]:
     """On socketcan, the channel must name a network interface of this machine (checked by
-    name, without opening it). Other interfaces' channels are checked when the bus opens."""
+    name, without opening it); on udp_multicast it must be a multicast group address (IPv4
+    224.0.0.0/4 or IPv6 ff00::/8). Other interfaces' channels are checked when the bus
+    opens."""
     iface = interface if interface is not None else cfg.bus.interface
     chan = channel if channel is not None else cfg.bus.channel
+    where = "--channel" if channel is not None else "bus.channel"
+    if iface == "udp_multicast":
+        try:
+            multicast = ipaddress.ip_address(chan).is_multicast
+        except ValueError:
+            multicast = False
+        if not multicast:
+            return [
+                f"{where}: interface='udp_multicast' channel={chan[:40]!r}: not a multicast "
+                "group address (e.g. 239.74.163.2)"
+            ]
+        return []
     if iface != "socketcan":
         return []
-    where = "--channel" if channel is not None else "bus.channel"
     try:
         socket.if_nametoindex(chan)
     except (OSError, ValueError):

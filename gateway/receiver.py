@@ -211,7 +211,9 @@ class Receiver:
             if name == Device.UNKNOWN:
                 h = replace(h, unknown=h.unknown + 1)
             elif name == Device.VALVE_COMMAND:
-                # Our own socket never receives our own frames: this is another master.
+                # Our own socket never receives our own frames (socketcan without
+                # receive_own_messages; udp_multicast drops them by their source address,
+                # drivers.udp_multicast): this is another master.
                 h = replace(h, foreign_commands=h.foreign_commands + 1)
             elif name == Device.ENCODER:
                 self._encoder, out_of_order = _apply(self._encoder, reading, EncoderReading, now)

@@ -1,0 +1,170 @@
+"""udp_multicast between processes of one host: own frames are not another master's.
+
+Every test that sends runs in a network namespace of its own (:mod:`tests.netns`): the frames
+never leave it. The ``case_*`` functions run inside it and return what they saw; the tests
+assert on that.
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+import struct
+import time
+from typing import Any
+
+import can
+
+from tests.netns import BRIDGE_SETUP, GROUP, LO_SETUP, ROOT, call_in_netns
+
+PORT = 43113
+
+
+def _bus(**kwargs: Any) -> can.BusABC:
+    from drivers.bus import open_bus
+    from gateway.config import BusConfig
+
+    return open_bus(BusConfig(interface="udp_multicast", channel=GROUP), **kwargs)
+
+
+def _frames(bus: can.BusABC, wait_s: float = 0.3) -> list[tuple[int, str, bool]]:
+    """Every frame ``bus`` receives within ``wait_s`` s: (id, data hex, is_rx)."""
+    out = []
+    end = time.monotonic() + wait_s
+    while (left := end - time.monotonic()) > 0:
+        msg = bus.recv(timeout=left)
+        if msg is not None:
+            out.append((msg.arbitration_id, bytes(msg.data).hex(), msg.is_rx))
+    return out
+
+
+def case_own_frames() -> dict[str, Any]:
+    """Three buses on one group: who receives what."""
+    a, b, c = _bus(), _bus(), _bus(receive_own_messages=True)
+    try:
+        a.send(can.Message(arbitration_id=0x201, data=b"\x01\x02", is_extended_id=False))
+        seen_a1, seen_b1, seen_c1 = _frames(a), _frames(b), _frames(c)
+        c.send(can.Message(arbitration_id=0x202, data=b"\x03", is_extended_id=False))
+        seen_b2, seen_c2 = _frames(b), _frames(c)
+        # a non-blocking drain goes on past an own frame queued before the others' frames
+        b.send(can.Message(arbitration_id=0x203, data=b"\x04", is_extended_id=False))
+        a.send(can.Message(arbitration_id=0x204, data=b"\x05", is_extended_id=False))
+        a.send(can.Message(arbitration_id=0x205, data=b"\x06", is_extended_id=False))
+        time.sleep(0.2)
+        drained = []
+        while (msg := b.recv(timeout=0.0)) is not None:
+            drained.append(msg.arbitration_id)
+        return {
+            "a_own": seen_a1,
+            "b": seen_b1,
+            "c": seen_c1,
+            "b_from_c": seen_b2,
+            "c_own": seen_c2,
+            "b_drained": drained,
+            "addresses": [list(getattr(x, "own_address", ())) for x in (a, b, c)],
+        }
+    finally:
+        for x in (a, b, c):
+            x.shutdown()
+
+
+def test_a_bus_never_reads_its_own_frames_and_every_other_member_does() -> None:
+    r = call_in_netns(f"{__name__}:case_own_frames")
+    assert r["a_own"] == []  # the sender: its frame is not looped back to it
+    assert r["b"] == [[0x201, "0102", True]]
+    assert r["c"] == [[0x201, "0102", True]]
+    assert r["b_from_c"] == [[0x202, "03", True]]
+    assert r["c_own"] == [[0x202, "03", False]]  # receive_own_messages: python-can's is_rx
+    assert r["b_drained"] == [0x204, 0x205]  # its own 0x203 skipped, the drain went on
+    ports = [addr[1] for addr in r["addresses"]]
+    assert len(set(ports)) == 3  # a sending port of its own per bus
+
+
+def case_gateway_receiver() -> dict[str, Any]:
+    """The gateway's receive path on udp_multicast: its own valve commands, then a second
+    master's (an exact replay of one, and another command)."""
+    from drivers.codecs import build_codecs
+    from drivers.valve import ValveCommand
+    from gateway.receiver import Receiver
+    from gateway.sim.composed import load_sim_config
+
+    cfg = load_sim_config(str(ROOT / "config" / "reclaimer.yaml"))
+    codecs = build_codecs(cfg)
+    rx = Receiver(codecs, now_s=time.monotonic)
+    gw = _bus(interface="udp_multicast", channel=GROUP, can_filters=codecs.filters())
+    other = _bus()
+    try:
+        sent = []
+        for k in range(10):
+            cmd = ValveCommand(
+                time.time(), enable=True, fault_reset=False, current_ma=1.0, counter=k
+            )
+            msg = codecs.valve_command.encode(cmd)
+            gw.send(msg)
+            sent.append(msg)
+            time.sleep(0.005)
+        time.sleep(0.2)
+        own_read = rx.drain(gw)
+        after_own = rx.snapshot().health.foreign_commands
+        other.send(sent[-1])  # an exact copy of the gateway's last command
+        evil = ValveCommand(time.time(), enable=True, fault_reset=False, current_ma=9.0, counter=10)
+        other.send(codecs.valve_command.encode(evil))
+        time.sleep(0.2)
+        foreign_read = rx.drain(gw)
+        return {
+            "own_read": own_read,
+            "after_own": after_own,
+            "foreign_read": foreign_read,
+            "after_foreign": rx.snapshot().health.foreign_commands,
+        }
+    finally:
+        gw.shutdown()
+        other.shutdown()
+
+
+def test_the_gateway_counts_a_second_master_but_not_its_own_commands() -> None:
+    r = call_in_netns(f"{__name__}:case_gateway_receiver")
+    assert r["own_read"] == 0  # its 10 commands never came back
+    assert r["after_own"] == 0
+    assert r["foreign_read"] == 2
+    assert r["after_foreign"] == 2  # the exact replay of its own frame counts too
+
+
+def _member() -> socket.socket:
+    """A socket as python-can's udp_multicast opens it: the group's port, joined."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    s.bind(("", PORT))
+    req = socket.inet_aton(GROUP) + struct.pack("@I", socket.INADDR_ANY)
+    s.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, req)
+    return s
+
+
+def _got(s: socket.socket) -> int:
+    n = 0
+    while select.select([s], [], [], 0.2)[0]:
+        s.recv(64)
+        n += 1
+    return n
+
+
+def case_multicast_loop_off() -> dict[str, int]:
+    """IP_MULTICAST_LOOP off on the sending member: who still receives its datagram."""
+    sender, other = _member(), _member()
+    try:
+        sender.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 0)
+        sender.sendto(b"x", (GROUP, PORT))
+        return {"sender": _got(sender), "other": _got(other)}
+    finally:
+        sender.close()
+        other.close()
+
+
+def test_multicast_loop_off_cannot_drop_only_ones_own_frames() -> None:
+    """Why the bus tells its frames by source address: IP_MULTICAST_LOOP off takes the frame
+    from every local process on an Ethernet-like interface, and from none on lo."""
+    ether = call_in_netns(f"{__name__}:case_multicast_loop_off", BRIDGE_SETUP)
+    assert ether == {"sender": 0, "other": 0}
+    lo = call_in_netns(f"{__name__}:case_multicast_loop_off", LO_SETUP)
+    assert lo == {"sender": 1, "other": 1}
