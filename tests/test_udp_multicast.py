@@ -7,9 +7,12 @@ assert on that.
 
 from __future__ import annotations
 
+import os
 import select
 import socket
 import struct
+import subprocess
+import sys
 import time
 from typing import Any
 
@@ -168,3 +171,71 @@ def test_multicast_loop_off_cannot_drop_only_ones_own_frames() -> None:
     assert ether == {"sender": 0, "other": 0}
     lo = call_in_netns(f"{__name__}:case_multicast_loop_off", LO_SETUP)
     assert lo == {"sender": 1, "other": 1}
+
+
+UDP_CONFIG = ROOT / "config" / "udp_multicast.yaml"
+
+
+def _cli(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run(
+        [sys.executable, "-m", "gateway", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        check=False,
+    )
+
+
+def test_check_config_accepts_the_shipped_udp_multicast_config() -> None:
+    r = _cli("check-config", str(UDP_CONFIG))
+    assert r.returncode == 0, r.stderr
+    assert "interface: udp_multicast\n  channel: 239.74.163.2\n" in r.stdout
+    assert "face:\n  enabled: true\n" in r.stdout
+
+
+def test_udp_multicast_config_differs_from_the_default_only_in_bus_and_face() -> None:
+    from gateway.sim.composed import load_sim_config
+
+    udp = load_sim_config(str(UDP_CONFIG))
+    default = load_sim_config(str(ROOT / "config" / "reclaimer.yaml"))
+    assert udp.bus.interface == "udp_multicast"
+    same = (
+        "nodes",
+        "dbc",
+        "loop",
+        "plant",
+        "controller",
+        "safety",
+        "supervisor",
+        "recording",
+        "plc",
+    )
+    for section in same:
+        assert getattr(udp, section) == getattr(default, section), section
+    assert udp.sim == default.sim
+    assert udp.bus.model_copy(update={"interface": "virtual", "channel": "reclaimer0"}) == (
+        default.bus
+    )
+    assert udp.face.enabled and not udp.face.opcua.enabled and udp.face.prometheus.enabled
+
+
+def test_a_udp_multicast_channel_must_be_a_multicast_group() -> None:
+    from gateway.preflight import channel_problems
+    from gateway.sim.composed import load_sim_config
+
+    cfg = load_sim_config(str(UDP_CONFIG))
+    assert channel_problems(cfg) == []
+    assert channel_problems(cfg, channel="ff15::1") == []
+    (line,) = channel_problems(cfg, channel="reclaimer0")
+    assert line.startswith("--channel: interface='udp_multicast' channel='reclaimer0': not a")
+    (line,) = channel_problems(cfg, channel="10.0.0.1")
+    assert "not a multicast group address" in line
+
+
+def test_sim_refuses_a_negative_panel_stop_time() -> None:
+    r = _cli("sim", "--config", str(UDP_CONFIG), "--panel-stop-s", "-1")
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == ["--panel-stop-s: must be in 0..3600 s (got -1.0)"]

@@ -5,6 +5,11 @@ one on stdout as ``sim: <command> at <simulated time> s``:
 
 - ``density FACTOR``: the material density is multiplied by FACTOR from now on (a new
   material; the same as ``--density-step NOW:FACTOR``).
+
+With ``--panel-stop-s S`` the simulated PLC panel requests STOP for the first S s of
+simulated time and then its configured mode (``sim.panel.mode``): the gateway takes AUTO or
+MANUAL only after a STOP, so a gateway started within those S s goes to AUTO on its own
+(``config/udp_multicast.yaml``: ``sim``, ``run`` and ``face`` in three terminals).
 """
 
 from __future__ import annotations
@@ -47,6 +52,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="multiply the material density by FACTOR at AT_S s of simulated time (repeatable)",
     )
     parser.add_argument(
+        "--panel-stop-s",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="the simulated panel requests STOP for the first S s, then sim.panel.mode (the "
+        "gateway needs a STOP before AUTO); default 0: the configured mode from the start",
+    )
+    parser.add_argument(
         "--stdin",
         action="store_true",
         help="read commands from stdin while running, one per line: density FACTOR",
@@ -79,12 +92,16 @@ def run(args: argparse.Namespace) -> int:
     if args.duration_s is not None and not args.duration_s > 0.0:
         print(f"--duration-s: must be > 0 (got {args.duration_s})", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if not 0.0 <= args.panel_stop_s <= 3600.0:
+        print(f"--panel-stop-s: must be in 0..3600 s (got {args.panel_stop_s})", file=sys.stderr)
+        return EXIT_BAD_INPUT
     if args.seed is not None and args.seed < 0:
         print(f"--seed: must be >= 0 (got {args.seed})", file=sys.stderr)
         return EXIT_BAD_INPUT
 
     from drivers.bus import open_bus
     from drivers.codecs import build_codecs
+    from drivers.plc import PlcMode
     from gateway.errors import BusError, DriverError
     from gateway.sim.devices import SimDevices
     from gateway.sim.faults import DensityStep, FaultSchedule
@@ -126,8 +143,15 @@ def run(args: argparse.Namespace) -> int:
     if args.stdin:
         threading.Thread(target=_reader, args=(lines,), name="sim-stdin", daemon=True).start()
 
+    armed: list[tuple[float, PlcMode]] = []  # (until s, the mode after it)
+
     def on_tick(t_s: float) -> None:
-        """Apply the commands read since the last tick at simulated time ``t_s`` (s)."""
+        """Apply the commands read since the last tick at simulated time ``t_s`` (s), and
+        the panel's mode once ``--panel-stop-s`` is over."""
+        if armed and t_s >= armed[0][0] and devices.panel is not None:
+            mode = armed.pop()[1]
+            devices.panel.set_mode(mode)
+            print(f"sim: panel requests {mode.name} at {t_s:.3f} s", flush=True)
         while True:
             try:
                 line = lines.get_nowait()
@@ -144,6 +168,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         plant = SimulatedReclaimer(sim_cfg, faults)
         devices = SimDevices(plant, codecs, panel=panel, plc_key=load_plc_key(cfg))
+        if args.panel_stop_s > 0.0 and devices.panel is not None:
+            armed.append((args.panel_stop_s, devices.panel.mode))
+            devices.panel.set_mode(PlcMode.STOP)
         print(f"sim: running on {bus.channel_info}", flush=True)
         summary = run_realtime(
             devices,
@@ -151,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
             tick_s=sim_cfg.realtime_tick_s,
             duration_s=args.duration_s,
             stop=stop,
-            on_tick=on_tick if args.stdin else None,
+            on_tick=on_tick if args.stdin or armed else None,
         )
     finally:
         bus.shutdown()
