@@ -1,10 +1,14 @@
 # reclaimer-gateway configuration: the simulated reclaimer on udp_multicast, for separate
-# processes on one machine without SocketCAN (three terminals, from the repository root):
-#   python -m gateway sim  --config config/udp_multicast.yaml
+# processes on one machine without SocketCAN (python-can's `virtual` bus is in-process only).
+# Three terminals, from the repository root, in this order:
 #   python -m gateway run  --config config/udp_multicast.yaml
 #   python -m gateway face --config config/udp_multicast.yaml   (http://127.0.0.1:9464/metrics)
-# (python -m gateway decode / replay take it too.) It is config/reclaimer.yaml with the bus on
-# udp_multicast and the face on (Prometheus only). The frames stay on this host (hop limit 0).
+#   python -m gateway sim  --config config/udp_multicast.yaml --panel-stop-s 5
+# The gateway waits in INIT for the devices; the simulated panel requests STOP for 5 s, then
+# AUTO (the gateway takes AUTO only after a STOP). `decode` and `panel` take this config too.
+# It is config/reclaimer.yaml with the bus on udp_multicast and the face on (Prometheus only).
+# The frames stay on this host (hop limit 0); each process knows its own frames by their
+# source address, so the gateway's own valve commands are not a second master's.
 # Validate with:  reclaimer-gateway check-config config/udp_multicast.yaml
 # Units are part of every key. Unknown keys are errors. Relative paths resolve against this file.
 

@@ -8,12 +8,14 @@ assert on that.
 from __future__ import annotations
 
 import os
+import re
 import select
 import socket
 import struct
 import subprocess
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import can
@@ -239,3 +241,124 @@ def test_sim_refuses_a_negative_panel_stop_time() -> None:
     r = _cli("sim", "--config", str(UDP_CONFIG), "--panel-stop-s", "-1")
     assert r.returncode == 2
     assert r.stderr.strip().splitlines() == ["--panel-stop-s: must be in 0..3600 s (got -1.0)"]
+
+
+def _metrics(port: int = 9464) -> dict[str, float]:
+    """The face's /metrics (inside the namespace): sample name with labels -> value."""
+    import urllib.request
+
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=2.0) as r:
+        text = r.read().decode()
+    out = {}
+    for line in text.splitlines():
+        if line and not line.startswith("#"):
+            name, _, value = line.rpartition(" ")
+            out[name] = float(value)
+    return out
+
+
+def case_three_processes() -> dict[str, Any]:
+    """``run``, ``face`` and ``sim`` as separate processes on udp_multicast; once the
+    gateway is in AUTO a fourth sender repeats one of its valve commands."""
+    import tempfile
+
+    from drivers.codecs import build_codecs
+    from gateway.sim.composed import load_sim_config
+
+    cfg = load_sim_config(str(UDP_CONFIG))
+    codecs = build_codecs(cfg)
+    logs = Path(tempfile.mkdtemp(prefix="udp3-"))
+    procs: dict[str, subprocess.Popen[str]] = {}
+
+    def start(name: str, *args: str) -> None:
+        out = (logs / f"{name}.log").open("w")
+        procs[name] = subprocess.Popen(
+            [sys.executable, "-m", "gateway", *args, "--config", str(UDP_CONFIG)],
+            cwd=ROOT,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+
+    def log(name: str) -> str:
+        return (logs / f"{name}.log").read_text()
+
+    def wait_for(what: str, check: Any, timeout_s: float) -> Any:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            got = check()
+            if got:
+                return got
+            for name, p in procs.items():
+                if p.poll() is not None:
+                    raise AssertionError(f"{name} exited {p.returncode}:\n{log(name)}")
+            time.sleep(0.2)
+        raise AssertionError(f"no {what} within {timeout_s:g} s:\n" + _all(procs, log))
+
+    def face_view() -> dict[str, float] | None:
+        try:
+            m = _metrics()
+        except OSError:
+            return None
+        return m if m.get('reclaimer_gateway_state_info{name="AUTO"}') == 1.0 else None
+
+    result: dict[str, Any] = {}
+    witness = None
+    try:
+        start("run", "run", "--no-record", "--duration", "40")
+        start("face", "face", "--duration", "45")
+        start("sim", "sim", "--panel-stop-s", "3", "--duration-s", "45")
+        wait_for("AUTO", lambda: "STANDBY -> AUTO" in log("run"), 40.0)
+        witness = _bus()
+        seen = wait_for("the face in AUTO", face_view, 15.0)
+        time.sleep(3.0)  # AUTO for a while: no trip from its own frames
+        result["run_before"] = log("run")
+        result["face"] = {k: v for k, v in seen.items() if "state_info" in k or "source_up" in k}
+        command = wait_for(
+            "a valve command",
+            lambda: next(
+                (
+                    m
+                    for m in iter(lambda: witness.recv(timeout=0.5), None)
+                    if m.arbitration_id == codecs.valve_command.frame_id
+                ),
+                None,
+            ),
+            5.0,
+        )
+        witness.send(command)  # a second master: an exact copy of the gateway's own frame
+        wait_for("the trip", lambda: "TRIP FOREIGN_MASTER" in log("run"), 10.0)
+        for p in procs.values():
+            p.terminate()
+        result["codes"] = {n: p.wait(timeout=20) for n, p in procs.items()}
+        result["run"] = log("run")
+        result["sim"] = log("sim")
+        return result
+    finally:
+        if witness is not None:
+            witness.shutdown()
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
+def _all(procs: dict[str, Any], log: Any) -> str:
+    return "\n".join(f"--- {n}\n{log(n)}" for n in procs)
+
+
+def test_sim_run_and_face_as_three_processes_reach_auto_without_a_trip() -> None:
+    """The three-terminal setup of config/udp_multicast.yaml, in a namespace of its own."""
+    r = call_in_netns(f"{__name__}:case_three_processes", timeout_s=90.0)
+    before = r["run_before"]
+    assert "transition INIT -> STANDBY" in before
+    assert "transition STANDBY -> AUTO: PLC requests AUTO" in before
+    assert "TRIP" not in before  # its own commands, looped back, are no second master
+    face = r["face"]
+    assert face['reclaimer_gateway_state_info{name="AUTO"}'] == 1.0
+    for source in ("encoder", "loadcell", "valve", "valve_command", "plc", "gateway_status"):
+        assert face[f'reclaimer_face_source_up{{source="{source}"}}'] == 1.0, source
+    # a real second sender on the valve-command COB-ID still trips, even an exact copy
+    assert "TRIP FOREIGN_MASTER: 1 frame(s) from another master" in r["run"]
+    assert r["codes"] == {"run": 0, "face": 0, "sim": 0}
+    assert re.search(r"^sim: panel requests AUTO at 3\.0\d\d s$", r["sim"], re.M), r["sim"]
