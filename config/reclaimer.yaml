@@ -3,7 +3,7 @@
 # Units are part of every key. Unknown keys are errors. Relative paths resolve against this file.
 
 bus:                          # the CAN bus the gateway and its devices share
-  interface: virtual          # python-can interface; on the machine: socketcan
+  interface: virtual          # python-can interface; on the machine: socketcan. virtual is in-process only: separate processes (sim, run, face) need socketcan or config/udp_multicast.yaml
   channel: reclaimer0         # python-can channel; on the machine: can0
   bitrate_bit_s: 500000       # nominal bit rate, bit/s (socketcan: set with `ip link`, kept for the record)
   fd: false                   # CAN FD mode

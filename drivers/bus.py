@@ -24,6 +24,19 @@ from drivers.errors import BusError
 log = logging.getLogger(__name__)
 
 
+IN_PROCESS_ONLY = (
+    "bus.interface 'virtual' is python-can's in-process bus: no other process (sim, run, face, "
+    "decode, panel) sees its frames; separate processes need socketcan (vcan0) or udp_multicast "
+    "(config/udp_multicast.yaml)"
+)
+"""The one-line note wherever the ``virtual`` interface is chosen for a process of its own."""
+
+
+def in_process_note(interface: str) -> str | None:
+    """:data:`IN_PROCESS_ONLY` for the ``virtual`` interface, None for any other."""
+    return IN_PROCESS_ONLY if interface == "virtual" else None
+
+
 class BusSettings(Protocol):
     """What :func:`open_bus` reads of the bus configuration (``gateway.config.BusConfig``)."""
 

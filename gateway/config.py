@@ -70,7 +70,8 @@ class BusConfig(_Section):
         max_length=32,
         pattern=r"^[a-z0-9_]+$",
         description="python-can interface name, e.g. 'socketcan' on a real machine, 'virtual' "
-        "for the in-process simulated bus",
+        "for the in-process simulated bus (one process only: separate processes need "
+        "socketcan or 'udp_multicast', config/udp_multicast.yaml)",
     )
     channel: str = Field(
         "reclaimer0",

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+import pytest
 
 from tests.netns import BRIDGE_SETUP, GROUP, LO_SETUP, ROOT, call_in_netns
 
@@ -362,3 +363,22 @@ def test_sim_run_and_face_as_three_processes_reach_auto_without_a_trip() -> None
     assert "TRIP FOREIGN_MASTER: 1 frame(s) from another master" in r["run"]
     assert r["codes"] == {"run": 0, "face": 0, "sim": 0}
     assert re.search(r"^sim: panel requests AUTO at 3\.0\d\d s$", r["sim"], re.M), r["sim"]
+
+
+def test_check_config_notes_that_virtual_is_one_process_only() -> None:
+    from drivers.bus import IN_PROCESS_ONLY
+
+    r = _cli("check-config", str(ROOT / "config" / "reclaimer.yaml"))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines()[1] == f"# note: {IN_PROCESS_ONLY}"
+    assert "# note:" not in _cli("check-config", str(UDP_CONFIG)).stdout
+
+
+def test_decode_on_virtual_says_it_sees_only_its_own_process(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from drivers.bus import IN_PROCESS_ONLY
+    from gateway.cli.main import main
+
+    assert main(["decode", "--channel", "note-test", "--duration", "0.05"]) == 0
+    assert capsys.readouterr().err.splitlines() == [f"decode: note: {IN_PROCESS_ONLY}"]

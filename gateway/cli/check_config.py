@@ -26,5 +26,10 @@ def run(args: argparse.Namespace) -> int:
     if cfg is None:
         return EXIT_BAD_INPUT
     sys.stdout.write(f"# effective config of {path or 'the shipped config/reclaimer.yaml'}\n")
+    from drivers.bus import in_process_note
+
+    note = in_process_note(cfg.bus.interface)
+    if note is not None:
+        sys.stdout.write(f"# note: {note}\n")
     sys.stdout.write(cfg.to_yaml())
     return 0

@@ -125,6 +125,11 @@ def run(args: argparse.Namespace) -> int:
     except GatewayError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    from drivers.bus import in_process_note
+
+    note = in_process_note(args.interface or cfg.bus.interface)
+    if note is not None:
+        print(f"decode: note: {note}", file=sys.stderr, flush=True)
     try:
         view(
             bus,

@@ -84,6 +84,11 @@ def run(args: argparse.Namespace) -> int:
                     recorder.path.unlink(missing_ok=True)
                 recorder = None
             return EXIT_BAD_INPUT
+        from drivers.bus import in_process_note
+
+        note = in_process_note(args.interface or cfg.bus.interface)
+        if note is not None:
+            log.warning("%s", note)
         stop = threading.Event()
         interval = watchdog_interval_ns()
         period_ns = round(1e9 / cfg.loop.rate_hz)

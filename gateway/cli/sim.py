@@ -130,6 +130,11 @@ def run(args: argparse.Namespace) -> int:
     except BusError as e:
         print(str(e), file=sys.stderr)
         return 1
+    from drivers.bus import in_process_note
+
+    note = in_process_note(args.interface or cfg.bus.interface)
+    if note is not None:
+        print(f"sim: note: {note}", file=sys.stderr, flush=True)
     stop = threading.Event()
     stopped_by: list[str] = []
 
