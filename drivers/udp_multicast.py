@@ -81,7 +81,16 @@ class HostUdpMulticastBus(UdpMulticastBus):
         fd: bool = True,
         **kwargs: Any,
     ) -> None:
-        super().__init__(channel, port=port, hop_limit=hop_limit, fd=fd, **kwargs)
+        try:
+            super().__init__(channel, port=port, hop_limit=hop_limit, fd=fd, **kwargs)
+        except can.CanInitializationError as e:
+            self._is_shutdown = True  # nothing is left open: no "not properly shut down"
+            cause = e.__cause__
+            why = f"{e}: {cause}" if cause is not None else str(e)
+            raise can.CanInitializationError(
+                f"{why} (the host needs a route for the group, e.g. a default route, or "
+                "`ip route add 239.0.0.0/8 dev lo`)"
+            ) from e
         self._receive_own = receive_own_messages
         ipv4 = self._multicast.ip_version == 4
         family = socket.AF_INET if ipv4 else socket.AF_INET6

@@ -29,6 +29,11 @@ BRIDGE_SETUP = (
     "&& ip link set nsbr0 up && ip route add 239.0.0.0/8 dev nsbr0"
 )
 """An Ethernet-like interface (a bridge without ports: what it transmits goes nowhere)."""
+BRIDGE6_SETUP = (
+    "ip link set lo up && ip link add nsbr0 type bridge "
+    "&& ip addr add fd00:99::1/64 dev nsbr0 nodad && ip link set nsbr0 up"
+)
+"""The same for IPv6 (Linux's lo carries no IPv6 multicast), with an address at once (nodad)."""
 
 
 def _unshare() -> list[str]:

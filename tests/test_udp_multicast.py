@@ -21,16 +21,29 @@ from typing import Any
 import can
 import pytest
 
-from tests.netns import BRIDGE_SETUP, GROUP, LO_SETUP, ROOT, call_in_netns
+from tests.netns import (
+    BRIDGE6_SETUP,
+    BRIDGE_SETUP,
+    GROUP,
+    LO_SETUP,
+    ROOT,
+    call_in_netns,
+    popen_in_netns,
+    require_netns,
+)
 
 PORT = 43113
 
 
-def _bus(**kwargs: Any) -> can.BusABC:
+GROUP6 = "ff15::7079:7468:6f6e"
+"""An IPv6 site-local multicast group of the tests."""
+
+
+def _bus(group: str = GROUP, **kwargs: Any) -> can.BusABC:
     from drivers.bus import open_bus
     from gateway.config import BusConfig
 
-    return open_bus(BusConfig(interface="udp_multicast", channel=GROUP), **kwargs)
+    return open_bus(BusConfig(interface="udp_multicast", channel=group), **kwargs)
 
 
 def _frames(bus: can.BusABC, wait_s: float = 0.3) -> list[tuple[int, str, bool]]:
@@ -44,9 +57,9 @@ def _frames(bus: can.BusABC, wait_s: float = 0.3) -> list[tuple[int, str, bool]]
     return out
 
 
-def case_own_frames() -> dict[str, Any]:
+def case_own_frames(group: str = GROUP) -> dict[str, Any]:
     """Three buses on one group: who receives what."""
-    a, b, c = _bus(), _bus(), _bus(receive_own_messages=True)
+    a, b, c = _bus(group), _bus(group), _bus(group, receive_own_messages=True)
     try:
         a.send(can.Message(arbitration_id=0x201, data=b"\x01\x02", is_extended_id=False))
         seen_a1, seen_b1, seen_c1 = _frames(a), _frames(b), _frames(c)
@@ -74,8 +87,20 @@ def case_own_frames() -> dict[str, Any]:
             x.shutdown()
 
 
-def test_a_bus_never_reads_its_own_frames_and_every_other_member_does() -> None:
-    r = call_in_netns(f"{__name__}:case_own_frames")
+def case_own_frames_ipv6() -> dict[str, Any]:
+    """:func:`case_own_frames` on an IPv6 group."""
+    return case_own_frames(GROUP6)
+
+
+@pytest.mark.parametrize(
+    ("case", "setup"),
+    [("case_own_frames", LO_SETUP), ("case_own_frames_ipv6", BRIDGE6_SETUP)],
+    ids=["ipv4-lo", "ipv6"],
+)
+def test_a_bus_never_reads_its_own_frames_and_every_other_member_does(
+    case: str, setup: str
+) -> None:
+    r = call_in_netns(f"{__name__}:{case}", setup)
     assert r["a_own"] == []  # the sender: its frame is not looped back to it
     assert r["b"] == [[0x201, "0102", True]]
     assert r["c"] == [[0x201, "0102", True]]
@@ -382,3 +407,20 @@ def test_decode_on_virtual_says_it_sees_only_its_own_process(
 
     assert main(["decode", "--channel", "note-test", "--duration", "0.05"]) == 0
     assert capsys.readouterr().err.splitlines() == [f"decode: note: {IN_PROCESS_ONLY}"]
+
+
+def test_no_route_for_the_group_is_one_line_and_exit_2() -> None:
+    """A host without a route for the group (no network at all): run says so and how."""
+    setup = "ip link set lo up"
+    require_netns(setup)
+    p = popen_in_netns(
+        [sys.executable, "-m", "gateway", "run", "--config", str(UDP_CONFIG), "--no-record"],
+        setup,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 2, out + err
+    (line,) = err.splitlines()
+    assert line.startswith("bus: cannot open CAN bus interface='udp_multicast'"), line
+    assert "ip route add 239.0.0.0/8 dev lo" in line
