@@ -1,9 +1,14 @@
 """The face's Prometheus metrics: built at each scrape from what the face knows.
 
-* ``reclaimer_<device>_<key>`` gauges for every value of :func:`gateway.face.model.build_specs`
-  (booleans 0/1, enumerations as their integer plus a ``reclaimer_gateway_state_info``
-  style ``..._info{name=...}`` series); counters as ``..._total`` (unwrapped from the bus's
+* ``reclaimer_<device>_<key>_<unit>`` gauges for every value of
+  :func:`gateway.face.model.build_specs` (:attr:`~gateway.face.model.VarSpec.metric_name`):
+  in base units where the Prometheus naming guide has one (``_seconds``, ``_amperes``,
+  ``_meters_per_second``: mA and ms are converted), else in the plant's unit, named
+  (``_tonnes_per_hour``, ``_kilograms_per_meter``, ``_degrees``, ``_degrees_per_second``);
+  booleans 0/1, enumerations as their integer plus a ``reclaimer_gateway_state_info``
+  style ``..._info{name=...}`` series; counters as ``..._total`` (unwrapped from the bus's
   modular counters, so they only grow - Prometheus' ``rate()`` copes with the face restarting).
+  Every HELP text states the unit of the number.
 * ``reclaimer_gateway_loop_lateness_seconds``: a histogram of the loop's wake-up lateness since
   the gateway started (buckets from GATEWAY_DIAG page 1).
 * ``reclaimer_face_source_age_seconds{source}``, ``reclaimer_face_source_up{source}``: how old
@@ -35,9 +40,17 @@ from prometheus_client.registry import Collector
 
 from gateway.busload import EXTENDED_KEY, LoadTotals, rates
 from gateway.can_errors import COUNTED_CLASSES, COUNTED_CTRL
-from gateway.face.model import _READING_TYPES, FaceState, Kind, Quality, VarSpec, View
+from gateway.face.model import (
+    _READING_TYPES,
+    METRIC_PREFIX,
+    FaceState,
+    Kind,
+    Quality,
+    VarSpec,
+    View,
+)
 
-PREFIX = "reclaimer"
+PREFIX = METRIC_PREFIX
 
 
 class FaceCollector(Collector):
@@ -61,12 +74,12 @@ class FaceCollector(Collector):
         fresh: dict[str, bool] = {}
         age = GaugeMetricFamily(
             f"{PREFIX}_face_source_age_seconds",
-            "time since the face last received a valid frame from this source, s",
+            "time since the face last received a valid frame from this source, in seconds",
             labels=["source"],
         )
         up = GaugeMetricFamily(
             f"{PREFIX}_face_source_up",
-            "1 if this source's last frame is fresher than face.stale_after_s",
+            "1 if this source's last frame is fresher than face.stale_after_s, else 0",
             labels=["source"],
         )
         for source in _READING_TYPES:
@@ -81,23 +94,23 @@ class FaceCollector(Collector):
 
         for spec in self.specs:
             slot = view.slots.get(spec.source)
-            name = f"{PREFIX}_{spec.device}_{spec.key}"
+            name = spec.metric_name
             if spec.counter:
-                c = CounterMetricFamily(name, spec.description)
+                c = CounterMetricFamily(name, spec.metric_help)
                 total = view.totals.get(spec.key)
                 if total is not None:
                     c.add_metric([], float(total))
                 yield c
                 continue
-            g = GaugeMetricFamily(name, _help(spec))
+            g = GaugeMetricFamily(name, spec.metric_help)
             if fresh.get(spec.source) and slot is not None and slot.reading is not None:
                 raw = spec.get(slot.reading)
-                value = float(int(raw)) if isinstance(raw, IntEnum) else float(raw)
+                value = spec.metric_value(raw)
                 if math.isfinite(value):
                     g.add_metric([], value)
                 if spec.kind is Kind.ENUM and isinstance(raw, IntEnum):
                     info = GaugeMetricFamily(
-                        f"{name}_info", f"{spec.description} (by name)", labels=["name"]
+                        f"{name}_info", f"{spec.text} (by name)", labels=["name"]
                     )
                     info.add_metric([raw.name], 1.0)
                     yield info
@@ -108,7 +121,7 @@ class FaceCollector(Collector):
             buckets.append(("+Inf", float(view.histogram_count)))
             h = HistogramMetricFamily(
                 f"{PREFIX}_gateway_loop_lateness_seconds",
-                "loop wake-up lateness since the gateway started, s (from GATEWAY_DIAG; "
+                "loop wake-up lateness since the gateway started, in seconds (from GATEWAY_DIAG; "
                 "no sum is carried on the bus)",
             )
             h.add_metric([], buckets, sum_value=None)
@@ -153,8 +166,12 @@ class FaceCollector(Collector):
         info.add_metric([ce.state.name], 1.0)
         yield info
         for key, value, text in (
-            ("tec", ce.tec, "transmit error counter, by the latest error frame carrying it"),
-            ("rec", ce.rec, "receive error counter, by the latest error frame carrying it"),
+            (
+                "tec",
+                ce.tec,
+                "transmit error counter (count), by the latest error frame carrying it",
+            ),
+            ("rec", ce.rec, "receive error counter (count), by the latest error frame carrying it"),
         ):
             g = GaugeMetricFamily(f"{PREFIX}_bus_{key}", text)
             if value is not None:
@@ -184,7 +201,8 @@ class FaceCollector(Collector):
         yield frames
         ratio = GaugeMetricFamily(
             f"{PREFIX}_bus_load_ratio",
-            "bus load since the previous scrape: stuffed bits/s over bus.bitrate_bit_s",
+            "bus load since the previous scrape: stuffed bits/s over bus.bitrate_bit_s, as a ratio "
+            "(0..1)",
             labels=["stuffing"],
         )
         previous, self._load_before = self._load_before, load
@@ -197,12 +215,3 @@ class FaceCollector(Collector):
 
 def _le(bound_ms: float) -> str:
     return repr(bound_ms / 1000.0)
-
-
-def _help(spec: VarSpec) -> str:
-    text = spec.description
-    if spec.kind is Kind.BOOL:
-        text += " (1 = true)"
-    elif spec.kind is Kind.ENUM and spec.enum is not None:
-        text += " (" + ", ".join(f"{int(m)} {m.name}" for m in spec.enum) + ")"
-    return text

@@ -74,11 +74,22 @@ class Kind(Enum):
 
 @dataclass(frozen=True)
 class Unit:
-    """An engineering unit: UNECE Rec 20 common code, display name and description."""
+    """An engineering unit: UNECE Rec 20 common code, display name and description, and how
+    Prometheus names it.
+
+    OPC UA serves the value in this unit (with EUInformation). Prometheus names the metric
+    after ``metric`` and serves ``value * metric_scale``: a base unit where the Prometheus
+    naming guide has one (seconds, amperes, meters), else this unit spelt out (tonnes per hour,
+    degrees), so the name always says the unit of the number.
+    """
 
     code: str
     display: str
     description: str
+    metric: str = ""
+    """Prometheus unit suffix, plural, snake case ("" for a plain count)."""
+    metric_scale: float = 1.0
+    """The value in the Prometheus unit per 1 of this unit (mA -> A: 1e-3)."""
 
     @property
     def unit_id(self) -> int:
@@ -88,14 +99,23 @@ class Unit:
             uid = (uid << 8) | ord(ch)
         return uid
 
+    @property
+    def metric_words(self) -> str:
+        """The Prometheus unit in words ("tonnes per hour"), "" for a plain count."""
+        return self.metric.replace("_", " ")
 
-DEG = Unit("DD", "°", "degree (angle)")
-DEG_S = Unit("E96", "°/s", "degree per second")
-T_H = Unit("E18", "t/h", "tonne per hour")
-KG_M = Unit("KL", "kg/m", "kilogram per metre")
-MA = Unit("4K", "mA", "milliampere")
-MS = Unit("C26", "ms", "millisecond")
+
+DEG = Unit("DD", "°", "degree (angle)", "degrees")
+DEG_S = Unit("E96", "°/s", "degree per second", "degrees_per_second")
+T_H = Unit("E18", "t/h", "tonne per hour", "tonnes_per_hour")
+KG_M = Unit("KL", "kg/m", "kilogram per metre", "kilograms_per_meter")
+M_S = Unit("MTS", "m/s", "metre per second", "meters_per_second")
+MA = Unit("4K", "mA", "milliampere", "amperes", 1e-3)
+MS = Unit("C26", "ms", "millisecond", "seconds", 1e-3)
 ONE = Unit("C62", "1", "count (dimensionless)")
+
+METRIC_PREFIX = "reclaimer"
+"""Every metric of the face starts with this (the application prefix)."""
 
 
 @dataclass(frozen=True)
@@ -104,16 +124,18 @@ class VarSpec:
 
     Attributes:
         device: the object it belongs to (gateway, encoder, loadcell, valve, plc).
-        key: snake-case name with its unit (Prometheus: ``reclaimer_<device>_<key>``).
+        key: snake-case name without its unit (Prometheus: ``reclaimer_<device>_<key>``, then
+            the unit's suffix, see :attr:`metric_name`; counters also key the face's totals).
         browse: OPC UA browse name.
         source: the frame source it is read from.
-        get: reading -> value (float, bool, int or an IntEnum member).
+        get: reading -> value (float, bool, int or an IntEnum member), in ``unit``.
         kind: data type.
-        description: what it is, in words (with the unit).
+        text: what it is, in words, without the unit (the unit is added for each side).
         unit: engineering unit (analog values only).
-        lo, hi: engineering range (analog values only).
+        lo, hi: engineering range (EURange; analog values only), in ``unit``.
         enum: the IntEnum of an enumeration.
         counter: Prometheus exposes it as a counter (a total since the face started).
+        range_from: where ``lo``/``hi`` come from (the config keys, or the DBC signal).
     """
 
     device: str
@@ -122,12 +144,51 @@ class VarSpec:
     source: str
     get: Callable[[Any], Any]
     kind: Kind
-    description: str
+    text: str
     unit: Unit | None = None
     lo: float | None = None
     hi: float | None = None
     enum: type[IntEnum] | None = None
     counter: bool = False
+    range_from: str = ""
+
+    @property
+    def analog(self) -> bool:
+        """A double with a unit (OPC UA: EngineeringUnits and EURange)."""
+        return self.kind is Kind.DOUBLE and self.unit is not None
+
+    @property
+    def description(self) -> str:
+        """The OPC UA Description: the text, with the unit of an analog value."""
+        if self.analog:
+            assert self.unit is not None
+            return f"{self.text}, {self.unit.display}"
+        return self.text
+
+    @property
+    def metric_name(self) -> str:
+        """The Prometheus metric name (a counter's samples add ``_total``)."""
+        suffix = f"_{self.unit.metric}" if self.analog and self.unit and self.unit.metric else ""
+        return f"{METRIC_PREFIX}_{self.device}_{self.key}{suffix}"
+
+    @property
+    def metric_help(self) -> str:
+        """The Prometheus HELP text: the text and the unit of the metric's value."""
+        text = self.text
+        if self.analog and self.unit is not None:
+            text += f", in {self.unit.metric_words}"
+        if self.kind is Kind.BOOL:
+            text += " (1 = true, 0 = false)"
+        elif self.kind is Kind.ENUM and self.enum is not None:
+            text += " (" + ", ".join(f"{int(m)} {m.name}" for m in self.enum) + ")"
+        return text
+
+    def metric_value(self, raw: Any) -> float:
+        """A value as ``get`` returns it -> the number Prometheus serves (in the metric's unit)."""
+        value = float(int(raw)) if isinstance(raw, IntEnum) else float(raw)
+        if self.analog and self.unit is not None:
+            value *= self.unit.metric_scale
+        return value
 
 
 def _signal_range(codecs: Codecs, message: str, signal: str) -> tuple[float, float]:
@@ -163,8 +224,12 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         unit: Unit,
         rng: tuple[float, float],
         text: str,
+        range_from: str,
     ) -> VarSpec:
-        return VarSpec(device, key, browse, source, get, Kind.DOUBLE, text, unit, *rng)
+        lo, hi = rng
+        return VarSpec(
+            device, key, browse, source, get, Kind.DOUBLE, text, unit, lo, hi, range_from=range_from
+        )
 
     def b(
         device: str, key: str, browse: str, source: str, get: Callable[[Any], Any], text: str
@@ -192,10 +257,22 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         rng: tuple[float, float] | None = None,
         counter: bool = False,
         unit: Unit = ONE,
+        range_from: str = "",
     ) -> VarSpec:
         lo, hi = rng if rng is not None else (None, None)
         return VarSpec(
-            device, key, browse, source, get, Kind.UINT, text, unit, lo, hi, counter=counter
+            device,
+            key,
+            browse,
+            source,
+            get,
+            Kind.UINT,
+            text,
+            unit,
+            lo,
+            hi,
+            counter=counter,
+            range_from=range_from,
         )
 
     specs = [
@@ -220,43 +297,47 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         ),
         d(
             "gateway",
-            "setpoint_t_h",
+            "setpoint",
             "Setpoint",
             "gateway_status",
             lambda r: r.setpoint_t_h,
             T_H,
             gw_sp,
-            "active (ramped) reclaim-rate set-point, t/h",
+            "active (ramped) reclaim-rate set-point",
+            "DBC GATEWAY_STATUS.Setpoint",
         ),
         d(
             "gateway",
-            "measured_rate_t_h",
+            "measured_rate",
             "MeasuredRate",
             "gateway_status",
             lambda r: r.measured_t_h,
             T_H,
             gw_q,
-            "measured (delayed) reclaiming rate, t/h",
+            "measured (delayed) reclaiming rate",
+            "DBC GATEWAY_STATUS.MeasuredRate",
         ),
         d(
             "gateway",
-            "predicted_rate_t_h",
+            "predicted_rate",
             "PredictedRate",
             "gateway_status",
             lambda r: r.predicted_t_h,
             T_H,
             gw_q,
-            "Smith-predictor undelayed predicted rate, t/h",
+            "Smith-predictor undelayed predicted rate",
+            "DBC GATEWAY_STATUS.PredictedRate",
         ),
         d(
             "gateway",
-            "commanded_current_ma",
+            "commanded_current",
             "CommandedCurrent",
             "gateway_status2",
             lambda r: r.commanded_current_ma,
             MA,
             gw_i,
-            "valve current commanded, mA",
+            "valve current commanded",
+            "DBC GATEWAY_STATUS2.CommandedCurrent",
         ),
         u(
             "gateway",
@@ -290,23 +371,25 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         # -- gateway: diagnostic frame
         d(
             "gateway",
-            "loop_lateness_p50_ms",
+            "loop_lateness_p50",
             "LoopLatenessP50",
             "diag_timing",
             lambda r: r.lateness_p50_ms,
             MS,
             p_late,
-            "median loop wake-up lateness over the last second, ms",
+            "median loop wake-up lateness over the last second",
+            "DBC GATEWAY_DIAG.LatenessP50",
         ),
         d(
             "gateway",
-            "loop_lateness_p99_ms",
+            "loop_lateness_p99",
             "LoopLatenessP99",
             "diag_timing",
             lambda r: r.lateness_p99_ms,
             MS,
             p_late,
-            "99th-percentile loop wake-up lateness over the last second, ms",
+            "99th-percentile loop wake-up lateness over the last second",
+            "DBC GATEWAY_DIAG.LatenessP99",
         ),
         u(
             "gateway",
@@ -382,23 +465,25 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         # -- encoder
         d(
             "encoder",
-            "angle_deg",
+            "angle",
             "SlewAngle",
             "encoder",
             lambda r: r.angle_deg,
             DEG,
             (cfg.plant.arc_min_deg, cfg.plant.arc_max_deg),
-            "boom slew angle, deg, 0 on the pile axis (range: the mechanical stops)",
+            "boom slew angle, 0 on the pile axis",
+            "plant.arc_min_deg .. plant.arc_max_deg",
         ),
         d(
             "encoder",
-            "speed_deg_s",
+            "speed",
             "SlewSpeed",
             "encoder",
             lambda r: r.speed_deg_s,
             DEG_S,
             (speed_lo * deg_per_count, speed_hi * deg_per_count),
-            "slew speed, deg/s, signed",
+            "slew speed, signed",
+            "DBC ENCODER_TPDO1.Speed",
         ),
         e(
             "encoder",
@@ -412,23 +497,25 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         # -- load cell
         d(
             "loadcell",
-            "mass_flow_t_h",
+            "mass_flow",
             "MassFlow",
             "loadcell",
             lambda r: r.mass_flow_t_h,
             T_H,
             flow,
-            "reclaiming rate measured at the belt scale, t/h",
+            "reclaiming rate measured at the belt scale",
+            "DBC LOADCELL_TPDO1.MassFlow",
         ),
         d(
             "loadcell",
-            "belt_load_kg_m",
+            "belt_load",
             "BeltLoad",
             "loadcell",
             lambda r: r.belt_load_kg_m,
             KG_M,
             belt,
-            "belt load at the scale, kg/m",
+            "belt load at the scale",
+            "DBC LOADCELL_TPDO1.BeltLoad",
         ),
         b(
             "loadcell",
@@ -466,13 +553,14 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         # -- valve amplifier
         d(
             "valve",
-            "actual_current_ma",
+            "actual_current",
             "ActualCurrent",
             "valve",
             lambda r: r.current_ma,
             MA,
             valve_i,
-            "measured valve coil current, mA",
+            "measured valve coil current",
+            "DBC VALVE_TPDO1.ActualCurrent",
         ),
         b("valve", "ready", "Ready", "valve", lambda r: r.ready, "amplifier ready"),
         b(
@@ -486,13 +574,14 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         b("valve", "fault", "Fault", "valve", lambda r: r.fault, "amplifier fault latched"),
         d(
             "valve",
-            "current_setpoint_ma",
+            "current_setpoint",
             "CurrentSetpoint",
             "valve_command",
             lambda r: r.current_ma,
             MA,
             cmd_i,
-            "current set-point in the gateway's last valve command, mA",
+            "current set-point in the gateway's last valve command",
+            "DBC VALVE_RPDO1.CurrentSetpoint",
         ),
         b(
             "valve",
@@ -523,23 +612,25 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         ),
         d(
             "plc",
-            "rate_setpoint_t_h",
+            "rate_setpoint",
             "RateSetpoint",
             "plc",
             lambda r: r.setpoint_t_h,
             T_H,
             plc_sp,
-            "reclaim-rate set-point the PLC requests, t/h",
+            "reclaim-rate set-point the PLC requests",
+            "DBC PLC_COMMAND.RateSetpoint",
         ),
         d(
             "plc",
-            "manual_current_ma",
+            "manual_current",
             "ManualCurrent",
             "plc",
             lambda r: r.manual_current_ma,
             MA,
             plc_i,
-            "valve current the PLC requests in MANUAL, mA",
+            "valve current the PLC requests in MANUAL",
+            "DBC PLC_COMMAND.ManualCurrent",
         ),
         b(
             "plc",

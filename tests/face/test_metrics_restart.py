@@ -102,7 +102,7 @@ def test_metrics_move_and_the_face_survives_silence_and_a_gateway_restart(
                 await wait_for(lambda: _eq(status, ua.StatusCodes.BadNoCommunication), 3.0)
                 silent = scrape(port)
                 assert "reclaimer_gateway_state" not in silent
-                assert "reclaimer_gateway_setpoint_t_h" not in silent
+                assert "reclaimer_gateway_setpoint_tonnes_per_hour" not in silent
                 assert one(silent, "reclaimer_face_source_up", source="gateway_status") == 0.0
                 assert one(silent, ticks) == one(second, ticks) or one(silent, ticks) > 0
                 # The gateway restarts (a new process: its counters start again at 0).
