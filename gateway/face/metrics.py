@@ -119,12 +119,16 @@ class FaceCollector(Collector):
         if view.histogram is not None and view.histogram_count is not None:
             buckets = [(_le(bound_ms), float(n)) for bound_ms, n in view.histogram]
             buckets.append(("+Inf", float(view.histogram_count)))
+            name = f"{PREFIX}_gateway_loop_lateness_seconds"
             h = HistogramMetricFamily(
-                f"{PREFIX}_gateway_loop_lateness_seconds",
-                "loop wake-up lateness since the gateway started, in seconds (from GATEWAY_DIAG; "
-                "no sum is carried on the bus)",
+                name,
+                "loop wake-up lateness since the gateway started, in seconds (from GATEWAY_DIAG "
+                "page 1; _count is every tick; no _sum: the bus carries no sum)",
             )
+            # prometheus_client writes _count only with a _sum; the count is on the bus (the
+            # +Inf bucket, LatenessCount), so it is added here.
             h.add_metric([], buckets, sum_value=None)
+            h.add_sample(f"{name}_count", {}, float(view.histogram_count))
             yield h
 
         frames = CounterMetricFamily(

@@ -124,3 +124,22 @@ def test_values_are_converted_and_help_states_the_unit(codecs: Codecs) -> None:
     # No name anywhere in the scrape carries a non-base unit.
     for name in m:
         assert not NON_BASE.search(name), name
+
+
+def test_the_lateness_histogram_has_its_count(codecs: Codecs) -> None:
+    """Buckets cumulative, and ``_count`` = the +Inf bucket = LatenessCount, unwrapped past
+    the bus's modulus (4096) like the buckets."""
+    now = [10.0]
+    state = FaceState(CFG, codecs, clock=lambda: now[0])
+    for second in range(101):  # one page-1 frame a second, 50 ticks each (50 Hz)
+        n = 50 * second
+        buckets = (n // 2, n - 10, n - 2, n - 1) if n else (0, 0, 0, 0)
+        state.ingest(codecs.gateway_diag.encode(DiagHistogram(0.0, buckets, n)))
+        now[0] += 1.0
+    _, text, samples = _scrape(state, codecs)["reclaimer_gateway_loop_lateness_seconds"]
+    name = "reclaimer_gateway_loop_lateness_seconds"
+    assert samples[f"{name}_count"] == 5000.0  # past 4096: unwrapped
+    assert samples[f"{name}_bucket,le=+Inf"] == 5000.0
+    assert samples[f"{name}_bucket,le=0.005"] == 4999.0
+    assert samples[f"{name}_bucket,le=0.0001"] == 2500.0
+    assert "in seconds" in text
