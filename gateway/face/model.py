@@ -204,6 +204,7 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
     speed_lo, speed_hi = _signal_range(codecs, "ENCODER_TPDO1", "Speed")
     flow = _signal_range(codecs, "LOADCELL_TPDO1", "MassFlow")
     belt = _signal_range(codecs, "LOADCELL_TPDO1", "BeltLoad")
+    belt_v = _signal_range(codecs, "LOADCELL_TPDO1", "BeltSpeed")
     valve_i = _signal_range(codecs, "VALVE_TPDO1", "ActualCurrent")
     cmd_i = _signal_range(codecs, "VALVE_RPDO1", "CurrentSetpoint")
     plc_sp = _signal_range(codecs, "PLC_COMMAND", "RateSetpoint")
@@ -517,6 +518,25 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "belt load at the scale",
             "DBC LOADCELL_TPDO1.BeltLoad",
         ),
+        d(
+            "loadcell",
+            "belt_speed",
+            "BeltSpeed",
+            "loadcell",
+            lambda r: r.belt_speed_m_s,
+            M_S,
+            belt_v,
+            "belt speed at the scale, as the belt-scale integrator measures it",
+            "DBC LOADCELL_TPDO1.BeltSpeed",
+        ),
+        b(
+            "loadcell",
+            "speed_fault",
+            "SpeedFault",
+            "loadcell",
+            lambda r: r.speed_fault,
+            "the belt-scale integrator flags its speed sensor as failed (belt speed not valid)",
+        ),
         b(
             "loadcell",
             "overload",
@@ -664,7 +684,7 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
 DEVICES: dict[str, str] = {
     "gateway": "the reclaimer gateway (rate controller): status and diagnostics",
     "encoder": "slew absolute encoder",
-    "loadcell": "belt-scale load-cell transmitter",
+    "loadcell": "belt-scale transmitter: load cell and belt-speed integrator",
     "valve": "servo-valve current amplifier",
     "plc": "PLC / operator panel",
 }

@@ -108,6 +108,9 @@ def test_values_are_converted_and_help_states_the_unit(codecs: Codecs) -> None:
     assert value("reclaimer_gateway_measured_rate_tonnes_per_hour") == pytest.approx(1990.5)
     assert value("reclaimer_loadcell_mass_flow_tonnes_per_hour") == pytest.approx(1800.0)
     assert value("reclaimer_loadcell_belt_load_kilograms_per_meter") == pytest.approx(125.0)
+    assert value("reclaimer_loadcell_belt_speed_meters_per_second") == pytest.approx(4.0)
+    assert value("reclaimer_loadcell_speed_fault") == 0.0
+    assert "in meters per second" in m["reclaimer_loadcell_belt_speed_meters_per_second"][1]
     angle = value("reclaimer_encoder_angle_degrees")
     assert angle == pytest.approx(12.5, abs=360.0 / CFG.plant.encoder_counts_per_turn)
     speed = value("reclaimer_encoder_speed_degrees_per_second")
