@@ -20,7 +20,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum, IntEnum
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 
@@ -46,6 +46,7 @@ from gateway import can_errors
 from gateway.busload import LoadCounter, LoadTotals
 from gateway.can_errors import CanErrorCounts
 from gateway.config import GatewayConfig
+from gateway.control.smith import BELT_SPEED_MAX_FACTOR
 from gateway.errors import DriverError
 from gateway.safety import State, TripCode
 
@@ -198,23 +199,105 @@ def _signal_range(codecs: Codecs, message: str, signal: str) -> tuple[float, flo
     return float(sig.minimum), float(sig.maximum)
 
 
+class EuRange(NamedTuple):
+    """An OPC UA EURange: the range of a value in normal operation, in the value's unit."""
+
+    lo: float
+    hi: float
+    source: str
+    """Where it comes from (config keys, or the DBC signal)."""
+
+
+def eu_ranges(cfg: GatewayConfig, codecs: Codecs) -> dict[str, EuRange]:
+    """The physical EURange of every ranged value (``"<device>.<BrowseName>"`` -> range).
+
+    OPC UA Part 8 defines EURange as the range a value takes in normal operation (a client
+    scales its bar graph by it); a value may leave it, and then something is wrong. So the
+    ranges are the plant's and the configuration's limits, not the DBC signals' raw ranges
+    (``ENCODER_TPDO1.Speed`` spans +-23040 deg/s where the overspeed trip is 1.5 deg/s):
+
+    * ``encoder.SlewAngle``: ``plant.arc_min_deg`` .. ``plant.arc_max_deg``, deg - the hard
+      mechanical stops.
+    * ``encoder.SlewSpeed``: -``safety.overspeed_deg_s`` .. +``safety.overspeed_deg_s``, deg/s -
+      faster trips OVERSPEED.
+    * ``loadcell.MassFlow``, ``gateway.MeasuredRate``, ``gateway.PredictedRate``:
+      ``safety.loadcell_min_t_h`` .. ``safety.loadcell_max_t_h``, t/h - outside, the measured
+      rate is out of range.
+    * ``gateway.Setpoint``, ``plc.RateSetpoint``: 0 .. ``safety.loadcell_max_t_h``, t/h - the
+      gateway clamps a higher PLC set-point to it (alarm SETPOINT_CLAMPED).
+    * ``loadcell.BeltLoad``: 0 .. ``safety.loadcell_max_t_h`` / (3.6 x
+      ``plant.belt_speed_min_m_s``), kg/m - the load that carries the highest in-range rate on
+      the slowest plausible belt (rate in t/h = 3.6 x load in kg/m x speed in m/s).
+    * ``loadcell.BeltSpeed``: 0 .. 4 x ``plant.belt_speed_m_s``, m/s - faster is implausible
+      (:data:`gateway.control.smith.BELT_SPEED_MAX_FACTOR`); with ``plant.belt_speed_m_s`` 0
+      (the belt speed unused) the DBC signal's range.
+    * ``gateway.CommandedCurrent``, ``valve.ActualCurrent``, ``valve.CurrentSetpoint``,
+      ``plc.ManualCurrent``: -``controller.current_limit_ma`` .. +``controller.current_limit_ma``,
+      mA - the valve command's magnitude limit (a manual request beyond it is clamped).
+    * ``gateway.LoopLatenessP50``, ``gateway.LoopLatenessP99``: 0 .. one loop period
+      (1000 / ``loop.rate_hz``), ms - a wake-up later than that misses a tick.
+    * ``gateway.LoopOverrunsLastSecond``, ``gateway.LoopTicksLastSecond``: 0 .. the ticks in one
+      diagnostic window (``loop.rate_hz`` x GATEWAY_DIAG's cycle time, 1 s).
+
+    Raises:
+        DriverError: a DBC signal the fallback needs has no range.
+    """
+    s, p, c = cfg.safety, cfg.plant, cfg.controller
+    i_max = c.current_limit_ma
+    current = EuRange(-i_max, i_max, "-controller.current_limit_ma .. controller.current_limit_ma")
+    rate = EuRange(
+        s.loadcell_min_t_h, s.loadcell_max_t_h, "safety.loadcell_min_t_h .. safety.loadcell_max_t_h"
+    )
+    setpoint = EuRange(0.0, s.loadcell_max_t_h, "0 .. safety.loadcell_max_t_h")
+    if p.belt_speed_m_s > 0.0:
+        belt_v = EuRange(
+            0.0, BELT_SPEED_MAX_FACTOR * p.belt_speed_m_s, "0 .. 4 x plant.belt_speed_m_s"
+        )
+    else:
+        lo, hi = _signal_range(codecs, "LOADCELL_TPDO1", "BeltSpeed")
+        belt_v = EuRange(lo, hi, "DBC LOADCELL_TPDO1.BeltSpeed (plant.belt_speed_m_s is 0)")
+    period_ms = 1000.0 / cfg.loop.rate_hz
+    lateness = EuRange(0.0, period_ms, "0 .. one loop period (1 / loop.rate_hz)")
+    window_s = (codecs.db.get_message_by_name("GATEWAY_DIAG").cycle_time or 1000) / 1000.0
+    ticks = EuRange(
+        0.0,
+        float(math.ceil(cfg.loop.rate_hz * window_s)),
+        "0 .. loop.rate_hz x the GATEWAY_DIAG cycle time",
+    )
+    return {
+        "encoder.SlewAngle": EuRange(
+            p.arc_min_deg, p.arc_max_deg, "plant.arc_min_deg .. plant.arc_max_deg"
+        ),
+        "encoder.SlewSpeed": EuRange(
+            -s.overspeed_deg_s,
+            s.overspeed_deg_s,
+            "-safety.overspeed_deg_s .. safety.overspeed_deg_s",
+        ),
+        "loadcell.MassFlow": rate,
+        "gateway.MeasuredRate": rate,
+        "gateway.PredictedRate": rate,
+        "gateway.Setpoint": setpoint,
+        "plc.RateSetpoint": setpoint,
+        "loadcell.BeltLoad": EuRange(
+            0.0,
+            s.loadcell_max_t_h / (3.6 * p.belt_speed_min_m_s),
+            "0 .. safety.loadcell_max_t_h / (3.6 x plant.belt_speed_min_m_s)",
+        ),
+        "loadcell.BeltSpeed": belt_v,
+        "gateway.CommandedCurrent": current,
+        "valve.ActualCurrent": current,
+        "valve.CurrentSetpoint": current,
+        "plc.ManualCurrent": current,
+        "gateway.LoopLatenessP50": lateness,
+        "gateway.LoopLatenessP99": lateness,
+        "gateway.LoopOverrunsLastSecond": ticks,
+        "gateway.LoopTicksLastSecond": ticks,
+    }
+
+
 def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
-    """Every value the face serves; ranges come from the DBC and the config."""
-    deg_per_count = 360.0 / cfg.plant.encoder_counts_per_turn
-    speed_lo, speed_hi = _signal_range(codecs, "ENCODER_TPDO1", "Speed")
-    flow = _signal_range(codecs, "LOADCELL_TPDO1", "MassFlow")
-    belt = _signal_range(codecs, "LOADCELL_TPDO1", "BeltLoad")
-    belt_v = _signal_range(codecs, "LOADCELL_TPDO1", "BeltSpeed")
-    valve_i = _signal_range(codecs, "VALVE_TPDO1", "ActualCurrent")
-    cmd_i = _signal_range(codecs, "VALVE_RPDO1", "CurrentSetpoint")
-    plc_sp = _signal_range(codecs, "PLC_COMMAND", "RateSetpoint")
-    plc_i = _signal_range(codecs, "PLC_COMMAND", "ManualCurrent")
-    gw_sp = _signal_range(codecs, "GATEWAY_STATUS", "Setpoint")
-    gw_q = _signal_range(codecs, "GATEWAY_STATUS", "MeasuredRate")
-    gw_i = _signal_range(codecs, "GATEWAY_STATUS2", "CommandedCurrent")
-    p_late = _signal_range(codecs, "GATEWAY_DIAG", "LatenessP99")
-    w_over = _signal_range(codecs, "GATEWAY_DIAG", "WindowOverruns")
-    w_ticks = _signal_range(codecs, "GATEWAY_DIAG", "WindowTicks")
+    """Every value the face serves; EURanges from :func:`eu_ranges`."""
+    rng = eu_ranges(cfg, codecs)
 
     def d(
         device: str,
@@ -223,13 +306,21 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         source: str,
         get: Callable[[Any], Any],
         unit: Unit,
-        rng: tuple[float, float],
+        rng: EuRange,
         text: str,
-        range_from: str,
     ) -> VarSpec:
-        lo, hi = rng
         return VarSpec(
-            device, key, browse, source, get, Kind.DOUBLE, text, unit, lo, hi, range_from=range_from
+            device,
+            key,
+            browse,
+            source,
+            get,
+            Kind.DOUBLE,
+            text,
+            unit,
+            rng.lo,
+            rng.hi,
+            range_from=rng.source,
         )
 
     def b(
@@ -255,12 +346,11 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         source: str,
         get: Callable[[Any], Any],
         text: str,
-        rng: tuple[float, float] | None = None,
+        rng: EuRange | None = None,
         counter: bool = False,
         unit: Unit = ONE,
-        range_from: str = "",
     ) -> VarSpec:
-        lo, hi = rng if rng is not None else (None, None)
+        lo, hi = (rng.lo, rng.hi) if rng is not None else (None, None)
         return VarSpec(
             device,
             key,
@@ -273,7 +363,7 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             lo,
             hi,
             counter=counter,
-            range_from=range_from,
+            range_from="" if rng is None else rng.source,
         )
 
     specs = [
@@ -303,9 +393,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "gateway_status",
             lambda r: r.setpoint_t_h,
             T_H,
-            gw_sp,
+            rng["gateway.Setpoint"],
             "active (ramped) reclaim-rate set-point",
-            "DBC GATEWAY_STATUS.Setpoint",
         ),
         d(
             "gateway",
@@ -314,9 +403,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "gateway_status",
             lambda r: r.measured_t_h,
             T_H,
-            gw_q,
+            rng["gateway.MeasuredRate"],
             "measured (delayed) reclaiming rate",
-            "DBC GATEWAY_STATUS.MeasuredRate",
         ),
         d(
             "gateway",
@@ -325,9 +413,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "gateway_status",
             lambda r: r.predicted_t_h,
             T_H,
-            gw_q,
+            rng["gateway.PredictedRate"],
             "Smith-predictor undelayed predicted rate",
-            "DBC GATEWAY_STATUS.PredictedRate",
         ),
         d(
             "gateway",
@@ -336,9 +423,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "gateway_status2",
             lambda r: r.commanded_current_ma,
             MA,
-            gw_i,
+            rng["gateway.CommandedCurrent"],
             "valve current commanded",
-            "DBC GATEWAY_STATUS2.CommandedCurrent",
         ),
         u(
             "gateway",
@@ -377,9 +463,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "diag_timing",
             lambda r: r.lateness_p50_ms,
             MS,
-            p_late,
+            rng["gateway.LoopLatenessP50"],
             "median loop wake-up lateness over the last second",
-            "DBC GATEWAY_DIAG.LatenessP50",
         ),
         d(
             "gateway",
@@ -388,9 +473,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "diag_timing",
             lambda r: r.lateness_p99_ms,
             MS,
-            p_late,
+            rng["gateway.LoopLatenessP99"],
             "99th-percentile loop wake-up lateness over the last second",
-            "DBC GATEWAY_DIAG.LatenessP99",
         ),
         u(
             "gateway",
@@ -399,7 +483,7 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "diag_timing",
             lambda r: r.window_overruns,
             "loop overruns in the last second",
-            w_over,
+            rng["gateway.LoopOverrunsLastSecond"],
         ),
         u(
             "gateway",
@@ -408,7 +492,7 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "diag_timing",
             lambda r: r.window_ticks,
             "loop ticks in the last second",
-            w_ticks,
+            rng["gateway.LoopTicksLastSecond"],
         ),
         u(
             "gateway",
@@ -471,9 +555,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "encoder",
             lambda r: r.angle_deg,
             DEG,
-            (cfg.plant.arc_min_deg, cfg.plant.arc_max_deg),
+            rng["encoder.SlewAngle"],
             "boom slew angle, 0 on the pile axis",
-            "plant.arc_min_deg .. plant.arc_max_deg",
         ),
         d(
             "encoder",
@@ -482,9 +565,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "encoder",
             lambda r: r.speed_deg_s,
             DEG_S,
-            (speed_lo * deg_per_count, speed_hi * deg_per_count),
+            rng["encoder.SlewSpeed"],
             "slew speed, signed",
-            "DBC ENCODER_TPDO1.Speed",
         ),
         e(
             "encoder",
@@ -503,9 +585,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "loadcell",
             lambda r: r.mass_flow_t_h,
             T_H,
-            flow,
+            rng["loadcell.MassFlow"],
             "reclaiming rate measured at the belt scale",
-            "DBC LOADCELL_TPDO1.MassFlow",
         ),
         d(
             "loadcell",
@@ -514,9 +595,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "loadcell",
             lambda r: r.belt_load_kg_m,
             KG_M,
-            belt,
+            rng["loadcell.BeltLoad"],
             "belt load at the scale",
-            "DBC LOADCELL_TPDO1.BeltLoad",
         ),
         d(
             "loadcell",
@@ -525,9 +605,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "loadcell",
             lambda r: r.belt_speed_m_s,
             M_S,
-            belt_v,
+            rng["loadcell.BeltSpeed"],
             "belt speed at the scale, as the belt-scale integrator measures it",
-            "DBC LOADCELL_TPDO1.BeltSpeed",
         ),
         b(
             "loadcell",
@@ -578,9 +657,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "valve",
             lambda r: r.current_ma,
             MA,
-            valve_i,
+            rng["valve.ActualCurrent"],
             "measured valve coil current",
-            "DBC VALVE_TPDO1.ActualCurrent",
         ),
         b("valve", "ready", "Ready", "valve", lambda r: r.ready, "amplifier ready"),
         b(
@@ -599,9 +677,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "valve_command",
             lambda r: r.current_ma,
             MA,
-            cmd_i,
+            rng["valve.CurrentSetpoint"],
             "current set-point in the gateway's last valve command",
-            "DBC VALVE_RPDO1.CurrentSetpoint",
         ),
         b(
             "valve",
@@ -637,9 +714,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "plc",
             lambda r: r.setpoint_t_h,
             T_H,
-            plc_sp,
+            rng["plc.RateSetpoint"],
             "reclaim-rate set-point the PLC requests",
-            "DBC PLC_COMMAND.RateSetpoint",
         ),
         d(
             "plc",
@@ -648,9 +724,8 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "plc",
             lambda r: r.manual_current_ma,
             MA,
-            plc_i,
+            rng["plc.ManualCurrent"],
             "valve current the PLC requests in MANUAL",
-            "DBC PLC_COMMAND.ManualCurrent",
         ),
         b(
             "plc",

@@ -189,7 +189,9 @@ async def _browse_and_read(client: Client, cfg: SimGatewayConfig) -> None:
             eu = await props["EngineeringUnits"].read_value()
             assert rng.Low < rng.High and eu.UnitId > 0 and eu.DisplayName.Text, key
             value = dv.Value.Value
-            if isinstance(value, float):
+            # EURange is the physical range of normal operation (gateway.face.model.eu_ranges);
+            # the loop's lateness on a loaded test machine may exceed its range (one period).
+            if isinstance(value, float) and not key.startswith("Gateway.LoopLateness"):
                 assert rng.Low - 1e-6 <= value <= rng.High + 1e-6, (key, value)
     state = variables["Gateway.State"]
     dtype = await state.read_data_type()
