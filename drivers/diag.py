@@ -6,7 +6,9 @@ One DBC message multiplexed by ``Page``:
 * page 1, :class:`DiagHistogram`: cumulative lateness histogram (ticks per bucket, modulo 4096),
   bucket upper bounds :data:`LATENESS_BUCKETS_MS`;
 * page 2, :class:`DiagCounters`: receive and recorder drops, trips and alarm events (modular
-  counters since start) and the degraded flags.
+  counters since start) and the degraded flags;
+* page 3, :class:`DiagLatenessSum`: the sum of every tick's lateness since start (us, modulo
+  2^32): the histogram's sum, so a reader can serve a complete histogram (mean = sum / count).
 
 Modular counters wrap (see the DBC comments); a reader unwraps them. Windowed values saturate.
 Like every codec: pure, no I/O, no clocks; decoding never raises.
@@ -31,6 +33,9 @@ LATENESS_BUCKETS_MS: tuple[float, ...] = (0.1, 0.5, 1.0, 5.0)
 HISTOGRAM_MODULUS = 1 << 12
 """Page-1 counters count modulo this."""
 
+LATENESS_SUM_MODULUS = 1 << 32
+"""Page 3's lateness sum counts modulo this (in us)."""
+
 RX_DROPS_MODULUS = 1 << 16
 RECORDER_DROPS_MODULUS = 1 << 16
 TRIPS_MODULUS = 1 << 8
@@ -48,6 +53,7 @@ class DiagPage(IntEnum):
     TIMING = 0
     HISTOGRAM = 1
     COUNTERS = 2
+    LATENESS_SUM = 3
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,11 +114,25 @@ class DiagCounters:
     receive_failed: bool
 
 
-Diag = DiagTiming | DiagHistogram | DiagCounters
+@dataclass(frozen=True, slots=True)
+class DiagLatenessSum:
+    """Page 3: the lateness histogram's sum since the gateway started, modulo 2^32.
+
+    Attributes:
+        timestamp_s: frame timestamp, in s.
+        sum_us: every tick's wake-up lateness added up (a tick woken early counts 0), in us,
+            modulo :data:`LATENESS_SUM_MODULUS`.
+    """
+
+    timestamp_s: float
+    sum_us: int
+
+
+Diag = DiagTiming | DiagHistogram | DiagCounters | DiagLatenessSum
 
 
 class GatewayDiagCodec:
-    """Pure codec of GATEWAY_DIAG (all three pages)."""
+    """Pure codec of GATEWAY_DIAG (all four pages)."""
 
     def __init__(self, db: cantools.database.can.Database, node_id: int) -> None:
         self._frame = FrameCodec(db, MESSAGE, node_id)
@@ -130,6 +150,7 @@ class GatewayDiagCodec:
             "AlarmEvents",
             "RecorderDegraded",
             "ReceiveFailed",
+            "LatenessSum",
         )
         self.frame_id = self._frame.frame_id
         self._message = self._frame.message
@@ -170,6 +191,8 @@ class GatewayDiagCodec:
                     tuple(int(v[s]) for s in _BUCKET_SIGNALS),
                     int(v["LatenessCount"]),
                 )
+            if page == DiagPage.LATENESS_SUM:
+                return DiagLatenessSum(ts, int(v["LatenessSum"]))
             return DiagCounters(
                 ts,
                 int(v["RxDrops"]),
@@ -203,6 +226,13 @@ class GatewayDiagCodec:
             for name, n in zip(_BUCKET_SIGNALS, diag.buckets, strict=True):
                 values[name] = n % HISTOGRAM_MODULUS
             values["LatenessCount"] = diag.count % HISTOGRAM_MODULUS
+        elif isinstance(diag, DiagLatenessSum):
+            if diag.sum_us < 0:
+                raise DriverError(f"{self._name}: negative lateness sum {diag.sum_us}")
+            values = {
+                "Page": int(DiagPage.LATENESS_SUM),
+                "LatenessSum": diag.sum_us % LATENESS_SUM_MODULUS,
+            }
         else:
             values = {
                 "Page": int(DiagPage.COUNTERS),

@@ -81,6 +81,8 @@ log = logging.getLogger(__name__)
 STATUS_RATE_HZ = 10.0
 HEARTBEAT_RATE_HZ = 5.0
 DIAG_RATE_HZ = 1.0
+DIAG_PAGES = 4
+"""GATEWAY_DIAG's pages (timing, histogram, counters, lateness sum), one per tick."""
 
 ALARM_RECORDING_DEGRADED = Alarm.RECORDING_DEGRADED
 ALARM_RECORDER_OVERFLOW = Alarm.RECORDER_OVERFLOW
@@ -289,8 +291,8 @@ class Gateway:
         rate = cfg.loop.rate_hz
         self._status_every = max(1, round(rate / STATUS_RATE_HZ))
         self._heartbeat_every = max(1, round(rate / HEARTBEAT_RATE_HZ))
-        # GATEWAY_DIAG: three pages on three consecutive ticks, once a second.
-        self._diag_every = max(3, round(rate / DIAG_RATE_HZ))
+        # GATEWAY_DIAG: four pages on four consecutive ticks, once a second.
+        self._diag_every = max(DIAG_PAGES, round(rate / DIAG_RATE_HZ))
         self.diag = DiagAccumulator()
         self._current_limit = cfg.controller.current_limit_ma
         self.snapshot = Snapshot(now_s=self._now_s())
@@ -497,7 +499,7 @@ class Gateway:
                 )
             )
         page = tick.index % self._diag_every
-        if page < 3:
+        if page < DIAG_PAGES:
             self._send_diag(page)
 
     # -- helpers ----------------------------------------------------------------------------
@@ -616,12 +618,14 @@ class Gateway:
         )
 
     def _send_diag(self, page: int) -> None:
-        """One page of GATEWAY_DIAG (0 timing, 1 histogram, 2 counters)."""
+        """One page of GATEWAY_DIAG (0 timing, 1 histogram, 2 counters, 3 lateness sum)."""
         now = self.snapshot.now_s
         if page == 0:
             diag = self.codecs.gateway_diag.encode(self.diag.timing(now))
         elif page == 1:
             diag = self.codecs.gateway_diag.encode(self.diag.histogram(now))
+        elif page == 3:
+            diag = self.codecs.gateway_diag.encode(self.diag.lateness_sum(now))
         else:
             rec = self.recorder
             health = self.snapshot.health

@@ -1,15 +1,15 @@
 """What the gateway's diagnostic frame carries, accumulated at a cost the loop does not notice.
 
-Per tick :meth:`DiagAccumulator.tick` appends one integer to a list and bumps at most
-``len(LATENESS_BUCKETS_MS) + 1`` counters (well under a microsecond). Once a window (about a
-second) :meth:`DiagAccumulator.timing` sorts that window's latenesses (50 integers at 50 Hz) for
-p50/p99 and starts a new window. The daemon spreads the three pages of GATEWAY_DIAG over three
-consecutive ticks so no tick pays for more than one encode.
+Per tick :meth:`DiagAccumulator.tick` appends one integer to a list, adds it to the lateness
+sum and bumps at most ``len(LATENESS_BUCKETS_MS) + 1`` counters (well under a microsecond). Once
+a window (about a second) :meth:`DiagAccumulator.timing` sorts that window's latenesses (50
+integers at 50 Hz) for p50/p99 and starts a new window. The daemon spreads the four pages of
+GATEWAY_DIAG over four consecutive ticks so no tick pays for more than one encode.
 """
 
 from __future__ import annotations
 
-from drivers.diag import LATENESS_BUCKETS_MS, DiagHistogram, DiagTiming
+from drivers.diag import LATENESS_BUCKETS_MS, DiagHistogram, DiagLatenessSum, DiagTiming
 
 _NS_PER_MS = 1_000_000
 
@@ -33,6 +33,7 @@ class DiagAccumulator:
         self._window_overruns = 0
         self._le = [0] * len(self._bounds_ns)
         self._count = 0
+        self._sum_ns = 0
 
     def tick(self, lateness_ns: int, overrun: bool) -> None:
         """Fold in one tick: its wake-up lateness (ns) and whether it overran."""
@@ -40,6 +41,8 @@ class DiagAccumulator:
         if overrun:
             self._window_overruns += 1
         self._count += 1
+        if lateness_ns > 0:  # a tick woken early is not late
+            self._sum_ns += lateness_ns
         le = self._le
         for i, bound in enumerate(self._bounds_ns):
             if lateness_ns <= bound:
@@ -63,3 +66,7 @@ class DiagAccumulator:
     def histogram(self, timestamp_s: float) -> DiagHistogram:
         """Page 1: the cumulative histogram since start (the codec wraps the counts)."""
         return DiagHistogram(timestamp_s, tuple(self._le), self._count)
+
+    def lateness_sum(self, timestamp_s: float) -> DiagLatenessSum:
+        """Page 3: the histogram's sum since start, in us (the codec wraps it)."""
+        return DiagLatenessSum(timestamp_s, self._sum_ns // 1000)

@@ -1,5 +1,5 @@
 """The loop diagnostics: percentiles and histogram against a brute-force reference, and the
-daemon sending all three GATEWAY_DIAG pages once a second with what it counted."""
+daemon sending all four GATEWAY_DIAG pages once a second with what it counted."""
 
 from __future__ import annotations
 
@@ -8,7 +8,13 @@ import random
 
 import can
 
-from drivers.diag import LATENESS_BUCKETS_MS, DiagCounters, DiagHistogram, DiagTiming
+from drivers.diag import (
+    LATENESS_BUCKETS_MS,
+    DiagCounters,
+    DiagHistogram,
+    DiagLatenessSum,
+    DiagTiming,
+)
 from drivers.plc import PlcMode
 from gateway.cosim import cosim
 from gateway.diagnostics import DiagAccumulator, nearest_rank
@@ -34,11 +40,15 @@ def test_percentiles_and_buckets_match_a_reference() -> None:
         assert t.window_ticks == len(lateness) and t.window_overruns == sum(overruns)
     h = acc.histogram(2.0)
     assert h.count == len(everything)
+    assert acc.lateness_sum(2.0).sum_us == sum(everything) // 1000 > 0
     assert h.buckets == tuple(
         sum(1 for v in everything if v <= bound * 1e6) for bound in LATENESS_BUCKETS_MS
     )
     empty = acc.timing(3.0)
     assert (empty.window_ticks, empty.lateness_p99_ms) == (0, 0.0)
+    acc.tick(-5_000, False)  # woken early: counted, never subtracted from the sum
+    assert acc.lateness_sum(4.0).sum_us == sum(everything) // 1000
+    assert acc.histogram(4.0).count == len(everything) + 1
     assert nearest_rank([5], 99.0) == 5 and nearest_rank([1, 2, 3, 4], 50.0) == 2
 
 
@@ -54,7 +64,12 @@ def test_daemon_sends_every_page_once_a_second() -> None:
             cs.clock.at(2.0, lambda: cs.panel.set_mode(PlcMode.AUTO))
             cs.clock.at(6.0, lambda: cs.panel.set_emergency_stop(True))
             cs.run_for(10.0)
-            pages: dict[type, list[object]] = {DiagTiming: [], DiagHistogram: [], DiagCounters: []}
+            pages: dict[type, list[object]] = {
+                DiagTiming: [],
+                DiagHistogram: [],
+                DiagCounters: [],
+                DiagLatenessSum: [],
+            }
             while (msg := sniffer.recv(timeout=0.0)) is not None:
                 name, r = cs.gateway.codecs.decode(msg)
                 if name == "gateway_diag":
@@ -67,6 +82,8 @@ def test_daemon_sends_every_page_once_a_second() -> None:
     assert all(isinstance(t, DiagTiming) and t.window_ticks == cfg.loop.rate_hz for t in timing[1:])
     last = pages[DiagHistogram][-1]
     assert isinstance(last, DiagHistogram) and last.count == len(range(9 * 50 + 1)) % 4096
+    sums = [p.sum_us for p in pages[DiagLatenessSum] if isinstance(p, DiagLatenessSum)]
+    assert sums == sorted(sums)  # a total since start
     counters = pages[DiagCounters]
     assert isinstance(counters[0], DiagCounters) and counters[0].trips == 0
     final = counters[-1]

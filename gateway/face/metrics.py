@@ -10,7 +10,7 @@
   modular counters, so they only grow - Prometheus' ``rate()`` copes with the face restarting).
   Every HELP text states the unit of the number.
 * ``reclaimer_gateway_loop_lateness_seconds``: a histogram of the loop's wake-up lateness since
-  the gateway started (buckets from GATEWAY_DIAG page 1).
+  the gateway started (buckets and ``_count`` from GATEWAY_DIAG page 1, ``_sum`` from page 3).
 * ``reclaimer_face_source_age_seconds{source}``, ``reclaimer_face_source_up{source}``: how old
   each source's last frame is, and whether it is fresher than ``face.stale_after_s``.
   A value whose source is stale is **absent** from the scrape, not frozen at its last value.
@@ -122,13 +122,16 @@ class FaceCollector(Collector):
             name = f"{PREFIX}_gateway_loop_lateness_seconds"
             h = HistogramMetricFamily(
                 name,
-                "loop wake-up lateness since the gateway started, in seconds (from GATEWAY_DIAG "
-                "page 1; _count is every tick; no _sum: the bus carries no sum)",
+                "loop wake-up lateness since the gateway started, in seconds (GATEWAY_DIAG: "
+                "buckets and _count from page 1, _sum from page 3)",
             )
-            # prometheus_client writes _count only with a _sum; the count is on the bus (the
-            # +Inf bucket, LatenessCount), so it is added here.
-            h.add_metric([], buckets, sum_value=None)
-            h.add_sample(f"{name}_count", {}, float(view.histogram_count))
+            if view.histogram_sum_us is not None:
+                h.add_metric([], buckets, sum_value=view.histogram_sum_us / 1e6)
+            else:
+                # A gateway without page 3 (or none heard yet): no sum to give. prometheus_client
+                # writes _count only with a _sum; the count is on the bus (the +Inf bucket).
+                h.add_metric([], buckets, sum_value=None)
+                h.add_sample(f"{name}_count", {}, float(view.histogram_count))
             yield h
 
         frames = CounterMetricFamily(

@@ -30,11 +30,13 @@ from drivers.diag import (
     ALARMS_MODULUS,
     HISTOGRAM_MODULUS,
     LATENESS_BUCKETS_MS,
+    LATENESS_SUM_MODULUS,
     RECORDER_DROPS_MODULUS,
     RX_DROPS_MODULUS,
     TRIPS_MODULUS,
     DiagCounters,
     DiagHistogram,
+    DiagLatenessSum,
     DiagTiming,
 )
 from drivers.encoder import EncoderReading
@@ -54,6 +56,11 @@ HEARTBEAT_SOURCES = ("gateway", "encoder", "loadcell", "valve", "plc")
 """Nodes whose heartbeat the face shows."""
 
 STATUS2_MODULUS = 1 << 16
+
+LATENESS_SUM_MAX_US_PER_S = 1.5e6
+"""Fastest plausible growth of the lateness sum, us per s: a tick is late by at most about a
+period (the loop skips missed deadlines), so the sum grows by at most about 1 s a second; a
+larger step means the gateway restarted."""
 
 
 class Quality(Enum):
@@ -849,6 +856,8 @@ class View:
     """The error frames the face's own socket received (the same controller's reports)."""
     load: LoadTotals = field(default_factory=LoadTotals)
     """Bits of every frame the face received (it has no id filter: the whole bus)."""
+    histogram_sum_us: int | None = None
+    """The lateness histogram's sum since the gateway started, us (GATEWAY_DIAG page 3)."""
 
 
 @dataclass
@@ -888,8 +897,11 @@ class FaceState:
         }
         self._hist = [Unwrapper(HISTOGRAM_MODULUS, rate) for _ in LATENESS_BUCKETS_MS]
         self._hist_count = Unwrapper(HISTOGRAM_MODULUS, rate)
+        # The lateness sum (us) grows by at most about 1 s per s: the loop skips missed ticks.
+        self._hist_sum = Unwrapper(LATENESS_SUM_MODULUS, LATENESS_SUM_MAX_US_PER_S)
         self._hist_values: tuple[int, ...] | None = None
         self._hist_total: int | None = None
+        self._hist_sum_total: int | None = None
         self._gw: tuple[State, TripCode] | None = None
         self.limits = source_limits(self.cfg, self.codecs)
 
@@ -915,6 +927,7 @@ class FaceState:
                 DiagTiming: "diag_timing",
                 DiagHistogram: "diag_histogram",
                 DiagCounters: "diag_counters",
+                DiagLatenessSum: "diag_lateness_sum",
             }.get(type(reading), "diag_timing")
         with self._lock:
             self.frames += 1
@@ -947,6 +960,8 @@ class FaceState:
                 u.update(v, now) for u, v in zip(self._hist, r.buckets, strict=True)
             )
             self._hist_total = self._hist_count.update(r.count, now)
+        elif isinstance(r, DiagLatenessSum):
+            self._hist_sum_total = self._hist_sum.update(r.sum_us, now)
         elif isinstance(r, GatewayStatus):
             self._status_events(r, wall)
         del name
@@ -1022,6 +1037,7 @@ class FaceState:
                 self.invalid,
                 self.can_errors,
                 self.load.totals(now),
+                self._hist_sum_total,
             )
 
     def events_since(self, seen: int) -> tuple[int, list[FaceEvent]]:
@@ -1043,6 +1059,7 @@ SOURCE_MESSAGES: dict[str, str] = {
     "diag_timing": "GATEWAY_DIAG",
     "diag_histogram": "GATEWAY_DIAG",
     "diag_counters": "GATEWAY_DIAG",
+    "diag_lateness_sum": "GATEWAY_DIAG",
     **{f"heartbeat.{n}": f"{n.upper()}_HEARTBEAT" for n in HEARTBEAT_SOURCES},
 }
 """The DBC message behind each source."""
@@ -1083,6 +1100,7 @@ _READING_TYPES: dict[str, type] = {
     "diag_timing": DiagTiming,
     "diag_histogram": DiagHistogram,
     "diag_counters": DiagCounters,
+    "diag_lateness_sum": DiagLatenessSum,
     **{f"heartbeat.{n}": Heartbeat for n in HEARTBEAT_SOURCES},
 }
 """The reading type each source holds."""

@@ -1,5 +1,5 @@
-"""GATEWAY_DIAG: every page round-trips, counters wrap, windowed values saturate, bad frames
-decode to Invalid."""
+"""GATEWAY_DIAG: every page (timing, histogram, counters, lateness sum) round-trips, counters
+wrap, windowed values saturate, bad frames decode to Invalid."""
 
 from __future__ import annotations
 
@@ -11,8 +11,10 @@ from drivers.codecs import Codecs
 from drivers.common import Invalid
 from drivers.diag import (
     HISTOGRAM_MODULUS,
+    LATENESS_SUM_MODULUS,
     DiagCounters,
     DiagHistogram,
+    DiagLatenessSum,
     DiagTiming,
 )
 
@@ -68,6 +70,16 @@ def test_counters_round_trip(
     assert r == DiagCounters(
         3.0, rx % 65536, rec % 65536, trips % 256, alarms % 256, degraded, failed
     )
+
+
+@settings(max_examples=100, deadline=None)
+@given(sum_us=st.integers(0, 10**13))
+def test_lateness_sum_wraps(codecs: Codecs, sum_us: int) -> None:
+    msg = codecs.gateway_diag.encode(DiagLatenessSum(3.0, sum_us))
+    assert msg.arbitration_id == 0x381 and msg.dlc == 8 and msg.data[0] & 0x0F == 3
+    r = codecs.gateway_diag.decode(msg)
+    assert isinstance(r, DiagLatenessSum)
+    assert r.sum_us == sum_us % LATENESS_SUM_MODULUS and r.timestamp_s == 3.0
 
 
 def test_bad_frames_are_invalid(codecs: Codecs) -> None:

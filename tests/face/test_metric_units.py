@@ -11,7 +11,7 @@ from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.parser import text_string_to_metric_families
 
 from drivers.codecs import Codecs, build_codecs
-from drivers.diag import DiagCounters, DiagHistogram, DiagTiming
+from drivers.diag import DiagCounters, DiagHistogram, DiagLatenessSum, DiagTiming
 from drivers.encoder import EncoderReading
 from drivers.loadcell import LoadCellReading
 from drivers.plc import GatewayStatus, GatewayStatus2
@@ -146,3 +146,21 @@ def test_the_lateness_histogram_has_its_count(codecs: Codecs) -> None:
     assert samples[f"{name}_bucket,le=0.005"] == 4999.0
     assert samples[f"{name}_bucket,le=0.0001"] == 2500.0
     assert "in seconds" in text
+
+
+def test_the_lateness_histogram_has_its_sum(codecs: Codecs) -> None:
+    """``_sum`` from GATEWAY_DIAG page 3, in seconds, unwrapped past the bus's 2^32 us, and
+    still growing across a gateway restart (its sum starts again at 0)."""
+    now = [10.0]
+    state = FaceState(CFG, codecs, clock=lambda: now[0])
+    name = "reclaimer_gateway_loop_lateness_seconds"
+    state.ingest(codecs.gateway_diag.encode(DiagHistogram(0.0, (0, 0, 0, 0), 0)))
+    for second in range(5001):  # 1 s of lateness a second: past 2^32 us after 4295 s
+        state.ingest(codecs.gateway_diag.encode(DiagLatenessSum(0.0, second * 1_000_000)))
+        now[0] += 1.0
+    samples = _scrape(state, codecs)[name][2]
+    assert samples[f"{name}_sum"] == pytest.approx(5000.0)
+    assert samples[f"{name}_count"] == 0.0
+    state.ingest(codecs.gateway_diag.encode(DiagLatenessSum(0.0, 250_000)))  # restarted
+    samples = _scrape(state, codecs)[name][2]
+    assert samples[f"{name}_sum"] == pytest.approx(5000.25)
