@@ -92,7 +92,7 @@ groups:
       - alert: ReclaimerCanBusOff
         expr: >-
           reclaimer_bus_controller_state >= 3
-          or increase(reclaimer_bus_error_frames_total{class="bus_off"}[5m]) > 0
+          or sum without (class) (increase(reclaimer_bus_error_frames_total{class="bus_off"}[5m])) > 0
         for: 0s
         labels:
           severity: critical

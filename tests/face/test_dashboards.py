@@ -203,8 +203,14 @@ def test_grafana_provisioning_and_dashboard() -> None:
 
 
 @pytest.mark.skipif(shutil.which("promtool") is None, reason="promtool (Prometheus) not installed")
-def test_promtool_accepts_the_rules_and_the_config() -> None:
-    for args in (["check", "rules", str(RULES)], ["check", "config", "prometheus.yml"]):
+def test_promtool_accepts_the_rules_and_the_config_and_the_alerts_fire() -> None:
+    """promtool's own checks, and its unit tests of the alerts (reclaimer-alerts.test.yml:
+    each alert fires on its cause after its ``for``, none on a healthy gateway)."""
+    for args in (
+        ["check", "rules", str(RULES)],
+        ["check", "config", "prometheus.yml"],
+        ["test", "rules", "reclaimer-alerts.test.yml"],
+    ):
         out = subprocess.run(
             ["promtool", *args],
             cwd=PROMETHEUS,
