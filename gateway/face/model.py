@@ -20,7 +20,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import Enum, IntEnum
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 
@@ -30,11 +30,13 @@ from drivers.diag import (
     ALARMS_MODULUS,
     HISTOGRAM_MODULUS,
     LATENESS_BUCKETS_MS,
+    LATENESS_SUM_MODULUS,
     RECORDER_DROPS_MODULUS,
     RX_DROPS_MODULUS,
     TRIPS_MODULUS,
     DiagCounters,
     DiagHistogram,
+    DiagLatenessSum,
     DiagTiming,
 )
 from drivers.encoder import EncoderReading
@@ -46,6 +48,7 @@ from gateway import can_errors
 from gateway.busload import LoadCounter, LoadTotals
 from gateway.can_errors import CanErrorCounts
 from gateway.config import GatewayConfig
+from gateway.control.smith import BELT_SPEED_MAX_FACTOR
 from gateway.errors import DriverError
 from gateway.safety import State, TripCode
 
@@ -53,6 +56,11 @@ HEARTBEAT_SOURCES = ("gateway", "encoder", "loadcell", "valve", "plc")
 """Nodes whose heartbeat the face shows."""
 
 STATUS2_MODULUS = 1 << 16
+
+LATENESS_SUM_MAX_US_PER_S = 1.5e6
+"""Fastest plausible growth of the lateness sum, us per s: a tick is late by at most about a
+period (the loop skips missed deadlines), so the sum grows by at most about 1 s a second; a
+larger step means the gateway restarted."""
 
 
 class Quality(Enum):
@@ -74,11 +82,22 @@ class Kind(Enum):
 
 @dataclass(frozen=True)
 class Unit:
-    """An engineering unit: UNECE Rec 20 common code, display name and description."""
+    """An engineering unit: UNECE Rec 20 common code, display name and description, and how
+    Prometheus names it.
+
+    OPC UA serves the value in this unit (with EUInformation). Prometheus names the metric
+    after ``metric`` and serves ``value * metric_scale``: a base unit where the Prometheus
+    naming guide has one (seconds, amperes, meters), else this unit spelt out (tonnes per hour,
+    degrees), so the name always says the unit of the number.
+    """
 
     code: str
     display: str
     description: str
+    metric: str = ""
+    """Prometheus unit suffix, plural, snake case ("" for a plain count)."""
+    metric_scale: float = 1.0
+    """The value in the Prometheus unit per 1 of this unit (mA -> A: 1e-3)."""
 
     @property
     def unit_id(self) -> int:
@@ -88,14 +107,23 @@ class Unit:
             uid = (uid << 8) | ord(ch)
         return uid
 
+    @property
+    def metric_words(self) -> str:
+        """The Prometheus unit in words ("tonnes per hour"), "" for a plain count."""
+        return self.metric.replace("_", " ")
 
-DEG = Unit("DD", "°", "degree (angle)")
-DEG_S = Unit("E96", "°/s", "degree per second")
-T_H = Unit("E18", "t/h", "tonne per hour")
-KG_M = Unit("KL", "kg/m", "kilogram per metre")
-MA = Unit("4K", "mA", "milliampere")
-MS = Unit("C26", "ms", "millisecond")
+
+DEG = Unit("DD", "°", "degree (angle)", "degrees")
+DEG_S = Unit("E96", "°/s", "degree per second", "degrees_per_second")
+T_H = Unit("E18", "t/h", "tonne per hour", "tonnes_per_hour")
+KG_M = Unit("KL", "kg/m", "kilogram per metre", "kilograms_per_meter")
+M_S = Unit("MTS", "m/s", "metre per second", "meters_per_second")
+MA = Unit("4K", "mA", "milliampere", "amperes", 1e-3)
+MS = Unit("C26", "ms", "millisecond", "seconds", 1e-3)
 ONE = Unit("C62", "1", "count (dimensionless)")
+
+METRIC_PREFIX = "reclaimer"
+"""Every metric of the face starts with this (the application prefix)."""
 
 
 @dataclass(frozen=True)
@@ -104,16 +132,18 @@ class VarSpec:
 
     Attributes:
         device: the object it belongs to (gateway, encoder, loadcell, valve, plc).
-        key: snake-case name with its unit (Prometheus: ``reclaimer_<device>_<key>``).
+        key: snake-case name without its unit (Prometheus: ``reclaimer_<device>_<key>``, then
+            the unit's suffix, see :attr:`metric_name`; counters also key the face's totals).
         browse: OPC UA browse name.
         source: the frame source it is read from.
-        get: reading -> value (float, bool, int or an IntEnum member).
+        get: reading -> value (float, bool, int or an IntEnum member), in ``unit``.
         kind: data type.
-        description: what it is, in words (with the unit).
+        text: what it is, in words, without the unit (the unit is added for each side).
         unit: engineering unit (analog values only).
-        lo, hi: engineering range (analog values only).
+        lo, hi: engineering range (EURange; analog values only), in ``unit``.
         enum: the IntEnum of an enumeration.
         counter: Prometheus exposes it as a counter (a total since the face started).
+        range_from: where ``lo``/``hi`` come from (the config keys, or the DBC signal).
     """
 
     device: str
@@ -122,12 +152,51 @@ class VarSpec:
     source: str
     get: Callable[[Any], Any]
     kind: Kind
-    description: str
+    text: str
     unit: Unit | None = None
     lo: float | None = None
     hi: float | None = None
     enum: type[IntEnum] | None = None
     counter: bool = False
+    range_from: str = ""
+
+    @property
+    def analog(self) -> bool:
+        """A double with a unit (OPC UA: EngineeringUnits and EURange)."""
+        return self.kind is Kind.DOUBLE and self.unit is not None
+
+    @property
+    def description(self) -> str:
+        """The OPC UA Description: the text, with the unit of an analog value."""
+        if self.analog:
+            assert self.unit is not None
+            return f"{self.text}, {self.unit.display}"
+        return self.text
+
+    @property
+    def metric_name(self) -> str:
+        """The Prometheus metric name (a counter's samples add ``_total``)."""
+        suffix = f"_{self.unit.metric}" if self.analog and self.unit and self.unit.metric else ""
+        return f"{METRIC_PREFIX}_{self.device}_{self.key}{suffix}"
+
+    @property
+    def metric_help(self) -> str:
+        """The Prometheus HELP text: the text and the unit of the metric's value."""
+        text = self.text
+        if self.analog and self.unit is not None:
+            text += f", in {self.unit.metric_words}"
+        if self.kind is Kind.BOOL:
+            text += " (1 = true, 0 = false)"
+        elif self.kind is Kind.ENUM and self.enum is not None:
+            text += " (" + ", ".join(f"{int(m)} {m.name}" for m in self.enum) + ")"
+        return text
+
+    def metric_value(self, raw: Any) -> float:
+        """A value as ``get`` returns it -> the number Prometheus serves (in the metric's unit)."""
+        value = float(int(raw)) if isinstance(raw, IntEnum) else float(raw)
+        if self.analog and self.unit is not None:
+            value *= self.unit.metric_scale
+        return value
 
 
 def _signal_range(codecs: Codecs, message: str, signal: str) -> tuple[float, float]:
@@ -137,22 +206,105 @@ def _signal_range(codecs: Codecs, message: str, signal: str) -> tuple[float, flo
     return float(sig.minimum), float(sig.maximum)
 
 
+class EuRange(NamedTuple):
+    """An OPC UA EURange: the range of a value in normal operation, in the value's unit."""
+
+    lo: float
+    hi: float
+    source: str
+    """Where it comes from (config keys, or the DBC signal)."""
+
+
+def eu_ranges(cfg: GatewayConfig, codecs: Codecs) -> dict[str, EuRange]:
+    """The physical EURange of every ranged value (``"<device>.<BrowseName>"`` -> range).
+
+    OPC UA Part 8 defines EURange as the range a value takes in normal operation (a client
+    scales its bar graph by it); a value may leave it, and then something is wrong. So the
+    ranges are the plant's and the configuration's limits, not the DBC signals' raw ranges
+    (``ENCODER_TPDO1.Speed`` spans +-23040 deg/s where the overspeed trip is 1.5 deg/s):
+
+    * ``encoder.SlewAngle``: ``plant.arc_min_deg`` .. ``plant.arc_max_deg``, deg - the hard
+      mechanical stops.
+    * ``encoder.SlewSpeed``: -``safety.overspeed_deg_s`` .. +``safety.overspeed_deg_s``, deg/s -
+      faster trips OVERSPEED.
+    * ``loadcell.MassFlow``, ``gateway.MeasuredRate``, ``gateway.PredictedRate``:
+      ``safety.loadcell_min_t_h`` .. ``safety.loadcell_max_t_h``, t/h - outside, the measured
+      rate is out of range.
+    * ``gateway.Setpoint``, ``plc.RateSetpoint``: 0 .. ``safety.loadcell_max_t_h``, t/h - the
+      gateway clamps a higher PLC set-point to it (alarm SETPOINT_CLAMPED).
+    * ``loadcell.BeltLoad``: 0 .. ``safety.loadcell_max_t_h`` / (3.6 x
+      ``plant.belt_speed_min_m_s``), kg/m - the load that carries the highest in-range rate on
+      the slowest plausible belt (rate in t/h = 3.6 x load in kg/m x speed in m/s).
+    * ``loadcell.BeltSpeed``: 0 .. 4 x ``plant.belt_speed_m_s``, m/s - faster is implausible
+      (:data:`gateway.control.smith.BELT_SPEED_MAX_FACTOR`); with ``plant.belt_speed_m_s`` 0
+      (the belt speed unused) the DBC signal's range.
+    * ``gateway.CommandedCurrent``, ``valve.ActualCurrent``, ``valve.CurrentSetpoint``,
+      ``plc.ManualCurrent``: -``controller.current_limit_ma`` .. +``controller.current_limit_ma``,
+      mA - the valve command's magnitude limit (a manual request beyond it is clamped).
+    * ``gateway.LoopLatenessP50``, ``gateway.LoopLatenessP99``: 0 .. one loop period
+      (1000 / ``loop.rate_hz``), ms - a wake-up later than that misses a tick.
+    * ``gateway.LoopOverrunsLastSecond``, ``gateway.LoopTicksLastSecond``: 0 .. the ticks in one
+      diagnostic window (``loop.rate_hz`` x GATEWAY_DIAG's cycle time, 1 s).
+
+    Raises:
+        DriverError: a DBC signal the fallback needs has no range.
+    """
+    s, p, c = cfg.safety, cfg.plant, cfg.controller
+    i_max = c.current_limit_ma
+    current = EuRange(-i_max, i_max, "-controller.current_limit_ma .. controller.current_limit_ma")
+    rate = EuRange(
+        s.loadcell_min_t_h, s.loadcell_max_t_h, "safety.loadcell_min_t_h .. safety.loadcell_max_t_h"
+    )
+    setpoint = EuRange(0.0, s.loadcell_max_t_h, "0 .. safety.loadcell_max_t_h")
+    if p.belt_speed_m_s > 0.0:
+        belt_v = EuRange(
+            0.0, BELT_SPEED_MAX_FACTOR * p.belt_speed_m_s, "0 .. 4 x plant.belt_speed_m_s"
+        )
+    else:
+        lo, hi = _signal_range(codecs, "LOADCELL_TPDO1", "BeltSpeed")
+        belt_v = EuRange(lo, hi, "DBC LOADCELL_TPDO1.BeltSpeed (plant.belt_speed_m_s is 0)")
+    period_ms = 1000.0 / cfg.loop.rate_hz
+    lateness = EuRange(0.0, period_ms, "0 .. one loop period (1 / loop.rate_hz)")
+    window_s = (codecs.db.get_message_by_name("GATEWAY_DIAG").cycle_time or 1000) / 1000.0
+    ticks = EuRange(
+        0.0,
+        float(math.ceil(cfg.loop.rate_hz * window_s)),
+        "0 .. loop.rate_hz x the GATEWAY_DIAG cycle time",
+    )
+    return {
+        "encoder.SlewAngle": EuRange(
+            p.arc_min_deg, p.arc_max_deg, "plant.arc_min_deg .. plant.arc_max_deg"
+        ),
+        "encoder.SlewSpeed": EuRange(
+            -s.overspeed_deg_s,
+            s.overspeed_deg_s,
+            "-safety.overspeed_deg_s .. safety.overspeed_deg_s",
+        ),
+        "loadcell.MassFlow": rate,
+        "gateway.MeasuredRate": rate,
+        "gateway.PredictedRate": rate,
+        "gateway.Setpoint": setpoint,
+        "plc.RateSetpoint": setpoint,
+        "loadcell.BeltLoad": EuRange(
+            0.0,
+            s.loadcell_max_t_h / (3.6 * p.belt_speed_min_m_s),
+            "0 .. safety.loadcell_max_t_h / (3.6 x plant.belt_speed_min_m_s)",
+        ),
+        "loadcell.BeltSpeed": belt_v,
+        "gateway.CommandedCurrent": current,
+        "valve.ActualCurrent": current,
+        "valve.CurrentSetpoint": current,
+        "plc.ManualCurrent": current,
+        "gateway.LoopLatenessP50": lateness,
+        "gateway.LoopLatenessP99": lateness,
+        "gateway.LoopOverrunsLastSecond": ticks,
+        "gateway.LoopTicksLastSecond": ticks,
+    }
+
+
 def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
-    """Every value the face serves; ranges come from the DBC and the config."""
-    deg_per_count = 360.0 / cfg.plant.encoder_counts_per_turn
-    speed_lo, speed_hi = _signal_range(codecs, "ENCODER_TPDO1", "Speed")
-    flow = _signal_range(codecs, "LOADCELL_TPDO1", "MassFlow")
-    belt = _signal_range(codecs, "LOADCELL_TPDO1", "BeltLoad")
-    valve_i = _signal_range(codecs, "VALVE_TPDO1", "ActualCurrent")
-    cmd_i = _signal_range(codecs, "VALVE_RPDO1", "CurrentSetpoint")
-    plc_sp = _signal_range(codecs, "PLC_COMMAND", "RateSetpoint")
-    plc_i = _signal_range(codecs, "PLC_COMMAND", "ManualCurrent")
-    gw_sp = _signal_range(codecs, "GATEWAY_STATUS", "Setpoint")
-    gw_q = _signal_range(codecs, "GATEWAY_STATUS", "MeasuredRate")
-    gw_i = _signal_range(codecs, "GATEWAY_STATUS2", "CommandedCurrent")
-    p_late = _signal_range(codecs, "GATEWAY_DIAG", "LatenessP99")
-    w_over = _signal_range(codecs, "GATEWAY_DIAG", "WindowOverruns")
-    w_ticks = _signal_range(codecs, "GATEWAY_DIAG", "WindowTicks")
+    """Every value the face serves; EURanges from :func:`eu_ranges`."""
+    rng = eu_ranges(cfg, codecs)
 
     def d(
         device: str,
@@ -161,10 +313,22 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         source: str,
         get: Callable[[Any], Any],
         unit: Unit,
-        rng: tuple[float, float],
+        rng: EuRange,
         text: str,
     ) -> VarSpec:
-        return VarSpec(device, key, browse, source, get, Kind.DOUBLE, text, unit, *rng)
+        return VarSpec(
+            device,
+            key,
+            browse,
+            source,
+            get,
+            Kind.DOUBLE,
+            text,
+            unit,
+            rng.lo,
+            rng.hi,
+            range_from=rng.source,
+        )
 
     def b(
         device: str, key: str, browse: str, source: str, get: Callable[[Any], Any], text: str
@@ -189,13 +353,24 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         source: str,
         get: Callable[[Any], Any],
         text: str,
-        rng: tuple[float, float] | None = None,
+        rng: EuRange | None = None,
         counter: bool = False,
         unit: Unit = ONE,
     ) -> VarSpec:
-        lo, hi = rng if rng is not None else (None, None)
+        lo, hi = (rng.lo, rng.hi) if rng is not None else (None, None)
         return VarSpec(
-            device, key, browse, source, get, Kind.UINT, text, unit, lo, hi, counter=counter
+            device,
+            key,
+            browse,
+            source,
+            get,
+            Kind.UINT,
+            text,
+            unit,
+            lo,
+            hi,
+            counter=counter,
+            range_from="" if rng is None else rng.source,
         )
 
     specs = [
@@ -220,43 +395,43 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         ),
         d(
             "gateway",
-            "setpoint_t_h",
+            "setpoint",
             "Setpoint",
             "gateway_status",
             lambda r: r.setpoint_t_h,
             T_H,
-            gw_sp,
-            "active (ramped) reclaim-rate set-point, t/h",
+            rng["gateway.Setpoint"],
+            "active (ramped) reclaim-rate set-point",
         ),
         d(
             "gateway",
-            "measured_rate_t_h",
+            "measured_rate",
             "MeasuredRate",
             "gateway_status",
             lambda r: r.measured_t_h,
             T_H,
-            gw_q,
-            "measured (delayed) reclaiming rate, t/h",
+            rng["gateway.MeasuredRate"],
+            "measured (delayed) reclaiming rate",
         ),
         d(
             "gateway",
-            "predicted_rate_t_h",
+            "predicted_rate",
             "PredictedRate",
             "gateway_status",
             lambda r: r.predicted_t_h,
             T_H,
-            gw_q,
-            "Smith-predictor undelayed predicted rate, t/h",
+            rng["gateway.PredictedRate"],
+            "Smith-predictor undelayed predicted rate",
         ),
         d(
             "gateway",
-            "commanded_current_ma",
+            "commanded_current",
             "CommandedCurrent",
             "gateway_status2",
             lambda r: r.commanded_current_ma,
             MA,
-            gw_i,
-            "valve current commanded, mA",
+            rng["gateway.CommandedCurrent"],
+            "valve current commanded",
         ),
         u(
             "gateway",
@@ -290,23 +465,23 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         # -- gateway: diagnostic frame
         d(
             "gateway",
-            "loop_lateness_p50_ms",
+            "loop_lateness_p50",
             "LoopLatenessP50",
             "diag_timing",
             lambda r: r.lateness_p50_ms,
             MS,
-            p_late,
-            "median loop wake-up lateness over the last second, ms",
+            rng["gateway.LoopLatenessP50"],
+            "median loop wake-up lateness over the last second",
         ),
         d(
             "gateway",
-            "loop_lateness_p99_ms",
+            "loop_lateness_p99",
             "LoopLatenessP99",
             "diag_timing",
             lambda r: r.lateness_p99_ms,
             MS,
-            p_late,
-            "99th-percentile loop wake-up lateness over the last second, ms",
+            rng["gateway.LoopLatenessP99"],
+            "99th-percentile loop wake-up lateness over the last second",
         ),
         u(
             "gateway",
@@ -315,7 +490,7 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "diag_timing",
             lambda r: r.window_overruns,
             "loop overruns in the last second",
-            w_over,
+            rng["gateway.LoopOverrunsLastSecond"],
         ),
         u(
             "gateway",
@@ -324,7 +499,7 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
             "diag_timing",
             lambda r: r.window_ticks,
             "loop ticks in the last second",
-            w_ticks,
+            rng["gateway.LoopTicksLastSecond"],
         ),
         u(
             "gateway",
@@ -382,23 +557,23 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         # -- encoder
         d(
             "encoder",
-            "angle_deg",
+            "angle",
             "SlewAngle",
             "encoder",
             lambda r: r.angle_deg,
             DEG,
-            (cfg.plant.arc_min_deg, cfg.plant.arc_max_deg),
-            "boom slew angle, deg, 0 on the pile axis (range: the mechanical stops)",
+            rng["encoder.SlewAngle"],
+            "boom slew angle, 0 on the pile axis",
         ),
         d(
             "encoder",
-            "speed_deg_s",
+            "speed",
             "SlewSpeed",
             "encoder",
             lambda r: r.speed_deg_s,
             DEG_S,
-            (speed_lo * deg_per_count, speed_hi * deg_per_count),
-            "slew speed, deg/s, signed",
+            rng["encoder.SlewSpeed"],
+            "slew speed, signed",
         ),
         e(
             "encoder",
@@ -412,23 +587,41 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         # -- load cell
         d(
             "loadcell",
-            "mass_flow_t_h",
+            "mass_flow",
             "MassFlow",
             "loadcell",
             lambda r: r.mass_flow_t_h,
             T_H,
-            flow,
-            "reclaiming rate measured at the belt scale, t/h",
+            rng["loadcell.MassFlow"],
+            "reclaiming rate measured at the belt scale",
         ),
         d(
             "loadcell",
-            "belt_load_kg_m",
+            "belt_load",
             "BeltLoad",
             "loadcell",
             lambda r: r.belt_load_kg_m,
             KG_M,
-            belt,
-            "belt load at the scale, kg/m",
+            rng["loadcell.BeltLoad"],
+            "belt load at the scale",
+        ),
+        d(
+            "loadcell",
+            "belt_speed",
+            "BeltSpeed",
+            "loadcell",
+            lambda r: r.belt_speed_m_s,
+            M_S,
+            rng["loadcell.BeltSpeed"],
+            "belt speed at the scale, as the belt-scale integrator measures it",
+        ),
+        b(
+            "loadcell",
+            "speed_fault",
+            "SpeedFault",
+            "loadcell",
+            lambda r: r.speed_fault,
+            "the belt-scale integrator flags its speed sensor as failed (belt speed not valid)",
         ),
         b(
             "loadcell",
@@ -466,13 +659,13 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         # -- valve amplifier
         d(
             "valve",
-            "actual_current_ma",
+            "actual_current",
             "ActualCurrent",
             "valve",
             lambda r: r.current_ma,
             MA,
-            valve_i,
-            "measured valve coil current, mA",
+            rng["valve.ActualCurrent"],
+            "measured valve coil current",
         ),
         b("valve", "ready", "Ready", "valve", lambda r: r.ready, "amplifier ready"),
         b(
@@ -486,13 +679,13 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         b("valve", "fault", "Fault", "valve", lambda r: r.fault, "amplifier fault latched"),
         d(
             "valve",
-            "current_setpoint_ma",
+            "current_setpoint",
             "CurrentSetpoint",
             "valve_command",
             lambda r: r.current_ma,
             MA,
-            cmd_i,
-            "current set-point in the gateway's last valve command, mA",
+            rng["valve.CurrentSetpoint"],
+            "current set-point in the gateway's last valve command",
         ),
         b(
             "valve",
@@ -523,23 +716,23 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
         ),
         d(
             "plc",
-            "rate_setpoint_t_h",
+            "rate_setpoint",
             "RateSetpoint",
             "plc",
             lambda r: r.setpoint_t_h,
             T_H,
-            plc_sp,
-            "reclaim-rate set-point the PLC requests, t/h",
+            rng["plc.RateSetpoint"],
+            "reclaim-rate set-point the PLC requests",
         ),
         d(
             "plc",
-            "manual_current_ma",
+            "manual_current",
             "ManualCurrent",
             "plc",
             lambda r: r.manual_current_ma,
             MA,
-            plc_i,
-            "valve current the PLC requests in MANUAL, mA",
+            rng["plc.ManualCurrent"],
+            "valve current the PLC requests in MANUAL",
         ),
         b(
             "plc",
@@ -573,7 +766,7 @@ def build_specs(cfg: GatewayConfig, codecs: Codecs) -> list[VarSpec]:
 DEVICES: dict[str, str] = {
     "gateway": "the reclaimer gateway (rate controller): status and diagnostics",
     "encoder": "slew absolute encoder",
-    "loadcell": "belt-scale load-cell transmitter",
+    "loadcell": "belt-scale transmitter: load cell and belt-speed integrator",
     "valve": "servo-valve current amplifier",
     "plc": "PLC / operator panel",
 }
@@ -663,6 +856,8 @@ class View:
     """The error frames the face's own socket received (the same controller's reports)."""
     load: LoadTotals = field(default_factory=LoadTotals)
     """Bits of every frame the face received (it has no id filter: the whole bus)."""
+    histogram_sum_us: int | None = None
+    """The lateness histogram's sum since the gateway started, us (GATEWAY_DIAG page 3)."""
 
 
 @dataclass
@@ -702,8 +897,11 @@ class FaceState:
         }
         self._hist = [Unwrapper(HISTOGRAM_MODULUS, rate) for _ in LATENESS_BUCKETS_MS]
         self._hist_count = Unwrapper(HISTOGRAM_MODULUS, rate)
+        # The lateness sum (us) grows by at most about 1 s per s: the loop skips missed ticks.
+        self._hist_sum = Unwrapper(LATENESS_SUM_MODULUS, LATENESS_SUM_MAX_US_PER_S)
         self._hist_values: tuple[int, ...] | None = None
         self._hist_total: int | None = None
+        self._hist_sum_total: int | None = None
         self._gw: tuple[State, TripCode] | None = None
         self.limits = source_limits(self.cfg, self.codecs)
 
@@ -729,6 +927,7 @@ class FaceState:
                 DiagTiming: "diag_timing",
                 DiagHistogram: "diag_histogram",
                 DiagCounters: "diag_counters",
+                DiagLatenessSum: "diag_lateness_sum",
             }.get(type(reading), "diag_timing")
         with self._lock:
             self.frames += 1
@@ -761,6 +960,8 @@ class FaceState:
                 u.update(v, now) for u, v in zip(self._hist, r.buckets, strict=True)
             )
             self._hist_total = self._hist_count.update(r.count, now)
+        elif isinstance(r, DiagLatenessSum):
+            self._hist_sum_total = self._hist_sum.update(r.sum_us, now)
         elif isinstance(r, GatewayStatus):
             self._status_events(r, wall)
         del name
@@ -836,6 +1037,7 @@ class FaceState:
                 self.invalid,
                 self.can_errors,
                 self.load.totals(now),
+                self._hist_sum_total,
             )
 
     def events_since(self, seen: int) -> tuple[int, list[FaceEvent]]:
@@ -857,6 +1059,7 @@ SOURCE_MESSAGES: dict[str, str] = {
     "diag_timing": "GATEWAY_DIAG",
     "diag_histogram": "GATEWAY_DIAG",
     "diag_counters": "GATEWAY_DIAG",
+    "diag_lateness_sum": "GATEWAY_DIAG",
     **{f"heartbeat.{n}": f"{n.upper()}_HEARTBEAT" for n in HEARTBEAT_SOURCES},
 }
 """The DBC message behind each source."""
@@ -897,6 +1100,7 @@ _READING_TYPES: dict[str, type] = {
     "diag_timing": DiagTiming,
     "diag_histogram": DiagHistogram,
     "diag_counters": DiagCounters,
+    "diag_lateness_sum": DiagLatenessSum,
     **{f"heartbeat.{n}": Heartbeat for n in HEARTBEAT_SOURCES},
 }
 """The reading type each source holds."""
