@@ -30,7 +30,15 @@ The system under test is pluggable: ``--sut module:function`` names a :data:`Sut
   (:mod:`bench._face_helper`) that runs during the face-on segments and is SIGSTOP'd otherwise.
   ``--no-face`` skips it.
 
-Run: ``python -m bench.loop [--seconds 12] [--segment 1]`` (about 2 min).
+Verdicts come from interleaved pairs, not from one pooled p99: the rounds are split into
+``--pairs`` blocks of consecutive rounds, a block of configuration A and the same block of B
+form a pair, and each target is met when the *median* of the per-pair ratios of stall-free
+p99s is within it (with at least 5 pairs and 400 stall-free ticks a block, else no verdict).
+The report gives the pair ratios, median, min, max and interquartile range; the ratios over
+all ticks at once are kept as ``pooled_*``.
+
+Run: ``python -m bench.loop [--seconds 50] [--segment 1] [--pairs 5]`` (about 10 min; 50
+rounds, 5 pairs of 10 rounds = 500 ticks a block).
 """
 
 from __future__ import annotations
@@ -38,6 +46,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import itertools
 import json
 import logging
 import os
@@ -56,6 +65,7 @@ from pathlib import Path
 from typing import Protocol
 
 import can
+import numpy as np
 
 from gateway.config import GatewayConfig
 from gateway.loop import (
@@ -82,6 +92,14 @@ TARGET_FACE_P99_RATIO = 1.1  # gateway loop p99 with the face + a 10 Hz client v
 FACE_FRAME = struct.Struct("<IB8s")  # bench._face_helper.FRAME
 WITNESS_OFFSET_NS = 250_000  # the witnesses wake 0.25 ms after each loop deadline
 STALL_NS = 500_000  # a witness later than this marks a machine (or virtual CPU) stall
+DEFAULT_SECONDS = 50.0  # per configuration: 50 rounds of 1 s
+DEFAULT_PAIRS = 5
+MIN_PAIRS = 5  # fewer interleaved pairs than this: no verdict
+MIN_BLOCK_TICKS = 400
+"""Stall-free ticks each block of a pair must hold for its p99 to mean something: the
+nearest-rank p99 of 400 ticks is the 5th-largest value, not the maximum (one odd tick). The
+default run (50 rounds of 1 s in 5 pairs: 10 rounds, 500 ticks a block) leaves room for the
+ticks the stall rule drops."""
 
 # Our COB-IDs (config/reclaimer.dbc with the default node ids) and some foreign traffic.
 ENCODER_ID, LOADCELL_ID, VALVE_STATUS_ID, PLC_ID = 0x190, 0x1A0, 0x1B0, 0x1C0
@@ -426,7 +444,8 @@ class Config:
     """One measured configuration; its samples accumulate over its segments.
 
     ``samples`` holds ``(grid index, lateness ns)`` per executed tick (a few hundred per
-    configuration: the benchmark's own bookkeeping, not the loop's).
+    configuration: the benchmark's own bookkeeping, not the loop's); ``segment_starts[r]`` is
+    the index in ``samples`` where the segment of round ``r`` begins.
     """
 
     name: str
@@ -437,6 +456,7 @@ class Config:
     face: bool | None = None  # None: not a face comparison; else the face helper runs or not
     stats: LoopStatistics = field(default_factory=LoopStatistics)
     samples: list[tuple[int, int]] = field(default_factory=list)
+    segment_starts: list[int] = field(default_factory=list)
     extras: dict[str, list[float]] = field(default_factory=dict)
     ab_samples: dict[str, list[tuple[int, int]]] = field(default_factory=dict)
     wall_ns: int = 0
@@ -542,6 +562,7 @@ def run_segment(cfg: Config, builder: SutBuilder, grid: Grid, ticks: int) -> Non
         _FACE.set_running(cfg.face is True)
     t0 = time.monotonic_ns()
     clock = MonotonicClock(cfg.sleep_method)
+    cfg.segment_starts.append(len(cfg.samples))
     if cfg.kind == "sleep_ab":
         # Both sleep primitives on one bare loop, alternating tick by tick: same conditions.
         clocks = (MonotonicClock("sleep"), MonotonicClock("clock_nanosleep"))
@@ -687,6 +708,158 @@ def _hist(values: Sequence[int]) -> LatencyHistogram:
     return h
 
 
+def stall_free_rounds(
+    samples: Sequence[tuple[int, int]], segment_starts: Sequence[int], witness: dict[int, int]
+) -> list[list[int]]:
+    """Split ``(grid index, lateness ns)`` samples into their rounds (``segment_starts[r]``:
+    first sample of round ``r``) and keep, per round, the stall-free lateness values (ns): a
+    tick whose witness was more than :data:`STALL_NS` late, or that no witness saw, is dropped
+    (the pooled figures' rule)."""
+    bounds = [*segment_starts, len(samples)]
+    return [
+        [late for k, late in samples[lo:hi] if witness.get(k, STALL_NS + 1) <= STALL_NS]
+        for lo, hi in itertools.pairwise(bounds)
+    ]
+
+
+def pair_blocks(rounds: int, pairs: int) -> list[range]:
+    """Split rounds ``0..rounds-1`` into ``min(pairs, rounds)`` blocks of consecutive rounds,
+    sizes differing by at most one (the larger blocks first)."""
+    if rounds < 1 or pairs < 1:
+        raise ValueError("need at least one round and one pair")
+    n = min(pairs, rounds)
+    size, extra = divmod(rounds, n)
+    out: list[range] = []
+    start = 0
+    for i in range(n):
+        stop = start + size + (1 if i < extra else 0)
+        out.append(range(start, stop))
+        start = stop
+    return out
+
+
+@dataclass(frozen=True)
+class PairedRatios:
+    """Per-pair ratios ``p(B block) / p(A block)`` of interleaved blocks and their spread.
+
+    ``ratios`` holds one ratio per pair with both blocks non-empty and A's percentile above 0;
+    ``block_ticks_a`` / ``_b`` the values in each block; ``pairs_without_ratio`` the others.
+    ``median``, ``min``, ``max`` and the quartiles ``q1``/``q3`` (linear interpolation) are
+    dimensionless ratios, None without any ratio.
+    """
+
+    ratios: tuple[float, ...]
+    rounds_per_block: tuple[int, ...]
+    block_ticks_a: tuple[int, ...]
+    block_ticks_b: tuple[int, ...]
+    percentile: float
+    pairs_without_ratio: int
+
+    @property
+    def pairs(self) -> int:
+        """Number of pairs with a ratio."""
+        return len(self.ratios)
+
+    def _q(self, q: float) -> float | None:
+        return float(np.percentile(self.ratios, q)) if self.ratios else None
+
+    @property
+    def median(self) -> float | None:
+        """Median of the pair ratios."""
+        return self._q(50.0)
+
+    @property
+    def q1(self) -> float | None:
+        """First quartile of the pair ratios."""
+        return self._q(25.0)
+
+    @property
+    def q3(self) -> float | None:
+        """Third quartile of the pair ratios."""
+        return self._q(75.0)
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready: the ratios, median, min, max, interquartile range and block sizes."""
+        q1, q3 = self.q1, self.q3
+        return {
+            "pair_ratios": list(self.ratios),
+            "pairs": self.pairs,
+            "pairs_without_ratio": self.pairs_without_ratio,
+            "median": self.median,
+            "min": min(self.ratios) if self.ratios else None,
+            "max": max(self.ratios) if self.ratios else None,
+            "iqr": None if q1 is None or q3 is None else [q1, q3],
+            "iqr_width": None if q1 is None or q3 is None else q3 - q1,
+            "percentile": self.percentile,
+            "rounds_per_block": list(self.rounds_per_block),
+            "block_ticks_a": list(self.block_ticks_a),
+            "block_ticks_b": list(self.block_ticks_b),
+        }
+
+
+def paired_ratios(
+    a_rounds: Sequence[Sequence[int]],
+    b_rounds: Sequence[Sequence[int]],
+    pairs: int,
+    percentile: float = 99.0,
+) -> PairedRatios:
+    """Pair configuration B against A, block by block: the rounds (lateness values in ns, one
+    list per round, both run in every round) are split into ``pairs`` blocks of consecutive
+    rounds (:func:`pair_blocks`); per block, the ``percentile`` of A's values and of B's
+    (:class:`gateway.loop.LatencyHistogram`, nearest rank) and their ratio B / A."""
+    if len(a_rounds) != len(b_rounds):
+        raise ValueError(f"A has {len(a_rounds)} rounds, B {len(b_rounds)}")
+    ratios: list[float] = []
+    sizes: list[int] = []
+    ticks_a: list[int] = []
+    ticks_b: list[int] = []
+    missing = 0
+    for block in pair_blocks(len(a_rounds), pairs):
+        a = [v for r in block for v in a_rounds[r]]
+        b = [v for r in block for v in b_rounds[r]]
+        sizes.append(len(block))
+        ticks_a.append(len(a))
+        ticks_b.append(len(b))
+        ratio = (
+            _ratio(_hist(b).percentile(percentile), _hist(a).percentile(percentile))
+            if (a and b)
+            else None
+        )
+        if ratio is None:
+            missing += 1
+        else:
+            ratios.append(ratio)
+    return PairedRatios(
+        tuple(ratios), tuple(sizes), tuple(ticks_a), tuple(ticks_b), percentile, missing
+    )
+
+
+def paired_verdict(
+    paired: PairedRatios,
+    target: float,
+    min_pairs: int = MIN_PAIRS,
+    min_block_ticks: int = MIN_BLOCK_TICKS,
+) -> dict[str, object]:
+    """The paired figures and the verdict: ``met`` when the median ratio is at most ``target``
+    and the run is fit to decide (at least ``min_pairs`` pairs, every block at least
+    ``min_block_ticks`` values); otherwise ``met`` is False and ``reason`` says why."""
+    out: dict[str, object] = {"target_ratio": target, **paired.as_dict()}
+    smallest = min((*paired.block_ticks_a, *paired.block_ticks_b), default=0)
+    reasons = []
+    if paired.pairs < min_pairs:
+        reasons.append(f"{paired.pairs} pairs with a ratio, fewer than {min_pairs}")
+    if smallest < min_block_ticks:
+        reasons.append(f"smallest block {smallest} stall-free ticks, fewer than {min_block_ticks}")
+    median = paired.median
+    out["min_pairs"] = min_pairs
+    out["min_block_ticks"] = min_block_ticks
+    out["median_within_target"] = median is not None and median <= target
+    out["met"] = not reasons and median is not None and median <= target
+    if reasons:
+        out["reason"] = "no verdict: " + "; ".join(reasons)
+    return out
+
+
 def default_configs() -> list[Config]:
     """The baseline, the sleep-method A/B, then each scenario with the default and the fixed
     switch interval."""
@@ -767,13 +940,19 @@ def _config_entry(
 
 def run_benchmark(
     builder: SutBuilder = build_can_load,
-    seconds_per_config: float = 12.0,
+    seconds_per_config: float = DEFAULT_SECONDS,
     segment_s: float = 1.0,
     out: Path = OUT,
     configs: Sequence[Config] | None = None,
+    pairs: int = DEFAULT_PAIRS,
 ) -> dict[str, object]:
     """Run every configuration for ``seconds_per_config`` s in ``segment_s`` s interleaved
-    segments with the witness running; write and return the JSON report (times in ms)."""
+    segments with the witness running; write and return the JSON report (times in ms).
+
+    Each verdict (``met``) is the median of ``pairs`` paired ratios (:func:`paired_ratios`:
+    the rounds split in ``pairs`` blocks of consecutive rounds, the stall-free p99 of both
+    configurations per block); the ratio of the p99s over all ticks is kept as ``pooled_*``.
+    """
     period_ns = period_ns_from_rate(RATE_HZ)
     cfgs = list(configs) if configs is not None else default_configs()
     rounds = max(1, round(seconds_per_config / segment_s))
@@ -848,6 +1027,17 @@ def run_benchmark(
         c.name: c for c in cfgs if c.kind == "sut" and c.switch_interval_s == FIX_SWITCH_INTERVAL_S
     }
 
+    by_round = {
+        c.name: stall_free_rounds(c.samples, c.segment_starts, witness)
+        for c in cfgs
+        if c.kind != "sleep_ab"
+    }
+
+    def paired(a: str, b: str, target: float) -> dict[str, object]:
+        """B against A in interleaved pairs: ratios, median, spread and the verdict."""
+        verdict = paired_verdict(paired_ratios(by_round[a], by_round[b], pairs), target)
+        return {"a": a, "b": b, **verdict}
+
     def ratios(name: str) -> dict[str, object]:
         entry = results[name]
         keys = {
@@ -855,11 +1045,16 @@ def run_benchmark(
             "all_ticks": "p99_ratio_to_baseline",
             "vs_witness_same_ticks": "p99_ratio_to_witness_same_ticks",
         }
-        out: dict[str, object] = {}
+        pair = paired(base.name, name, TARGET_P99_RATIO)
+        out: dict[str, object] = {
+            "met": pair["met"],
+            "paired_median_ratio": pair["median"],
+            "paired": pair,
+        }
         for label, key in keys.items():
             ratio = entry[key]
-            out[f"p99_ratio_{label}"] = ratio
-            out[f"met_{label}"] = isinstance(ratio, float) and ratio <= TARGET_P99_RATIO
+            out[f"pooled_p99_ratio_{label}"] = ratio
+            out[f"pooled_met_{label}"] = isinstance(ratio, float) and ratio <= TARGET_P99_RATIO
         return out
 
     report: dict[str, object] = {
@@ -867,7 +1062,26 @@ def run_benchmark(
         "rate_hz": RATE_HZ,
         "frame_rate_target_per_s": FULL_BUS_FRAMES_S,
         "baseline": base.name,
-        "target": f"p99 lateness <= {TARGET_P99_RATIO}x baseline p99, with the switch-interval fix",
+        "target": (
+            f"median over interleaved pairs of the stall-free p99 lateness ratio to the "
+            f"baseline <= {TARGET_P99_RATIO}, with the switch-interval fix"
+        ),
+        "pairing": {
+            "pairs_requested": pairs,
+            "rounds": rounds,
+            "ticks_per_segment": ticks,
+            "min_pairs": MIN_PAIRS,
+            "min_block_ticks": MIN_BLOCK_TICKS,
+            "rule": (
+                "the rounds are split into blocks of consecutive rounds; every configuration "
+                "runs once per round, so a block of A and the same block of B form one pair; "
+                "per pair the stall-free p99 of B over that of A; the verdict is the median "
+                f"of the pair ratios, given only with >= {MIN_PAIRS} pairs and >= "
+                f"{MIN_BLOCK_TICKS} stall-free ticks in every block (its p99 is then at least "
+                "the 5th-largest value, not one odd tick); pooled_* are the ratios over all "
+                "rounds at once"
+            ),
+        },
         "target_by_config": {name: ratios(name) for name in fixed},
         "stall_rule": (
             f"a tick is a machine stall when one of the {len(witnesses)} witnesses (bare loops "
@@ -888,32 +1102,49 @@ def run_benchmark(
         "configs": results,
     }
     if face_error is not None or any(c.face is not None for c in cfgs):
-        report["face"] = _face_report(results, face_stats, face_error)
+        face_pair = (
+            None
+            if face_error is not None
+            else paired("sut_can_rx_face_off", "sut_can_rx_face_on", TARGET_FACE_P99_RATIO)
+        )
+        report["face"] = _face_report(results, face_stats, face_error, face_pair)
     out.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     return report
 
 
 def _face_report(
-    results: dict[str, dict[str, object]], helper: dict[str, float | str], error: str | None
+    results: dict[str, dict[str, object]],
+    helper: dict[str, float | str],
+    error: str | None,
+    pair: dict[str, object] | None,
+    off_name: str = "sut_can_rx_face_off",
+    on_name: str = "sut_can_rx_face_on",
 ) -> dict[str, object]:
-    """Face on vs face off, same run: gateway loop p99 lateness ratio against the target."""
+    """Face on vs face off, same run: the median of the paired stall-free p99 ratios (the
+    verdict) and the pooled ratios, against the target."""
     target = (
-        "gateway loop p99 lateness with the face + a 10 Hz client <= "
-        f"{TARGET_FACE_P99_RATIO}x face off"
+        "median over interleaved pairs of the gateway loop's stall-free p99 lateness with the "
+        f"face + a 10 Hz client / face off <= {TARGET_FACE_P99_RATIO}"
     )
-    if error is not None:
+    if error is not None or pair is None:
         return {"target": target, "met": False, "reason": f"face helper failed: {error}"}
-    off, on = results["sut_can_rx_face_off"], results["sut_can_rx_face_on"]
-    out: dict[str, object] = {"target": target}
+    off, on = results[off_name], results[on_name]
+    out: dict[str, object] = {
+        "target": target,
+        "met": pair["met"],
+        "paired_median_ratio": pair["median"],
+        "paired": pair,
+    }
+    if "reason" in pair:
+        out["reason"] = pair["reason"]
     for label, key in (("all_ticks", "lateness"), ("stall_free", "lateness_stall_free")):
         p_off = off[key]["p99_ms"]  # type: ignore[index]
         p_on = on[key]["p99_ms"]  # type: ignore[index]
         ratio = _ratio(p_on, p_off)
-        out[f"p99_face_off_ms_{label}"] = p_off
-        out[f"p99_face_on_ms_{label}"] = p_on
-        out[f"p99_ratio_{label}"] = ratio
-        out[f"met_{label}"] = ratio is not None and ratio <= TARGET_FACE_P99_RATIO
-    out["met"] = bool(out["met_stall_free"]) and bool(out["met_all_ticks"])
+        out[f"pooled_p99_face_off_ms_{label}"] = p_off
+        out[f"pooled_p99_face_on_ms_{label}"] = p_on
+        out[f"pooled_p99_ratio_{label}"] = ratio
+        out[f"pooled_met_{label}"] = ratio is not None and ratio <= TARGET_FACE_P99_RATIO
     reads = helper.get("client_reads")
     on_s = helper.get("face_on_wall_s")
     out["client_reads_per_s_while_on"] = (
@@ -939,6 +1170,21 @@ def _diff(a: float | None, b: float | None) -> float | None:
     return None if a is None or b is None else a - b
 
 
+def _pair_line(pair: dict[str, object]) -> str:
+    """One line: paired median, spread, pairs, verdict (and why there is none)."""
+
+    def f(v: object) -> str:
+        return f"{v:.2f}" if isinstance(v, float) else str(v)
+
+    iqr = pair.get("iqr")
+    spread = f"[{f(iqr[0])}, {f(iqr[1])}]" if isinstance(iqr, list) else "None"
+    text = (
+        f"median {f(pair.get('median'))} (min {f(pair.get('min'))}, max {f(pair.get('max'))},"
+        f" IQR {spread}, {pair.get('pairs')} pairs), met {pair.get('met')}"
+    )
+    return text + (f" ({pair['reason']})" if "reason" in pair else "")
+
+
 def _load_builder(spec: str) -> SutBuilder:
     module_name, _, attr = spec.partition(":")
     builder = getattr(importlib.import_module(module_name), attr or "build")
@@ -950,8 +1196,16 @@ def _load_builder(spec: str) -> SutBuilder:
 def main(argv: Sequence[str] | None = None) -> None:
     """Run the benchmark and print a summary table (lateness in ms)."""
     parser = argparse.ArgumentParser(description="Loop timing benchmark")
-    parser.add_argument("--seconds", type=float, default=12.0, help="per configuration, s")
+    parser.add_argument(
+        "--seconds", type=float, default=DEFAULT_SECONDS, help="per configuration, s"
+    )
     parser.add_argument("--segment", type=float, default=1.0, help="interleaved segment, s")
+    parser.add_argument(
+        "--pairs",
+        type=int,
+        default=DEFAULT_PAIRS,
+        help=f"interleaved pairs the verdicts are the median of (>= {MIN_PAIRS} to decide)",
+    )
     parser.add_argument("--sut", default=None, help="module:function building the SUT")
     parser.add_argument("--out", type=Path, default=OUT)
     parser.add_argument(
@@ -965,9 +1219,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         path, origin, period, offset, cpu = args.witness
         witness_main(Path(path), int(origin), int(period), int(offset), int(cpu))
         return
+    if not (args.seconds > 0 and args.segment > 0):
+        parser.error("--seconds and --segment must be > 0")
+    if args.pairs < 1:
+        parser.error("--pairs must be >= 1")
     builder = build_gateway if args.sut is None else _load_builder(args.sut)
     chosen = default_configs() + ([] if args.no_face else face_configs())
-    report = run_benchmark(builder, args.seconds, args.segment, args.out, chosen)
+    report = run_benchmark(builder, args.seconds, args.segment, args.out, chosen, args.pairs)
     configs = report["configs"]
     assert isinstance(configs, dict)
     header = f"{'(lateness, ms)':34s} {'p50':>7s} {'p90':>7s} {'p99':>7s} {'max':>8s} {'p99x':>6s}"
@@ -983,15 +1241,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     targets = report["target_by_config"]
     assert isinstance(targets, dict)
     for name, t in targets.items():
-        met = f"stall-free {t['met_stall_free']}, all ticks {t['met_all_ticks']}"
-        print(f"target p99 <= {TARGET_P99_RATIO}x baseline, {name}: {met}")
+        print(f"target p99 <= {TARGET_P99_RATIO}x baseline, {name}: {_pair_line(t['paired'])}")
     face = report.get("face")
     if isinstance(face, dict):
-        print(
-            f"face: {face.get('target')}: ratio all ticks {face.get('p99_ratio_all_ticks')}, "
-            f"stall-free {face.get('p99_ratio_stall_free')}, met {face.get('met')}"
-            + (f" ({face['reason']})" if "reason" in face else "")
-        )
+        pair = face.get("paired")
+        line = _pair_line(pair) if isinstance(pair, dict) else f"met False ({face.get('reason')})"
+        print(f"face on / off <= {TARGET_FACE_P99_RATIO}: {line}")
     print(f"-> {args.out}")
 
 
