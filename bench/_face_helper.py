@@ -1,20 +1,28 @@
 """The face and a SCADA-like client, in one helper process of the loop benchmark.
 
-``python -m bench._face_helper DIR``: a UDP relay on 127.0.0.1 (the benchmark's feeder forwards
-our frames to it, standing for the kernel's fan-out of a real CAN interface to every socket)
-puts them on a virtual channel; the face (``gateway.face.service.Face``, OPC UA + Prometheus
-on loopback, ephemeral ports) listens there; an asyncua client logged in over
+``python -m bench._face_helper DIR [--cpus 0,1] [--nice 10] [--policy batch]``: a UDP relay
+on 127.0.0.1 (the benchmark's feeder forwards our frames to it, standing for the kernel's
+fan-out of a real CAN interface to every socket) puts them on a virtual channel; the face
+(``gateway.face.service.Face``, OPC UA + Prometheus on loopback, ephemeral ports) listens
+there; an asyncua client logged in over
 Aes256Sha256RsaPss/SignAndEncrypt reads every variable at 10 Hz in one Read request.
 
 Protocol with the benchmark: prints ``READY <udp port>`` once the client reads, then runs
 until stdin closes, then prints one JSON line of counters.
+
+``--cpus``, ``--nice`` and ``--policy`` place the process as its systemd unit would
+(``CPUAffinity=``, ``Nice=``, ``CPUSchedulingPolicy=``), before any thread starts, so that
+every thread inherits the placement; a placement the OS refuses is one line on stderr and
+exit 2.
 """
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import json
 import logging
+import os
 import socket
 import struct
 import sys
@@ -146,6 +154,40 @@ async def main(directory: Path) -> dict[str, float]:
     }
 
 
+POLICIES = {"other": os.SCHED_OTHER, "batch": os.SCHED_BATCH, "idle": os.SCHED_IDLE}
+"""``CPUSchedulingPolicy=`` values a helper may be given (the non-realtime ones)."""
+
+
+def place(cpus: set[int] | None, nice: int | None, policy: str | None) -> None:
+    """Place the calling thread (and every thread it starts): CPU affinity, scheduling policy,
+    then nice (kept by SCHED_BATCH / SCHED_IDLE). Raises OSError or ValueError if refused."""
+    if cpus is not None:
+        os.sched_setaffinity(0, cpus)
+    if policy is not None:
+        os.sched_setscheduler(0, POLICIES[policy], os.sched_param(0))
+    if nice is not None:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+
+
+def cpu_set(text: str) -> set[int]:
+    """``"0,2"`` -> {0, 2} (argparse type)."""
+    try:
+        return {int(c) for c in text.split(",")}
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a comma-separated CPU list: {text!r}") from None
+
+
 if __name__ == "__main__":
-    out = asyncio.run(main(Path(sys.argv[1])))
+    parser = argparse.ArgumentParser(description="face + OPC UA client for bench.loop")
+    parser.add_argument("directory", type=Path)
+    parser.add_argument("--cpus", type=cpu_set, default=None, help="CPU affinity, e.g. 0,1")
+    parser.add_argument("--nice", type=int, default=None, help="nice value")
+    parser.add_argument("--policy", choices=sorted(POLICIES), default=None)
+    args = parser.parse_args()
+    try:
+        place(args.cpus, args.nice, args.policy)
+    except (OSError, ValueError) as e:
+        print(f"placement refused: {e}", file=sys.stderr)
+        sys.exit(2)
+    out = asyncio.run(main(args.directory))
     print(json.dumps(out), flush=True)

@@ -37,13 +37,29 @@ p99s is within it (with at least 5 pairs and 400 stall-free ticks a block, else 
 The report gives the pair ratios, median, min, max and interquartile range; the ratios over
 all ticks at once are kept as ``pooled_*``.
 
-Run: ``python -m bench.loop [--seconds 50] [--segment 1] [--pairs 5]`` (about 10 min; 50
-rounds, 5 pairs of 10 rounds = 500 ticks a block).
+* As deployed (``--deployed``, ``report["deployed"]``): four more configurations, interleaved
+  with the others. The bare loop and the gateway run with ``config/production.yaml``'s
+  ``loop`` realtime options (SCHED_FIFO, CPU affinity, mlockall, switch interval), applied
+  with :func:`gateway.realtime.apply_realtime` in the loop's thread before the gateway starts
+  its receive thread, as ``reclaimer-gateway run`` does (the feeder, standing for the bus,
+  drops them: SCHED_OTHER on every CPU); the face pair runs a second face helper placed as
+  ``config/systemd/reclaimer-gateway-face.service`` places it (``CPUAffinity=``, ``Nice=``,
+  ``CPUSchedulingPolicy=``, checked on every thread from ``/proc``). Their ticks are judged
+  by SCHED_FIFO 99 witnesses (a SCHED_OTHER witness on the loop's CPU would be made late by
+  the gateway's own SCHED_FIFO threads). Targets: deployed gateway / deployed bare loop and
+  deployed face on / off; the gateway against the plain bare loop is given for comparison.
+  An option not applied (no CAP_SYS_NICE, a missing CPU...), a feeder still realtime, a face
+  helper not placed or a witness not SCHED_FIFO: ``claimable`` false, the reason, no verdict.
+  ``report["paired_summary"]`` puts the plain and the deployed medians side by side.
+
+Run: ``python -m bench.loop [--seconds 50] [--segment 1] [--pairs 5] [--deployed]`` (about
+10 min, 15 with ``--deployed``; 50 rounds, 5 pairs of 10 rounds = 500 ticks a block).
 """
 
 from __future__ import annotations
 
 import argparse
+import configparser
 import contextlib
 import importlib
 import itertools
@@ -51,6 +67,7 @@ import json
 import logging
 import os
 import platform
+import re
 import signal
 import socket
 import struct
@@ -65,9 +82,9 @@ from pathlib import Path
 from typing import Protocol
 
 import can
-import numpy as np
 
-from gateway.config import GatewayConfig
+from gateway.config import GatewayConfig, load_config
+from gateway.errors import ConfigError
 from gateway.loop import (
     NS_PER_S,
     LatencyHistogram,
@@ -81,9 +98,19 @@ from gateway.loop import (
     TickStats,
     period_ns_from_rate,
 )
-from gateway.realtime import RealtimeOptions, apply_realtime, realtime
+from gateway.realtime import (
+    RealtimeOptions,
+    RealtimeReport,
+    apply_realtime,
+    options_from_config,
+    realtime,
+)
 
 OUT = Path("logs/bench/loop.json")
+ROOT = Path(__file__).resolve().parents[1]
+PRODUCTION_CONFIG = ROOT / "config" / "production.yaml"
+FACE_UNIT = ROOT / "config" / "systemd" / "reclaimer-gateway-face.service"
+WITNESS_FIFO_PRIORITY = 99  # --deployed: above the gateway's SCHED_FIFO threads
 RATE_HZ = 50.0
 FULL_BUS_FRAMES_S = 7_400.0  # 8-byte standard frames at 1 Mbit/s, worst-case bit stuffing
 FIX_SWITCH_INTERVAL_S = GatewayConfig().loop.switch_interval_s or 0.0005  # the shipped fix
@@ -123,6 +150,23 @@ class BenchParams:
     frame_rate_hz: float
     cpu_hog: bool
     forward_port: int | None = None
+    feeder_cpus: tuple[int, ...] | None = None
+    """Deployed mode: the gateway's realtime options are applied before ``start()``, so that
+    its threads inherit them as in the daemon; the feeder stands for the bus, not for the
+    gateway, and drops them (:func:`shed_realtime`: SCHED_OTHER on these CPUs)."""
+
+
+def shed_realtime(cpus: tuple[int, ...] | None) -> float:
+    """In the calling thread, undo an inherited SCHED_FIFO and CPU pinning: SCHED_OTHER on
+    ``cpus``; None does nothing. Returns 1.0 when done (or nothing to do), 0.0 if refused."""
+    if cpus is None:
+        return 1.0
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setaffinity(0, cpus)
+    except OSError:
+        return 0.0
+    return 1.0
 
 
 class SystemUnderTest(Protocol):
@@ -167,6 +211,7 @@ class CanLoadSut:
     _command_ma: float = 0.0
     _integral_ma: float = 0.0
     _foreign_fraction: float = 0.0
+    _shed: float = 1.0
     _snapshot: dict[int, tuple[int, tuple[int, ...]]] = field(default_factory=dict)
 
     def start(self) -> TickHandler:
@@ -197,6 +242,7 @@ class CanLoadSut:
 
     def _feed(self, bus: can.BusABC) -> None:
         """Send at ``frame_rate_hz`` on an absolute schedule, ~1 ms bursts, no catch-up storm."""
+        self._shed = shed_realtime(self.params.feeder_cpus)
         rate = self.params.frame_rate_hz
         schedule = [ENCODER_ID] * 6 + [LOADCELL_ID, VALVE_STATUS_ID, PLC_ID] + list(HEARTBEAT_IDS)
         schedule += list(FOREIGN_IDS[:8])
@@ -279,6 +325,7 @@ class CanLoadSut:
             "rx_backlog_frames_at_stop": backlog,
             "frames_foreign_fraction": self._foreign_fraction,
             "hog_iterations_per_s": self._hog[0] / elapsed_s,
+            "feeder_outside_gateway_realtime": self._shed,
         }
 
 
@@ -301,6 +348,7 @@ class GatewaySut:
     _sent: int = 0
     _hog: list[int] = field(default_factory=lambda: [0])
     _t0_ns: int = 0
+    _shed: float = 1.0
 
     def start(self) -> TickHandler:
         from drivers.codecs import build_codecs
@@ -376,6 +424,7 @@ class GatewaySut:
     def _feed(self, bus: can.BusABC) -> None:
         """Every millisecond: the device frames due, then foreign frames up to the full rate.
         With ``forward_port``, our frames and the gateway's own also go to that UDP port."""
+        self._shed = shed_realtime(self.params.feeder_cpus)
         sock: socket.socket | None = None
         if self.params.forward_port is not None:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -426,6 +475,7 @@ class GatewaySut:
             "frames_ours_received_per_s": health.frames / elapsed_s,
             "gateway_state": float(self.gateway.safety.state),
             "hog_iterations_per_s": self._hog[0] / elapsed_s,
+            "feeder_outside_gateway_realtime": self._shed,
         }
 
 
@@ -454,12 +504,23 @@ class Config:
     switch_interval_s: float | None = None
     cpu_hog: bool = False
     face: bool | None = None  # None: not a face comparison; else the face helper runs or not
+    deployed: bool = False  # the production config's realtime options, the face as its unit
     stats: LoopStatistics = field(default_factory=LoopStatistics)
     samples: list[tuple[int, int]] = field(default_factory=list)
     segment_starts: list[int] = field(default_factory=list)
     extras: dict[str, list[float]] = field(default_factory=dict)
     ab_samples: dict[str, list[tuple[int, int]]] = field(default_factory=dict)
     wall_ns: int = 0
+    realtime_applied: dict[str, int] = field(default_factory=dict)  # option -> segments
+    realtime_failed: dict[str, str] = field(default_factory=dict)  # option -> last reason
+
+    def note_realtime(self, report: RealtimeReport) -> None:
+        """Count what one segment's :func:`apply_realtime` applied and keep why one failed."""
+        for r in report.results:
+            if r.applied:
+                self.realtime_applied[r.name] = self.realtime_applied.get(r.name, 0) + 1
+            else:
+                self.realtime_failed[r.name] = r.message
 
 
 @dataclass(frozen=True)
@@ -489,6 +550,146 @@ def bare_loop(clock: MonotonicClock, start_ns: int, period_ns: int, ticks: int) 
     return lateness
 
 
+# ------------------------------------------------------------------------------------------
+# Deployed: the production config's realtime options, the face placed as its unit places it
+# ------------------------------------------------------------------------------------------
+
+_POLICY_NAMES = {
+    os.SCHED_OTHER: "other",
+    os.SCHED_BATCH: "batch",
+    os.SCHED_IDLE: "idle",
+    os.SCHED_FIFO: "fifo",
+    os.SCHED_RR: "rr",
+}
+
+
+def parse_cpu_list(text: str) -> tuple[int, ...]:
+    """A systemd ``CPUAffinity=`` value (CPU numbers and ``a-b`` ranges, separated by spaces
+    or commas) -> sorted CPU numbers. Raises ValueError on anything else."""
+    cpus: set[int] = set()
+    for item in (t for t in re.split(r"[\s,]+", text.strip()) if t):
+        lo, sep, hi = item.partition("-")
+        if not lo.isdigit() or (sep and not hi.isdigit()):
+            raise ValueError(f"CPUAffinity: not a CPU or range: {item!r}")
+        first, last = int(lo), int(hi) if sep else int(lo)
+        if last < first:
+            raise ValueError(f"CPUAffinity: empty range {item!r}")
+        cpus.update(range(first, last + 1))
+    if not cpus:
+        raise ValueError("CPUAffinity: no CPU")
+    return tuple(sorted(cpus))
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where and how a process runs: CPUs (None: any), nice value, CPU scheduling policy
+    (``other``, ``batch``, ``idle``), as a systemd unit's ``CPUAffinity=``, ``Nice=`` and
+    ``CPUSchedulingPolicy=`` give them."""
+
+    cpus: tuple[int, ...] | None
+    nice: int
+    policy: str
+
+    def helper_args(self) -> list[str]:
+        """The :mod:`bench._face_helper` arguments that place it so."""
+        cpus = [] if self.cpus is None else ["--cpus", ",".join(map(str, self.cpus))]
+        return [*cpus, "--nice", str(self.nice), "--policy", self.policy]
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready."""
+        cpus = None if self.cpus is None else list(self.cpus)
+        return {"cpus": cpus, "nice": self.nice, "policy": self.policy}
+
+
+def unit_placement(path: Path) -> Placement:
+    """The placement a systemd service unit gives its process (``[Service]`` section)."""
+    unit = configparser.ConfigParser(strict=False, interpolation=None)
+    unit.optionxform = str  # type: ignore[assignment,method-assign]  # systemd keys: case
+    unit.read_string(path.read_text(encoding="utf-8"))
+    svc = unit["Service"]
+    cpus = svc.get("CPUAffinity")
+    return Placement(
+        cpus=None if cpus is None else parse_cpu_list(cpus),
+        nice=int(svc.get("Nice", "0")),
+        policy=svc.get("CPUSchedulingPolicy", "other"),
+    )
+
+
+def observe_placement(pid: int) -> dict[str, object]:
+    """How the OS runs every thread of process ``pid``: CPUs, nice and policy per thread id
+    (from ``/proc/PID/task``), or ``error`` when they cannot be read."""
+    threads: dict[str, dict[str, object]] = {}
+    try:
+        for tid_text in sorted(os.listdir(f"/proc/{pid}/task")):
+            tid = int(tid_text)
+            threads[tid_text] = {
+                "cpus": sorted(os.sched_getaffinity(tid)),
+                "nice": os.getpriority(os.PRIO_PROCESS, tid),
+                "policy": _POLICY_NAMES.get(os.sched_getscheduler(tid), "?"),
+            }
+    except (OSError, ValueError) as e:
+        return {"error": f"cannot read the threads of process {pid}: {e}"}
+    return {"pid": pid, "threads": threads}
+
+
+def placement_matches(want: Placement, seen: dict[str, object]) -> str | None:
+    """None when every observed thread runs as ``want`` says; else the first difference."""
+    threads = seen.get("threads")
+    if not isinstance(threads, dict) or not threads:
+        return str(seen.get("error", "no threads observed"))
+    for tid, t in threads.items():
+        got = (tuple(t["cpus"]), t["nice"], t["policy"])
+        cpus = want.cpus if want.cpus is not None else got[0]
+        if got != (cpus, want.nice, want.policy):
+            return f"thread {tid}: cpus {got[0]} nice {got[1]} policy {got[2]}, wanted {want}"
+    return None
+
+
+@dataclass(frozen=True)
+class Deployment:
+    """The isolation a deployment uses: the loop's realtime options from the production config
+    (applied with :func:`gateway.realtime.apply_realtime`, as ``reclaimer-gateway run`` does)
+    and the face's placement from its systemd unit."""
+
+    options: RealtimeOptions
+    face: Placement
+    config_path: Path
+    face_unit_path: Path
+    outside_cpus: tuple[int, ...]
+    """CPUs the benchmark's own threads (the feeder: the bus) keep: all this process had."""
+
+    def as_dict(self) -> dict[str, object]:
+        """JSON-ready."""
+        o = self.options
+        return {
+            "config": str(self.config_path),
+            "face_unit": str(self.face_unit_path),
+            "loop_realtime_options": {
+                "sched_fifo_priority": o.sched_fifo_priority,
+                "cpu_affinity": None if o.cpu_affinity is None else list(o.cpu_affinity),
+                "lock_memory": o.lock_memory,
+                "freeze_gc": o.freeze_gc,
+                "switch_interval_s": o.switch_interval_s,
+                "timer_slack_ns": o.timer_slack_ns,
+            },
+            "face_placement": self.face.as_dict(),
+            "feeder_cpus": list(self.outside_cpus),
+        }
+
+
+def load_deployment(config: Path = PRODUCTION_CONFIG, face_unit: Path = FACE_UNIT) -> Deployment:
+    """Read the production config's ``loop`` realtime options and the face unit's placement.
+    Raises :class:`gateway.errors.ConfigError`, OSError or ValueError on a bad file."""
+    cfg = load_config(config)
+    return Deployment(
+        options=options_from_config(cfg.loop.realtime, cfg.loop.switch_interval_s),
+        face=unit_placement(face_unit),
+        config_path=config,
+        face_unit_path=face_unit,
+        outside_cpus=tuple(sorted(os.sched_getaffinity(0))),
+    )
+
+
 CLOSE_TIMEOUT_S = 60.0
 """How long the face helper may take to disconnect its client and stop, in s."""
 
@@ -497,13 +698,15 @@ class FaceHelper:
     """The face and its 10 Hz client in another process (:mod:`bench._face_helper`), running
     only during the face-on segments: SIGSTOP'd otherwise, so it costs the others nothing."""
 
-    def __init__(self, directory: Path) -> None:
+    def __init__(self, directory: Path, placement: Placement | None = None) -> None:
         directory = directory.resolve()  # config paths resolve against config/ otherwise
         directory.mkdir(parents=True, exist_ok=True)
         self.stderr_path = directory / "stderr.log"
         self._stderr = self.stderr_path.open("w", encoding="utf-8")
+        self.placement = placement
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "bench._face_helper", str(directory)],
+            [sys.executable, "-m", "bench._face_helper", str(directory)]
+            + ([] if placement is None else placement.helper_args()),
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=self._stderr,
@@ -515,6 +718,8 @@ class FaceHelper:
             self.proc.kill()
             raise RuntimeError(f"face helper did not start: {line!r}")
         self.port = int(line[1])
+        # every thread of the helper, as the OS runs it (the client and face threads are up)
+        self.observed = observe_placement(self.proc.pid)
         self.proc.send_signal(signal.SIGSTOP)  # until the first face-on segment
         self.running = False
         self.on_wall_ns = 0
@@ -553,16 +758,13 @@ class FaceHelper:
         return stats
 
 
-_FACE: FaceHelper | None = None
+_FACES: dict[bool, FaceHelper] = {}
+"""The running face helpers, by :attr:`Config.deployed` (plain, or placed as its unit)."""
+_DEPLOYMENT: Deployment | None = None
 
 
-def run_segment(cfg: Config, builder: SutBuilder, grid: Grid, ticks: int) -> None:
-    """Run one segment of ``cfg`` on the grid and fold its statistics and samples in."""
-    if _FACE is not None:
-        _FACE.set_running(cfg.face is True)
-    t0 = time.monotonic_ns()
+def _run_ticks(cfg: Config, builder: SutBuilder, grid: Grid, ticks: int) -> None:
     clock = MonotonicClock(cfg.sleep_method)
-    cfg.segment_starts.append(len(cfg.samples))
     if cfg.kind == "sleep_ab":
         # Both sleep primitives on one bare loop, alternating tick by tick: same conditions.
         clocks = (MonotonicClock("sleep"), MonotonicClock("clock_nanosleep"))
@@ -582,8 +784,11 @@ def run_segment(cfg: Config, builder: SutBuilder, grid: Grid, ticks: int) -> Non
             cfg.samples.append((k0 + i, late))
         cfg.stats.ticks += ticks
     else:
-        forward = None if cfg.face is None or _FACE is None else _FACE.port
-        sut = builder(BenchParams(grid.period_ns, FULL_BUS_FRAMES_S, cfg.cpu_hog, forward))
+        helper = _FACES.get(cfg.deployed)
+        forward = None if cfg.face is None or helper is None else helper.port
+        feeder_cpus = _DEPLOYMENT.outside_cpus if cfg.deployed and _DEPLOYMENT else None
+        params = BenchParams(grid.period_ns, FULL_BUS_FRAMES_S, cfg.cpu_hog, forward, feeder_cpus)
+        sut = builder(params)
         handler = sut.start()
         samples = cfg.samples
 
@@ -591,15 +796,40 @@ def run_segment(cfg: Config, builder: SutBuilder, grid: Grid, ticks: int) -> Non
             samples.append((grid.index(stats.deadline_ns), stats.lateness_ns))
 
         loop = Loop(grid.period_ns, handler, clock=clock, on_tick=on_tick)
+        # deployed: the switch interval is one of the options applied before start()
+        switch = None if cfg.deployed else cfg.switch_interval_s
         try:
             time.sleep(0.2)  # let the feeder reach its steady rate
-            with realtime(RealtimeOptions(switch_interval_s=cfg.switch_interval_s)):
+            with realtime(RealtimeOptions(switch_interval_s=switch)):
                 loop.run(max_ticks=ticks, start_ns=grid.next_start(clock.now_ns()))
         finally:
             extras = sut.stop()
         cfg.stats.merge(loop.stats)
         for key, value in extras.items():
             cfg.extras.setdefault(key, []).append(value)
+
+
+def run_segment(cfg: Config, builder: SutBuilder, grid: Grid, ticks: int) -> None:
+    """Run one segment of ``cfg`` on the grid and fold its statistics and samples in.
+
+    A deployed configuration first applies the production config's realtime options in this
+    (the loop's) thread, as ``reclaimer-gateway run`` does before the gateway starts its
+    receive thread, and restores them after the segment."""
+    for deployed, helper in _FACES.items():
+        helper.set_running(cfg.face is True and cfg.deployed == deployed)
+    t0 = time.monotonic_ns()
+    cfg.segment_starts.append(len(cfg.samples))
+    applied: RealtimeReport | None = None
+    if cfg.deployed:
+        if _DEPLOYMENT is None:
+            raise RuntimeError(f"{cfg.name}: a deployed configuration without a deployment")
+        applied = apply_realtime(_DEPLOYMENT.options)
+        cfg.note_realtime(applied)
+    try:
+        _run_ticks(cfg, builder, grid, ticks)
+    finally:
+        if applied is not None:
+            applied.restore()
     cfg.wall_ns += time.monotonic_ns() - t0
 
 
@@ -608,12 +838,15 @@ def run_segment(cfg: Config, builder: SutBuilder, grid: Grid, ticks: int) -> Non
 # ------------------------------------------------------------------------------------------
 
 
-def witness_main(out: Path, origin_ns: int, period_ns: int, offset_ns: int, cpu: int) -> None:
+def witness_main(
+    out: Path, origin_ns: int, period_ns: int, offset_ns: int, cpu: int, fifo: int | None = None
+) -> None:
     """Bare absolute-deadline loop at ``origin + offset + k * period`` (ns) until killed,
-    pinned to ``cpu`` (-1: not pinned); writes ``"k lateness_ns"`` lines to ``out``."""
+    pinned to ``cpu`` (-1: not pinned), SCHED_FIFO at priority ``fifo`` if given; writes
+    ``"k lateness_ns"`` lines to ``out``."""
     if cpu >= 0:
         os.sched_setaffinity(0, {cpu})
-    apply_realtime(RealtimeOptions(timer_slack_ns=1))
+    apply_realtime(RealtimeOptions(timer_slack_ns=1, sched_fifo_priority=fifo))
     clock = MonotonicClock()
     grid = Grid(origin_ns + offset_ns, period_ns)
     k = grid.index(grid.next_start(clock.now_ns()))
@@ -628,10 +861,16 @@ def witness_main(out: Path, origin_ns: int, period_ns: int, offset_ns: int, cpu:
 class Witness:
     """Runs :func:`witness_main` in a subprocess; :meth:`stop` returns ``{k: lateness_ns}``."""
 
-    def __init__(self, grid: Grid, offset_ns: int, directory: Path, cpu: int) -> None:
-        self.path = directory / f"loop-witness-cpu{cpu}.txt"
+    def __init__(
+        self, grid: Grid, offset_ns: int, directory: Path, cpu: int, fifo: int | None = None
+    ) -> None:
+        self.cpu = cpu
+        self.fifo = fifo
+        self.path = directory / f"loop-witness-{'fifo' if fifo else 'other'}-cpu{cpu}.txt"
         self.path.unlink(missing_ok=True)
         args = [str(self.path), str(grid.origin_ns), str(grid.period_ns), str(offset_ns), str(cpu)]
+        if fifo is not None:
+            args += ["--witness-fifo", str(fifo)]
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "bench.loop", "--witness", *args],
             cwd=Path(__file__).resolve().parents[1],
@@ -660,10 +899,10 @@ class Witness:
         return out
 
 
-def start_witnesses(grid: Grid, directory: Path) -> list[Witness]:
-    """One witness per CPU this process may run on (at most 8)."""
+def start_witnesses(grid: Grid, directory: Path, fifo: int | None = None) -> list[Witness]:
+    """One witness per CPU this process may run on (at most 8), SCHED_FIFO ``fifo`` if given."""
     cpus = sorted(os.sched_getaffinity(0))[:8]
-    witnesses = [Witness(grid, WITNESS_OFFSET_NS, directory, cpu) for cpu in cpus]
+    witnesses = [Witness(grid, WITNESS_OFFSET_NS, directory, cpu, fifo) for cpu in cpus]
     try:
         for w in witnesses:
             w.wait_started()
@@ -761,6 +1000,8 @@ class PairedRatios:
         return len(self.ratios)
 
     def _q(self, q: float) -> float | None:
+        import numpy as np  # here: the witness processes import this module, keep them lean
+
         return float(np.percentile(self.ratios, q)) if self.ratios else None
 
     @property
@@ -894,6 +1135,34 @@ def face_configs() -> list[Config]:
     ]
 
 
+def deployed_configs(deployment: Deployment | None = None) -> list[Config]:
+    """The isolation as deployed: the bare loop and the gateway with the production config's
+    realtime options, and the face pair (gateway as deployed, our frames forwarded) with the
+    face helper placed as its unit places it. ``deployment`` gives the switch interval shown
+    (the applied one comes from it in any case)."""
+    switch = FIX_SWITCH_INTERVAL_S
+    if deployment is not None and deployment.options.switch_interval_s is not None:
+        switch = deployment.options.switch_interval_s
+    return [
+        Config("baseline_time_sleep_deployed", "baseline", deployed=True),
+        Config(
+            f"sut_can_rx_switch_{FIX_SWITCH_INTERVAL_S * 1e3:g}ms_deployed",
+            "sut",
+            switch_interval_s=switch,
+            deployed=True,
+        ),
+    ] + [
+        Config(
+            f"sut_can_rx_face_{'on' if on else 'off'}_deployed",
+            "sut",
+            switch_interval_s=switch,
+            face=on,
+            deployed=True,
+        )
+        for on in (False, True)
+    ]
+
+
 def _config_entry(
     cfg: Config, witness: dict[int, int], base: Config, base_clean: LatencyHistogram
 ) -> dict[str, object]:
@@ -910,6 +1179,7 @@ def _config_entry(
             None if cfg.kind == "baseline" else (cfg.switch_interval_s or 0.005) * 1e3
         ),
         "cpu_hog_thread": cfg.cpu_hog,
+        "deployed": cfg.deployed,
         "ticks": cfg.stats.ticks,
         "overruns": cfg.stats.overruns,
         "skipped": cfg.stats.skipped,
@@ -945,9 +1215,18 @@ def run_benchmark(
     out: Path = OUT,
     configs: Sequence[Config] | None = None,
     pairs: int = DEFAULT_PAIRS,
+    deployment: Deployment | None = None,
 ) -> dict[str, object]:
     """Run every configuration for ``seconds_per_config`` s in ``segment_s`` s interleaved
     segments with the witness running; write and return the JSON report (times in ms).
+
+    With ``deployment``, the deployed configurations (:func:`deployed_configs`) run with its
+    realtime options and face placement and ``report["deployed"]`` holds their verdicts;
+    without, deployed configurations are dropped. The deployed configurations have witnesses
+    of their own, SCHED_FIFO :data:`WITNESS_FIFO_PRIORITY`: the gateway's SCHED_FIFO threads
+    would make a SCHED_OTHER witness on the loop's CPU late, and the stall rule would then drop
+    exactly the ticks on which the gateway's own threads competed with its loop. The plain
+    configurations keep the SCHED_OTHER witnesses (and the stall rule of plain runs).
 
     Each verdict (``met``) is the median of ``pairs`` paired ratios (:func:`paired_ratios`:
     the rounds split in ``pairs`` blocks of consecutive rounds, the stall-free p99 of both
@@ -961,17 +1240,39 @@ def run_benchmark(
     out.parent.mkdir(parents=True, exist_ok=True)
     # Timer slack 1 ns for the loop thread in every configuration, baselines included.
     common = apply_realtime(RealtimeOptions(timer_slack_ns=1))
-    global _FACE
-    face_error: str | None = None
-    if any(c.face is not None for c in cfgs):
+    global _DEPLOYMENT
+    if deployment is None:
+        cfgs = [c for c in cfgs if not c.deployed]
+    _DEPLOYMENT = deployment
+    face_errors: dict[bool, str] = {}
+    placement_error: str | None = None
+    for deployed in (False, True):
+        if not any(c.face is not None and c.deployed == deployed for c in cfgs):
+            continue
+        directory = out.parent / ("face-helper-deployed" if deployed else "face-helper")
         try:
-            _FACE = FaceHelper(out.parent / "face-helper")
+            placement = deployment.face if deployed and deployment is not None else None
+            helper = FaceHelper(directory, placement)
         except (RuntimeError, OSError) as e:
-            face_error = str(e)
-            cfgs = [c for c in cfgs if c.face is None]
+            face_errors[deployed] = str(e)
+            cfgs = [c for c in cfgs if c.face is None or c.deployed != deployed]
+            continue
+        _FACES[deployed] = helper
+        if placement is not None:
+            placement_error = placement_matches(placement, helper.observed)
+    fifo = WITNESS_FIFO_PRIORITY if deployment is not None else None
     witnesses = start_witnesses(grid, out.parent)
+    try:
+        fifo_witnesses = [] if fifo is None else start_witnesses(grid, out.parent, fifo)
+    except BaseException:
+        stop_witnesses(witnesses)
+        raise
+    witness_placement = {
+        f"{'fifo' if w.fifo else 'other'}_cpu{w.cpu}": observe_placement(w.proc.pid)
+        for w in witnesses + fifo_witnesses
+    }
     t0 = time.monotonic()
-    face_stats: dict[str, float | str] = {}
+    face_stats: dict[bool, dict[str, float | str]] = {}
     try:
         for r in range(rounds):
             order = cfgs[r % len(cfgs) :] + cfgs[: r % len(cfgs)]
@@ -980,12 +1281,18 @@ def run_benchmark(
             print(f"  round {r + 1}/{rounds} ({time.monotonic() - t0:.0f} s)", flush=True)
     finally:
         witness = stop_witnesses(witnesses)
+        fifo_witness = stop_witnesses(fifo_witnesses)
         common.restore()
-        if _FACE is not None:
-            face_on_s = _FACE.on_wall_ns / 1e9
-            face_stats = _FACE.close()
-            face_stats["face_on_wall_s"] = face_on_s
-            _FACE = None
+        for deployed, helper in list(_FACES.items()):
+            face_on_s = helper.on_wall_ns / 1e9
+            face_stats[deployed] = helper.close()
+            face_stats[deployed]["face_on_wall_s"] = face_on_s
+            del _FACES[deployed]
+        _DEPLOYMENT = None
+
+    def witness_of(cfg: Config) -> dict[int, int]:
+        """The witnesses that judge ``cfg``'s ticks: SCHED_FIFO ones for deployed configs."""
+        return fifo_witness if cfg.deployed else witness
 
     base = cfgs[0]
     base_clean = _hist([lt for k, lt in base.samples if witness.get(k, STALL_NS + 1) <= STALL_NS])
@@ -1001,7 +1308,7 @@ def run_benchmark(
                     ),
                 }
         else:
-            results[cfg.name] = _config_entry(cfg, witness, base, base_clean)
+            results[cfg.name] = _config_entry(cfg, witness_of(cfg), base, base_clean)
 
     def clean_p(name: str, percentile: float) -> float | None:
         """Stall-free lateness percentile of config ``name`` (ms)."""
@@ -1024,11 +1331,13 @@ def run_benchmark(
         for scenario in ("can_rx", "can_rx+hog")
     }
     fixed = {
-        c.name: c for c in cfgs if c.kind == "sut" and c.switch_interval_s == FIX_SWITCH_INTERVAL_S
+        c.name: c
+        for c in cfgs
+        if c.kind == "sut" and c.switch_interval_s == FIX_SWITCH_INTERVAL_S and not c.deployed
     }
 
     by_round = {
-        c.name: stall_free_rounds(c.samples, c.segment_starts, witness)
+        c.name: stall_free_rounds(c.samples, c.segment_starts, witness_of(c))
         for c in cfgs
         if c.kind != "sleep_ab"
     }
@@ -1087,8 +1396,20 @@ def run_benchmark(
             f"a tick is a machine stall when one of the {len(witnesses)} witnesses (bare loops "
             f"in other processes, one pinned per CPU, same grid + {WITNESS_OFFSET_NS / 1e6:g} ms)"
             f" was more than {STALL_NS / 1e6:g} ms late on the same grid index"
+            + (
+                ""
+                if fifo is None
+                else f"; deployed configurations: {len(fifo_witnesses)} more witnesses, "
+                f"SCHED_FIFO {fifo}, judge their ticks instead"
+            )
         ),
         "witness_all_ticks": _ms(_hist(list(witness.values()))),
+        **(
+            {}
+            if fifo is None
+            else {"fifo_witness_all_ticks": _ms(_hist(list(fifo_witness.values())))}
+        ),
+        "witness_placement": witness_placement,
         "sleep_method_ab": sleep_ab,
         "gil_switch_interval_cost_stall_free_ms": gil_cost,
         "segments": {"rounds": rounds, "segment_s": segment_s, "interleaved": True},
@@ -1101,15 +1422,127 @@ def run_benchmark(
         },
         "configs": results,
     }
-    if face_error is not None or any(c.face is not None for c in cfgs):
+    if False in face_errors or any(c.face is not None and not c.deployed for c in cfgs):
         face_pair = (
             None
-            if face_error is not None
+            if False in face_errors
             else paired("sut_can_rx_face_off", "sut_can_rx_face_on", TARGET_FACE_P99_RATIO)
         )
-        report["face"] = _face_report(results, face_stats, face_error, face_pair)
+        report["face"] = _face_report(
+            results, face_stats.get(False, {}), face_errors.get(False), face_pair
+        )
+    summary: dict[str, dict[str, object]] = {"plain": {}}
+    if "sut_can_rx_switch_0.5ms" in fixed:
+        summary["plain"]["gateway_vs_bare"] = _brief(
+            paired(base.name, "sut_can_rx_switch_0.5ms", TARGET_P99_RATIO)
+        )
+    face = report.get("face")
+    if isinstance(face, dict) and isinstance(face.get("paired"), dict):
+        summary["plain"]["face_on_vs_off"] = {**_brief(face["paired"]), "met": face["met"]}
+    if deployment is not None:
+        deployed_report = _deployed_report(
+            deployment,
+            [c for c in cfgs if c.deployed],
+            results,
+            paired,
+            base.name,
+            face_stats.get(True, {}),
+            face_errors.get(True),
+            placement_error,
+            witness_placement,
+        )
+        report["deployed"] = deployed_report
+        deployed_summary = deployed_report["summary"]
+        assert isinstance(deployed_summary, dict)
+        summary["deployed"] = deployed_summary
+    report["paired_summary"] = summary
     out.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     return report
+
+
+def _brief(pair: dict[str, object]) -> dict[str, object]:
+    """The headline of a paired verdict: median, spread, pairs, met (and why not)."""
+    keys = ("a", "b", "median", "min", "max", "iqr", "pairs", "met", "reason")
+    return {k: pair[k] for k in keys if k in pair}
+
+
+def _deployed_report(
+    deployment: Deployment,
+    cfgs: Sequence[Config],
+    results: dict[str, dict[str, object]],
+    paired: Callable[[str, str, float], dict[str, object]],
+    plain_base: str,
+    face_stats: dict[str, float | str],
+    face_error: str | None,
+    placement_error: str | None,
+    witness_placement: dict[str, dict[str, object]],
+) -> dict[str, object]:
+    """The deployed configurations' verdicts, withheld (``met`` False, ``reason``) when an
+    option was not applied in some segment, the feeder kept the gateway's realtime options,
+    the face helper did not run as its unit places it, or a witness did not run SCHED_FIFO."""
+    names = {c.name for c in cfgs}
+    problems: list[str] = []
+    for c in cfgs:
+        for option, why in c.realtime_failed.items():
+            problems.append(f"{c.name}: {option} not applied: {why}")
+        shed = c.extras.get("feeder_outside_gateway_realtime")
+        if shed is not None and min(shed) < 1.0:
+            problems.append(f"{c.name}: the feeder could not drop the gateway's realtime options")
+    for name, seen in witness_placement.items():
+        if not name.startswith("fifo_"):
+            continue
+        threads = seen.get("threads")
+        main = threads.get(str(seen.get("pid"))) if isinstance(threads, dict) else None
+        if not isinstance(main, dict) or main.get("policy") != "fifo":
+            problems.append(f"witness {name}: its loop thread does not run SCHED_FIFO: {seen}")
+    gateway_name = f"sut_can_rx_switch_{FIX_SWITCH_INTERVAL_S * 1e3:g}ms_deployed"
+    out: dict[str, object] = {
+        "setup": deployment.as_dict(),
+        "realtime_by_config": {
+            c.name: {"applied_segments": c.realtime_applied, "failed": c.realtime_failed}
+            for c in cfgs
+        },
+        "claimable": not problems,
+    }
+    if problems:
+        out["reason"] = "no deployed verdict: " + "; ".join(problems)
+
+    def withheld(pair: dict[str, object]) -> dict[str, object]:
+        if problems:
+            reason = "; ".join(x for x in (str(pair.get("reason", "")), str(out["reason"])) if x)
+            return {**pair, "met": False, "reason": reason}
+        return pair
+
+    summary: dict[str, object] = {}
+    base_name = "baseline_time_sleep_deployed"
+    if gateway_name in names and base_name in names:
+        pair = withheld(paired(base_name, gateway_name, TARGET_P99_RATIO))
+        out["gateway_vs_bare"] = pair
+        summary["gateway_vs_bare"] = _brief(pair)
+        # for comparison: against the plain bare loop (SCHED_OTHER, not pinned)
+        plain = withheld(paired(plain_base, gateway_name, TARGET_P99_RATIO))
+        out["gateway_vs_plain_bare"] = plain
+        summary["gateway_vs_plain_bare"] = _brief(plain)
+    off, on = "sut_can_rx_face_off_deployed", "sut_can_rx_face_on_deployed"
+    if face_error is not None or {off, on} <= names:
+        face_pair = None if face_error is not None else paired(off, on, TARGET_FACE_P99_RATIO)
+        face = _face_report(results, face_stats, face_error, face_pair, off, on)
+        face["placement_requested"] = deployment.face.as_dict()
+        if placement_error is not None:
+            face["met"] = False
+            face["reason"] = f"the face helper did not run as its unit places it: {placement_error}"
+        elif problems:
+            face["met"] = False
+            face["reason"] = str(out["reason"])
+        out["face"] = face
+        if isinstance(face.get("paired"), dict):
+            summary["face_on_vs_off"] = {
+                **_brief(face["paired"]),  # type: ignore[arg-type]
+                "met": face["met"],
+                **({"reason": face["reason"]} if "reason" in face else {}),
+            }
+    out["summary"] = summary
+    return out
 
 
 def _face_report(
@@ -1212,20 +1645,40 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--no-face", action="store_true", help="skip the face-on / face-off comparison"
     )
     parser.add_argument(
+        "--deployed",
+        action="store_true",
+        help="also measure the isolation as deployed: the gateway with config/production.yaml's "
+        "loop realtime options, the face placed as its systemd unit places it",
+    )
+    parser.add_argument(
         "--witness", nargs=5, metavar=("OUT", "ORIGIN", "PERIOD", "OFFSET", "CPU"), help="internal"
     )
+    parser.add_argument("--witness-fifo", type=int, default=None, help="internal")
     args = parser.parse_args(argv)
     if args.witness is not None:
         path, origin, period, offset, cpu = args.witness
-        witness_main(Path(path), int(origin), int(period), int(offset), int(cpu))
+        witness_main(Path(path), int(origin), int(period), int(offset), int(cpu), args.witness_fifo)
         return
     if not (args.seconds > 0 and args.segment > 0):
         parser.error("--seconds and --segment must be > 0")
     if args.pairs < 1:
         parser.error("--pairs must be >= 1")
+    deployment: Deployment | None = None
+    if args.deployed:
+        try:
+            deployment = load_deployment()
+        except ConfigError as exc:
+            parser.exit(2, f"{PRODUCTION_CONFIG}: {'; '.join(exc.problems)}\n")
+        except (OSError, ValueError, KeyError) as exc:
+            parser.exit(2, f"--deployed: {FACE_UNIT} or {PRODUCTION_CONFIG}: {exc}\n")
     builder = build_gateway if args.sut is None else _load_builder(args.sut)
     chosen = default_configs() + ([] if args.no_face else face_configs())
-    report = run_benchmark(builder, args.seconds, args.segment, args.out, chosen, args.pairs)
+    if deployment is not None:
+        extra = deployed_configs(deployment)
+        chosen += [c for c in extra if c.face is None or not args.no_face]
+    report = run_benchmark(
+        builder, args.seconds, args.segment, args.out, chosen, args.pairs, deployment
+    )
     configs = report["configs"]
     assert isinstance(configs, dict)
     header = f"{'(lateness, ms)':34s} {'p50':>7s} {'p90':>7s} {'p99':>7s} {'max':>8s} {'p99x':>6s}"
@@ -1247,6 +1700,21 @@ def main(argv: Sequence[str] | None = None) -> None:
         pair = face.get("paired")
         line = _pair_line(pair) if isinstance(pair, dict) else f"met False ({face.get('reason')})"
         print(f"face on / off <= {TARGET_FACE_P99_RATIO}: {line}")
+    deployed = report.get("deployed")
+    if isinstance(deployed, dict):
+        for key, target in (("gateway_vs_bare", TARGET_P99_RATIO), ("face", None)):
+            item = deployed.get(key)
+            if not isinstance(item, dict):
+                continue
+            pair = item.get("paired", item)
+            assert isinstance(pair, dict)
+            label = (
+                f"deployed gateway / deployed bare loop <= {target}"
+                if target is not None
+                else f"deployed face on / off <= {TARGET_FACE_P99_RATIO}"
+            )
+            reason = f" ({item['reason']})" if item.get("reason") and "reason" not in pair else ""
+            print(f"{label}: {_pair_line({**pair, 'met': item['met']})}{reason}")
     print(f"-> {args.out}")
 
 
