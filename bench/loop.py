@@ -41,16 +41,18 @@ all ticks at once are kept as ``pooled_*``.
   with the others. The bare loop and the gateway run with ``config/production.yaml``'s
   ``loop`` realtime options (SCHED_FIFO, CPU affinity, mlockall, switch interval), applied
   with :func:`gateway.realtime.apply_realtime` in the loop's thread before the gateway starts
-  its receive thread, as ``reclaimer-gateway run`` does (the feeder, standing for the bus,
-  drops them: SCHED_OTHER on every CPU); the face pair runs a second face helper placed as
-  ``config/systemd/reclaimer-gateway-face.service`` places it (``CPUAffinity=``, ``Nice=``,
-  ``CPUSchedulingPolicy=``, checked on every thread from ``/proc``). Their ticks are judged
-  by SCHED_FIFO 99 witnesses (a SCHED_OTHER witness on the loop's CPU would be made late by
-  the gateway's own SCHED_FIFO threads). Targets: deployed gateway / deployed bare loop and
-  deployed face on / off; the gateway against the plain bare loop is given for comparison.
-  An option not applied (no CAP_SYS_NICE, a missing CPU...), a feeder still realtime, a face
-  helper not placed or a witness not SCHED_FIFO: ``claimable`` false, the reason, no verdict.
-  ``report["paired_summary"]`` puts the plain and the deployed medians side by side.
+  its receive thread, as ``reclaimer-gateway run`` does. The feeder, standing for the bus,
+  drops them: SCHED_OTHER, on the CPUs the gateway unit's ``CPUAffinity=`` gives the
+  gateway's process (in the benchmark it is a thread of that process). The face pair runs a
+  second face helper placed as ``config/systemd/reclaimer-gateway-face.service`` places it
+  (``CPUAffinity=``, ``Nice=``, ``CPUSchedulingPolicy=``, checked on every thread from
+  ``/proc``). Their ticks are judged by SCHED_FIFO 99 witnesses (a SCHED_OTHER witness on the
+  loop's CPU would be made late by the gateway's own SCHED_FIFO threads). Targets: deployed
+  gateway / deployed bare loop and deployed face on / off; the gateway against the plain bare
+  loop is given for comparison. An option not applied (no CAP_SYS_NICE, a missing CPU...), a
+  feeder still realtime, a face helper not placed or a witness not SCHED_FIFO: ``claimable``
+  false, the reason, no verdict. ``report["paired_summary"]`` puts the plain and the deployed
+  medians side by side.
 
 Run: ``python -m bench.loop [--seconds 50] [--segment 1] [--pairs 5] [--deployed]`` (about
 10 min, 15 with ``--deployed``; 50 rounds, 5 pairs of 10 rounds = 500 ticks a block).
@@ -110,6 +112,7 @@ OUT = Path("logs/bench/loop.json")
 ROOT = Path(__file__).resolve().parents[1]
 PRODUCTION_CONFIG = ROOT / "config" / "production.yaml"
 FACE_UNIT = ROOT / "config" / "systemd" / "reclaimer-gateway-face.service"
+GATEWAY_UNIT = ROOT / "config" / "systemd" / "reclaimer-gateway.service"
 WITNESS_FIFO_PRIORITY = 99  # --deployed: above the gateway's SCHED_FIFO threads
 RATE_HZ = 50.0
 FULL_BUS_FRAMES_S = 7_400.0  # 8-byte standard frames at 1 Mbit/s, worst-case bit stuffing
@@ -153,7 +156,8 @@ class BenchParams:
     feeder_cpus: tuple[int, ...] | None = None
     """Deployed mode: the gateway's realtime options are applied before ``start()``, so that
     its threads inherit them as in the daemon; the feeder stands for the bus, not for the
-    gateway, and drops them (:func:`shed_realtime`: SCHED_OTHER on these CPUs)."""
+    gateway's loop, and drops them (:func:`shed_realtime`: SCHED_OTHER on these CPUs, those of
+    the gateway's process: :attr:`Deployment.feeder_cpus`)."""
 
 
 def shed_realtime(cpus: tuple[int, ...] | None) -> float:
@@ -649,14 +653,23 @@ def placement_matches(want: Placement, seen: dict[str, object]) -> str | None:
 class Deployment:
     """The isolation a deployment uses: the loop's realtime options from the production config
     (applied with :func:`gateway.realtime.apply_realtime`, as ``reclaimer-gateway run`` does)
-    and the face's placement from its systemd unit."""
+    and the placement of the gateway's and the face's processes from their systemd units."""
 
     options: RealtimeOptions
     face: Placement
+    gateway: Placement
     config_path: Path
     face_unit_path: Path
-    outside_cpus: tuple[int, ...]
-    """CPUs the benchmark's own threads (the feeder: the bus) keep: all this process had."""
+    gateway_unit_path: Path
+
+    @property
+    def feeder_cpus(self) -> tuple[int, ...]:
+        """Where the feeder runs (SCHED_OTHER): a thread of the gateway's process in the
+        benchmark, so on the CPUs the gateway unit's ``CPUAffinity=`` gives that process (all
+        CPUs without one); so placed, the face's CPUs cannot delay it while it holds the GIL,
+        as they cannot delay the bus it stands for."""
+        cpus = self.gateway.cpus
+        return tuple(sorted(os.sched_getaffinity(0))) if cpus is None else cpus
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready."""
@@ -672,21 +685,28 @@ class Deployment:
                 "switch_interval_s": o.switch_interval_s,
                 "timer_slack_ns": o.timer_slack_ns,
             },
+            "gateway_unit": str(self.gateway_unit_path),
             "face_placement": self.face.as_dict(),
-            "feeder_cpus": list(self.outside_cpus),
+            "gateway_process_placement": self.gateway.as_dict(),
+            "feeder_cpus": list(self.feeder_cpus),
+            "feeder_policy": "other",
         }
 
 
-def load_deployment(config: Path = PRODUCTION_CONFIG, face_unit: Path = FACE_UNIT) -> Deployment:
-    """Read the production config's ``loop`` realtime options and the face unit's placement.
-    Raises :class:`gateway.errors.ConfigError`, OSError or ValueError on a bad file."""
+def load_deployment(
+    config: Path = PRODUCTION_CONFIG, face_unit: Path = FACE_UNIT, gateway_unit: Path = GATEWAY_UNIT
+) -> Deployment:
+    """Read the production config's ``loop`` realtime options and the units' placements.
+    Raises :class:`gateway.errors.ConfigError`, OSError, ValueError or KeyError (no
+    ``[Service]`` section) on a bad file."""
     cfg = load_config(config)
     return Deployment(
         options=options_from_config(cfg.loop.realtime, cfg.loop.switch_interval_s),
         face=unit_placement(face_unit),
+        gateway=unit_placement(gateway_unit),
         config_path=config,
         face_unit_path=face_unit,
-        outside_cpus=tuple(sorted(os.sched_getaffinity(0))),
+        gateway_unit_path=gateway_unit,
     )
 
 
@@ -786,7 +806,7 @@ def _run_ticks(cfg: Config, builder: SutBuilder, grid: Grid, ticks: int) -> None
     else:
         helper = _FACES.get(cfg.deployed)
         forward = None if cfg.face is None or helper is None else helper.port
-        feeder_cpus = _DEPLOYMENT.outside_cpus if cfg.deployed and _DEPLOYMENT else None
+        feeder_cpus = _DEPLOYMENT.feeder_cpus if cfg.deployed and _DEPLOYMENT else None
         params = BenchParams(grid.period_ns, FULL_BUS_FRAMES_S, cfg.cpu_hog, forward, feeder_cpus)
         sut = builder(params)
         handler = sut.start()
@@ -1670,7 +1690,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         except ConfigError as exc:
             parser.exit(2, f"{PRODUCTION_CONFIG}: {'; '.join(exc.problems)}\n")
         except (OSError, ValueError, KeyError) as exc:
-            parser.exit(2, f"--deployed: {FACE_UNIT} or {PRODUCTION_CONFIG}: {exc}\n")
+            parser.exit(2, f"--deployed: {PRODUCTION_CONFIG} or the units: {exc}\n")
     builder = build_gateway if args.sut is None else _load_builder(args.sut)
     chosen = default_configs() + ([] if args.no_face else face_configs())
     if deployment is not None:

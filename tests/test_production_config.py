@@ -7,28 +7,33 @@ import os
 import subprocess
 import sys
 import threading
+import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
 
+import bench.loop
 from bench._face_helper import place
 from bench.loop import (
     FACE_UNIT,
+    GATEWAY_UNIT,
     PRODUCTION_CONFIG,
+    Grid,
     Placement,
+    deployed_configs,
     load_deployment,
     observe_placement,
     parse_cpu_list,
     placement_matches,
+    run_segment,
     unit_placement,
 )
 from gateway.config import DEFAULT_CONFIG_PATH, load_config
 from gateway.realtime import RealtimeOptions, options_from_config
 from gateway.sim.composed import load_sim_config
-
-GATEWAY_UNIT = FACE_UNIT.with_name("reclaimer-gateway.service")
 
 # What production.yaml may change against reclaimer.yaml (besides dropping sim:).
 CHANGED = {
@@ -105,7 +110,8 @@ def test_bench_deployment_reads_the_production_config_and_the_face_unit() -> Non
     assert d.options.sched_fifo_priority == 60 and d.options.cpu_affinity == (1,)
     assert d.options.lock_memory and d.options.switch_interval_s == 0.0005
     assert d.face == Placement((0,), 10, "batch")
-    assert d.outside_cpus == tuple(sorted(os.sched_getaffinity(0)))
+    assert d.gateway == Placement((1,), 0, "other")
+    assert d.feeder_cpus == (1,)  # a thread of the gateway's process in the benchmark
     assert d.face.helper_args() == ["--cpus", "0", "--nice", "10", "--policy", "batch"]
 
 
@@ -171,3 +177,68 @@ def test_observed_placement_of_a_placed_process() -> None:
         proc.wait(timeout=10)
     assert "error" in observe_placement(proc.pid)  # gone: no threads to read
     assert placement_matches(Placement(None, 0, "other"), {"threads": {}}) == "no threads observed"
+
+
+def test_an_option_the_os_refuses_is_recorded_and_withholds_the_deployed_verdict(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A deployed segment whose realtime option fails (CPU 1023 does not exist here) still
+    runs, records why, and the deployed report claims nothing."""
+    deployment = replace(
+        load_deployment(), options=RealtimeOptions(cpu_affinity=(1023,), switch_interval_s=0.0005)
+    )
+    monkeypatch.setattr(bench.loop, "_DEPLOYMENT", deployment)
+    configs = deployed_configs(deployment)[:2]  # the bare loop and the gateway, deployed
+    base, gateway = configs
+    grid = Grid(time.monotonic_ns(), 20_000_000)
+    before = os.sched_getaffinity(0)
+    run_segment(base, bench.loop.build_can_load, grid, ticks=3)
+    assert os.sched_getaffinity(0) == before  # restored after the segment
+    assert base.samples and base.segment_starts == [0]
+    assert "cpu_affinity" in base.realtime_failed
+    assert base.realtime_applied == {"switch_interval_s": 1}
+    gateway.realtime_applied = {"switch_interval_s": 1}
+
+    def paired(a: str, b: str, target: float) -> dict[str, object]:
+        return {"a": a, "b": b, "median": 1.0, "met": True, "pairs": 5}
+
+    report = bench.loop._deployed_report(
+        deployment, configs, {}, paired, "baseline_time_sleep", {}, None, None, {}
+    )
+    assert report["claimable"] is False
+    assert "cpu_affinity not applied" in str(report["reason"])
+    pair = report["gateway_vs_bare"]
+    assert isinstance(pair, dict) and pair["met"] is False and pair["median"] == 1.0
+    assert "cpu_affinity" in str(pair["reason"])
+
+
+def test_the_deployed_verdict_stands_when_everything_was_applied() -> None:
+    deployment = load_deployment()
+    configs = deployed_configs(deployment)[:2]
+    for c in configs:
+        c.realtime_applied = {"sched_fifo_priority": 5}
+        c.extras["feeder_outside_gateway_realtime"] = [1.0] * 5
+
+    def paired(a: str, b: str, target: float) -> dict[str, object]:
+        return {"a": a, "b": b, "median": 1.5, "met": True, "pairs": 5}
+
+    fifo = {"fifo_cpu0": {"pid": 7, "threads": {"7": {"policy": "fifo"}}}}
+    report = bench.loop._deployed_report(
+        deployment, configs, {}, paired, "baseline_time_sleep", {}, None, None, fifo
+    )
+    assert report["claimable"] is True and "reason" not in report
+    assert report["gateway_vs_bare"] == paired("", "", 0) | {
+        "a": "baseline_time_sleep_deployed",
+        "b": "sut_can_rx_switch_0.5ms_deployed",
+    }
+    # a SCHED_OTHER witness for the deployed ticks, or a feeder left realtime: no verdict
+    other = {"fifo_cpu0": {"pid": 7, "threads": {"7": {"policy": "other"}}}}
+    report = bench.loop._deployed_report(
+        deployment, configs, {}, paired, "baseline_time_sleep", {}, None, None, other
+    )
+    assert report["claimable"] is False and "SCHED_FIFO" in str(report["reason"])
+    configs[1].extras["feeder_outside_gateway_realtime"] = [1.0, 0.0]
+    report = bench.loop._deployed_report(
+        deployment, configs, {}, paired, "baseline_time_sleep", {}, None, None, fifo
+    )
+    assert report["claimable"] is False and "feeder" in str(report["reason"])
