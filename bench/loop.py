@@ -1458,7 +1458,11 @@ def run_benchmark(
         )
     face = report.get("face")
     if isinstance(face, dict) and isinstance(face.get("paired"), dict):
-        summary["plain"]["face_on_vs_off"] = {**_brief(face["paired"]), "met": face["met"]}
+        summary["plain"]["face_on_vs_off"] = {
+            **_brief(face["paired"]),
+            "met": face["met"],
+            **({"reason": face["reason"]} if "reason" in face else {}),
+        }
     if deployment is not None:
         deployed_report = _deployed_report(
             deployment,
@@ -1548,12 +1552,14 @@ def _deployed_report(
         face_pair = None if face_error is not None else paired(off, on, TARGET_FACE_P99_RATIO)
         face = _face_report(results, face_stats, face_error, face_pair, off, on)
         face["placement_requested"] = deployment.face.as_dict()
+        reasons = [str(face["reason"])] if "reason" in face else []
         if placement_error is not None:
+            reasons.append(f"the face helper did not run as its unit places it: {placement_error}")
+        if problems:
+            reasons.append(str(out["reason"]))
+        if reasons:
             face["met"] = False
-            face["reason"] = f"the face helper did not run as its unit places it: {placement_error}"
-        elif problems:
-            face["met"] = False
-            face["reason"] = str(out["reason"])
+            face["reason"] = "; ".join(reasons)
         out["face"] = face
         if isinstance(face.get("paired"), dict):
             summary["face_on_vs_off"] = {
