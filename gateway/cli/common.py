@@ -22,6 +22,21 @@ def add_config_argument(parser: argparse.ArgumentParser, *, positional: bool = F
         )
 
 
+def add_duration_argument(
+    parser: argparse.ArgumentParser, *, default: float | None = None, help: str
+) -> None:
+    """Add ``--duration-s`` (dest ``duration_s``, seconds) and the old ``--duration`` spelling
+    as a hidden alias of it."""
+    parser.add_argument("--duration-s", type=float, default=default, metavar="S", help=help)
+    parser.add_argument(
+        "--duration",
+        type=float,
+        dest="duration_s",
+        default=argparse.SUPPRESS,
+        help=argparse.SUPPRESS,
+    )
+
+
 def report(problems: list[str]) -> None:
     """Print one line per problem to stderr."""
     for line in problems:

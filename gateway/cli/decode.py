@@ -10,7 +10,12 @@ from enum import Enum
 from typing import TYPE_CHECKING, TextIO
 
 from drivers.contracts import Device
-from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
+from gateway.cli.common import (
+    EXIT_BAD_INPUT,
+    add_config_argument,
+    add_duration_argument,
+    load_or_report,
+)
 
 if TYPE_CHECKING:
     import can
@@ -32,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--all", action="store_true", help="also show frames with ids we do not know"
     )
     parser.add_argument("--count", type=int, default=None, help="stop after N frames")
-    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    add_duration_argument(parser, help="stop after this many seconds")
 
 
 def format_value(value: object) -> str:
@@ -106,7 +111,7 @@ def view(
 
 
 def run(args: argparse.Namespace) -> int:
-    """Open the bus, decode and print until stopped (Ctrl-C), --count or --duration."""
+    """Open the bus, decode and print until stopped (Ctrl-C), --count or --duration-s."""
     cfg = load_or_report(args.config)
     if cfg is None:
         return EXIT_BAD_INPUT
@@ -138,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
             table=args.table,
             show_unknown=args.all,
             count=args.count,
-            duration_s=args.duration,
+            duration_s=args.duration_s,
         )
     except KeyboardInterrupt:
         pass

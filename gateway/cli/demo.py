@@ -9,7 +9,12 @@ import sys
 import threading
 from types import FrameType
 
-from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
+from gateway.cli.common import (
+    EXIT_BAD_INPUT,
+    add_config_argument,
+    add_duration_argument,
+    load_or_report,
+)
 
 HELP = (
     "run the gateway against the simulated reclaimer on a virtual bus: set-point schedule, "
@@ -20,9 +25,7 @@ HELP = (
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments: config, duration, faster than real time, recording switch."""
     add_config_argument(parser)
-    parser.add_argument(
-        "--duration", type=float, default=240.0, help="machine time to run, s (default 240)"
-    )
+    add_duration_argument(parser, default=240.0, help="machine time to run, s (default 240)")
     parser.add_argument(
         "--fast", action="store_true", help="run in simulated time, as fast as the machine goes"
     )
@@ -35,12 +38,12 @@ def run(args: argparse.Namespace) -> int:
     base = load_or_report(args.config)
     if base is None:
         return EXIT_BAD_INPUT
-    if not args.duration > 0:
-        print("--duration: must be > 0", file=sys.stderr)
+    if not args.duration_s > 0:
+        print("--duration-s: must be > 0", file=sys.stderr)
         return EXIT_BAD_INPUT
     from gateway import demo
 
-    cfg = demo.demo_config(base, args.duration, realtime=not args.fast)
+    cfg = demo.demo_config(base, args.duration_s, realtime=not args.fast)
     recorder = None
     if cfg.recording.enabled and not args.no_record:
         from gateway.recording.sink import open_recorder
@@ -53,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         if args.fast:
-            result = demo.run_fast(cfg, args.duration, sys.stdout, recorder)
+            result = demo.run_fast(cfg, args.duration_s, sys.stdout, recorder)
         else:
             signal.signal(signal.SIGINT, on_signal)
             signal.signal(signal.SIGTERM, on_signal)
@@ -61,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
 
             options = options_from_config(cfg.loop.realtime, cfg.loop.switch_interval_s)
             with realtime(options):
-                result = demo.run_realtime(cfg, args.duration, sys.stdout, recorder, stop)
+                result = demo.run_realtime(cfg, args.duration_s, sys.stdout, recorder, stop)
     finally:
         if recorder is not None:
             recorder.close()

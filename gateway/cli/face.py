@@ -16,7 +16,12 @@ import signal
 import sys
 from typing import TYPE_CHECKING
 
-from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
+from gateway.cli.common import (
+    EXIT_BAD_INPUT,
+    add_config_argument,
+    add_duration_argument,
+    load_or_report,
+)
 
 if TYPE_CHECKING:
     import can
@@ -39,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="read a password from stdin (prompted on a terminal), print its hash, exit",
     )
-    parser.add_argument("--duration", type=float, default=None, help="stop after this many s")
+    add_duration_argument(parser, help="stop after this many seconds")
     parser.add_argument(
         "--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"]
     )
@@ -91,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
-        return asyncio.run(_serve(cfg, bus, codecs, args.duration))
+        return asyncio.run(_serve(cfg, bus, codecs, args.duration_s))
     except GatewayError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

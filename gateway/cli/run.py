@@ -10,7 +10,12 @@ import threading
 import time
 from types import FrameType
 
-from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_checked_or_report
+from gateway.cli.common import (
+    EXIT_BAD_INPUT,
+    add_config_argument,
+    add_duration_argument,
+    load_checked_or_report,
+)
 
 HELP = "run the gateway: control the reclaimer over CAN until SIGTERM/SIGINT"
 
@@ -22,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_argument(parser)
     parser.add_argument("--interface", "-i", default=None, help="python-can interface override")
     parser.add_argument("--channel", default=None, help="python-can channel override")
-    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    add_duration_argument(parser, help="stop this many seconds after the first tick")
     parser.add_argument("--no-record", action="store_true", help="do not record to MCAP")
     parser.add_argument(
         "--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"]
@@ -94,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         period_ns = round(1e9 / cfg.loop.rate_hz)
         policy = None if interval is None else WatchdogPolicy(interval, period_ns)
         state = {"ready": False, "next_status": 0.0}
-        end: float | None = None  # --duration counts from the first tick (READY)
+        end: float | None = None  # --duration-s counts from the first tick (READY)
 
         gateway: Gateway
 
@@ -104,8 +109,8 @@ def run(args: argparse.Namespace) -> int:
             if not state["ready"]:
                 notifier.ready(status=f"state {report.state.name}")
                 state["ready"] = True
-                if args.duration is not None:
-                    end = time.monotonic() + args.duration
+                if args.duration_s is not None:
+                    end = time.monotonic() + args.duration_s
             if policy is not None and policy.due(now_ns, gateway.loop.last):
                 notifier.watchdog()
             if report.time_s >= state["next_status"]:

@@ -63,7 +63,7 @@ def test_cli_on_virtual_bus(codecs: Codecs, capsys: pytest.CaptureFixture[str]) 
                 "decode-cli",
                 "--count",
                 "3",
-                "--duration",
+                "--duration-s",
                 "20",
             ]
         )
