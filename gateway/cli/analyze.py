@@ -37,7 +37,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--config",
-        "-c",
         default=None,
         help=(
             "config for files that carry none (CSV, log exports, frame logs: its DBC, node "

@@ -13,7 +13,7 @@ HELP = "validate a config file; print the effective config (defaults included) o
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments: the config file (positional or --config)."""
     add_config_argument(parser, positional=True)
-    parser.add_argument("--config", "-c", dest="config_opt", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--config", dest="config_opt", default=None, help=argparse.SUPPRESS)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -18,8 +18,35 @@ def add_config_argument(parser: argparse.ArgumentParser, *, positional: bool = F
         parser.add_argument("config", nargs="?", default=None, help="config YAML file")
     else:
         parser.add_argument(
-            "--config", "-c", default=None, help="config YAML (default: config/reclaimer.yaml)"
+            "--config", default=None, help="config YAML (default: config/reclaimer.yaml)"
         )
+
+
+def _channel(value: str) -> str:
+    """argparse type of ``--channel``: a config file given as ``-c`` (its meaning before it
+    became ``--channel``) is refused, not opened as a channel name."""
+    if value.lower().endswith((".yaml", ".yml")):
+        raise argparse.ArgumentTypeError(
+            f"{value!r} is a config file: -c is --channel; give the config with --config"
+        )
+    return value
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``-i/--interface`` and ``-c/--channel``, the python-can overrides of ``bus:``
+    (the short options are python-can's own, as in ``can.logger -i virtual -c x``).
+
+    An interface other than the config's needs its channel (:func:`drivers.bus.open_bus`)."""
+    parser.add_argument(
+        "--interface", "-i", default=None, help="python-can interface (default: bus.interface)"
+    )
+    parser.add_argument(
+        "--channel",
+        "-c",
+        type=_channel,
+        default=None,
+        help="python-can channel (default: bus.channel; needed with another --interface)",
+    )
 
 
 def add_duration_argument(
@@ -35,6 +62,21 @@ def add_duration_argument(
         default=argparse.SUPPRESS,
         help=argparse.SUPPRESS,
     )
+
+
+def bus_arguments_problem(
+    cfg: SimGatewayConfig, interface: str | None, channel: str | None
+) -> str | None:
+    """The usage error of ``-i`` without ``-c`` (another interface than the config's needs its
+    own channel), as the one line :func:`drivers.bus.open_bus` raises; None if none. For the
+    commands whose bus failures exit 1, so that this bad input exits 2 as everywhere."""
+    iface = interface or cfg.bus.interface
+    if channel is None and iface != cfg.bus.interface:
+        return (
+            f"interface {iface!r} needs a channel (--channel): the config's channel "
+            f"{cfg.bus.channel!r} is for its interface {cfg.bus.interface!r}"
+        )
+    return None
 
 
 def report(problems: list[str]) -> None:
@@ -72,7 +114,17 @@ def load_checked_or_report(
     cfg = load_or_report(path)
     if cfg is None:
         return None
-    from gateway.preflight import preflight_problems
+    from gateway.preflight import interface_problems, preflight_problems
+
+    # -i without -c, before the device check, which would look for the config's channel name
+    problem = (
+        None
+        if interface_problems(cfg, interface)
+        else bus_arguments_problem(cfg, interface, channel)
+    )
+    if problem is not None:
+        report([problem])
+        return None
 
     problems = preflight_problems(cfg, interface=interface, channel=channel, record=record)
     if problems:

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, TextIO
 from drivers.contracts import Device
 from gateway.cli.common import (
     EXIT_BAD_INPUT,
+    add_bus_arguments,
     add_config_argument,
     add_duration_argument,
     load_or_report,
@@ -28,8 +29,7 @@ HELP = "show decoded signals of the reclaimer's devices on a bus, one line per f
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments: config, bus overrides, output style and stop conditions."""
     add_config_argument(parser)
-    parser.add_argument("--interface", "-i", default=None, help="python-can interface override")
-    parser.add_argument("--channel", default=None, help="python-can channel override")
+    add_bus_arguments(parser)
     parser.add_argument(
         "--table", action="store_true", help="refreshing table of the latest value per frame"
     )

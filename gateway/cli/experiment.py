@@ -13,7 +13,12 @@ import argparse
 import sys
 from pathlib import Path
 
-from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
+from gateway.cli.common import (
+    EXIT_BAD_INPUT,
+    add_bus_arguments,
+    add_config_argument,
+    load_or_report,
+)
 
 HELP = (
     "identification experiment: the gateway in MANUAL with a multisine or PRBS excitation "
@@ -49,8 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--out", default=None, help="--sim: recording folder (default: the config's)"
     )
     parser.add_argument("--seed", type=int, default=None, help="--sim: simulator seed")
-    parser.add_argument("--interface", default=None, help="override bus.interface")
-    parser.add_argument("--channel", default=None, help="override bus.channel")
+    add_bus_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:

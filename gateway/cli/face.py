@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 from gateway.cli.common import (
     EXIT_BAD_INPUT,
+    add_bus_arguments,
     add_config_argument,
     add_duration_argument,
     load_or_report,
@@ -37,8 +38,7 @@ log = logging.getLogger("gateway.face")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments: config, bus overrides, --hash-password."""
     add_config_argument(parser)
-    parser.add_argument("--interface", "-i", default=None, help="python-can interface override")
-    parser.add_argument("--channel", default=None, help="python-can channel override")
+    add_bus_arguments(parser)
     parser.add_argument(
         "--hash-password",
         action="store_true",

@@ -34,9 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--workers", type=int, default=None, help="LocalCluster worker processes (cores)"
     )
-    parser.add_argument(
-        "--config", "-c", default=None, help="config for files that carry none (CSV)"
-    )
+    parser.add_argument("--config", default=None, help="config for files that carry none (CSV)")
     parser.add_argument(
         "--no-identify",
         action="store_true",

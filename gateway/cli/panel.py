@@ -36,7 +36,13 @@ from dataclasses import dataclass
 from types import FrameType
 from typing import TYPE_CHECKING, Literal
 
-from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
+from gateway.cli.common import (
+    EXIT_BAD_INPUT,
+    add_bus_arguments,
+    add_config_argument,
+    bus_arguments_problem,
+    load_or_report,
+)
 
 if TYPE_CHECKING:
     from drivers.secoc import SecOcKey
@@ -117,8 +123,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments: the command and its value, config, bus overrides, duration, --stdin."""
     parser.add_argument("command", nargs="+", help=f"one of {', '.join(COMMANDS)} [value]")
     add_config_argument(parser)
-    parser.add_argument("--interface", default=None, help="override bus.interface")
-    parser.add_argument("--channel", default=None, help="override bus.channel")
+    add_bus_arguments(parser)
     parser.add_argument("--duration-s", type=float, default=None, help="stop after this long, s")
     parser.add_argument(
         "--stdin", action="store_true", help="read further commands from stdin, one per line"
@@ -212,6 +217,10 @@ def run(args: argparse.Namespace) -> int:
     if args.stdin:
         threading.Thread(target=_reader, args=(lines,), name="panel-stdin", daemon=True).start()
 
+    problem = bus_arguments_problem(cfg, args.interface, args.channel)
+    if problem is not None:
+        print(problem, file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
         bus = open_bus(cfg.bus, interface=args.interface, channel=args.channel)
     except BusError as e:

@@ -6,7 +6,12 @@ import argparse
 import sys
 from pathlib import Path
 
-from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
+from gateway.cli.common import (
+    EXIT_BAD_INPUT,
+    add_bus_arguments,
+    add_config_argument,
+    load_or_report,
+)
 
 HELP = (
     "replay the /can/frames of a recording onto a bus (rx frames by default) with the "
@@ -22,8 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--speed", type=float, default=1.0, help="time scale: 1 real time, 10 ten times faster, "
         "0 as fast as possible (default 1)",
     )  # fmt: skip
-    parser.add_argument("--interface", "-i", default=None, help="python-can interface override")
-    parser.add_argument("--channel", default=None, help="python-can channel override")
+    add_bus_arguments(parser)
     parser.add_argument(
         "--direction", choices=["rx", "tx", "all"], default="rx",
         help="which recorded frames to send: rx (what the gateway received, default), tx, all",

@@ -12,6 +12,7 @@ from types import FrameType
 
 from gateway.cli.common import (
     EXIT_BAD_INPUT,
+    add_bus_arguments,
     add_config_argument,
     add_duration_argument,
     load_checked_or_report,
@@ -25,8 +26,7 @@ log = logging.getLogger("gateway.run")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments: config, bus overrides, a run duration and recording switch."""
     add_config_argument(parser)
-    parser.add_argument("--interface", "-i", default=None, help="python-can interface override")
-    parser.add_argument("--channel", default=None, help="python-can channel override")
+    add_bus_arguments(parser)
     add_duration_argument(parser, help="stop this many seconds after the first tick")
     parser.add_argument("--no-record", action="store_true", help="do not record to MCAP")
     parser.add_argument(

@@ -21,7 +21,13 @@ import sys
 import threading
 from types import FrameType
 
-from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
+from gateway.cli.common import (
+    EXIT_BAD_INPUT,
+    add_bus_arguments,
+    add_config_argument,
+    bus_arguments_problem,
+    load_or_report,
+)
 
 HELP = "run the simulated reclaimer (encoder, load cell, valve amplifier, PLC panel) on a bus"
 
@@ -38,8 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="stop after this many seconds (default: until Ctrl-C)",
     )
-    parser.add_argument("--interface", default=None, help="override bus.interface")
-    parser.add_argument("--channel", default=None, help="override bus.channel")
+    add_bus_arguments(parser)
     parser.add_argument("--seed", type=int, default=None, help="override sim.seed")
     parser.add_argument(
         "--no-panel", action="store_true", help="do not simulate the PLC / operator panel"
@@ -124,6 +129,10 @@ def run(args: argparse.Namespace) -> int:
         codecs = build_codecs(cfg)
     except DriverError as e:
         print(f"dbc.path: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    problem = bus_arguments_problem(cfg, args.interface, args.channel)
+    if problem is not None:
+        print(problem, file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
         bus = open_bus(cfg.bus, interface=args.interface, channel=args.channel)

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import pytest
 
@@ -23,9 +24,11 @@ def _parser(name: str) -> argparse.ArgumentParser:
 
 def _extra(name: str) -> list[str]:
     """Positional arguments a command needs to parse."""
-    return {"panel": ["stop"], "replay": ["x.mcap"], "experiment": ["--signal", "prbs"]}.get(
-        name, []
-    )
+    return {
+        "panel": ["stop"],
+        "replay": ["x.mcap"],
+        "experiment": ["--signal", "prbs", "--duration-s", "1"],
+    }.get(name, [])
 
 
 @pytest.mark.parametrize("name", DURATION_COMMANDS)
@@ -53,3 +56,59 @@ def test_run_stops_after_duration_s(flag: str) -> None:
     argv = ["run", "-i", "virtual", "--channel", f"conv-{flag}", "--no-record"]
     assert main([*argv, flag, "0.2", "--log-level", "ERROR"]) == 0
     assert time.monotonic() - t0 < 20.0
+
+
+#: Every command that opens a bus.
+BUS_COMMANDS = ("run", "decode", "sim", "panel", "replay", "face", "experiment")
+
+
+@pytest.mark.parametrize("name", BUS_COMMANDS)
+def test_interface_and_channel_short_options(name: str) -> None:
+    p = _parser(name)
+    args = p.parse_args([*_extra(name), "-i", "virtual", "-c", "chan0"])
+    assert (args.interface, args.channel) == ("virtual", "chan0")
+    args = p.parse_args([*_extra(name), "--interface", "pcan", "--channel", "PCAN_USBBUS1"])
+    assert (args.interface, args.channel) == ("pcan", "PCAN_USBBUS1")
+    assert "--config" in p.format_help()
+
+
+@pytest.mark.parametrize("name", [*BUS_COMMANDS, "analyze", "fleet", "check-config", "tune"])
+def test_minus_c_never_means_config(
+    name: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``-c`` was ``--config``; a config file given to it is one clear error, exit 2 (never
+    opened as a channel name with the shipped config)."""
+    cfg = tmp_path / "site.yaml"
+    cfg.write_text("{}\n")
+    argv = [name, *_extra(name), "-c", str(cfg)]
+    if name in ("analyze", "fleet"):
+        argv += [str(tmp_path), "--out", str(tmp_path / "out")]
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    if name in BUS_COMMANDS:
+        assert "-c is --channel; give the config with --config" in err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["decode", "-i", "socketcan", "--count", "1"],
+        ["panel", "stop", "-i", "socketcan", "--duration-s", "0.1"],
+        ["replay", "REC", "-i", "socketcan"],
+        ["sim", "-i", "socketcan", "--duration-s", "0.1"],
+        ["run", "-i", "socketcan", "--no-record", "--duration-s", "0.1"],
+    ],
+)
+def test_another_interface_needs_its_channel(
+    argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The rule holds on every bus command: ``-i`` other than the config's without ``-c``."""
+    rec = tmp_path / "r.mcap"
+    rec.write_bytes(b"")
+    argv = [str(rec) if a == "REC" else a for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "'socketcan' needs a channel (--channel)" in err and "Traceback" not in err

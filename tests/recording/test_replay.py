@@ -147,7 +147,10 @@ def test_replay_cli_sends_rx_frames_onto_the_bus(
 def test_replay_cli_bad_input(tmp_path: Path) -> None:
     parser = argparse.ArgumentParser()
     replay_cli.add_arguments(parser)
-    assert replay_cli.run(parser.parse_args([str(tmp_path / "none.mcap"), "-c", str(CONFIG)])) == 2
+    assert (
+        replay_cli.run(parser.parse_args([str(tmp_path / "none.mcap"), "--config", str(CONFIG)]))
+        == 2
+    )
     p = tmp_path / "x.mcap"
     p.write_bytes(b"")
-    assert replay_cli.run(parser.parse_args([str(p), "-c", str(tmp_path / "nope.yaml")])) == 2
+    assert replay_cli.run(parser.parse_args([str(p), "--config", str(tmp_path / "nope.yaml")])) == 2
