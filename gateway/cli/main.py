@@ -8,26 +8,30 @@ import sys
 from collections.abc import Sequence
 from types import ModuleType
 
-#: subcommand name -> module path. Each module defines HELP, add_arguments() and run().
-SUBCOMMANDS: dict[str, str] = {
-    "check-config": "gateway.cli.check_config",
-    "decode": "gateway.cli.decode",
-    "run": "gateway.cli.run",
-    "demo": "gateway.cli.demo",
-    "sim": "gateway.cli.sim",
-    "panel": "gateway.cli.panel",
-    "tune": "gateway.cli.tune",
-    "log": "gateway.cli.log",
-    "replay": "gateway.cli.replay",
-    "analyze": "gateway.cli.analyze",
-    "experiment": "gateway.cli.experiment",
-    "fleet": "gateway.cli.fleet",
-    "face": "gateway.cli.face",
+#: subcommand name -> (module path, one-line summary for the top-level --help). Each module
+#: defines HELP (its --help description), add_arguments() and run().
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "check-config": (
+        "gateway.cli.check_config",
+        "validate a config; print it in full or its errors",
+    ),
+    "decode": ("gateway.cli.decode", "live view of the devices' decoded CAN signals"),
+    "run": ("gateway.cli.run", "the gateway daemon: control the reclaimer over CAN"),
+    "demo": ("gateway.cli.demo", "the gateway against the simulated reclaimer, with summary"),
+    "sim": ("gateway.cli.sim", "the simulated reclaimer's devices on a CAN bus"),
+    "panel": ("gateway.cli.panel", "PLC stand-in: stop|auto|manual|setpoint|estop|reset"),
+    "tune": ("gateway.cli.tune", "tune the Smith predictor's PID for the config's model"),
+    "log": ("gateway.cli.log", "inspect, export (CSV, BLF, ASC, ...) or recover a recording"),
+    "replay": ("gateway.cli.replay", "play a recording's CAN frames onto a bus"),
+    "analyze": ("gateway.cli.analyze", "re-identify the plant from recordings; propose a config"),
+    "experiment": ("gateway.cli.experiment", "identification experiment: excitation in MANUAL"),
+    "fleet": ("gateway.cli.fleet", "re-identify a fleet's recordings on Dask; fleet report"),
+    "face": ("gateway.cli.face", "read-only OPC UA server and Prometheus metrics"),
 }
 
 
 def _load(name: str) -> ModuleType:
-    return importlib.import_module(SUBCOMMANDS[name])
+    return importlib.import_module(SUBCOMMANDS[name][0])
 
 
 def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
@@ -35,17 +39,18 @@ def build_parser(argv: Sequence[str]) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="reclaimer-gateway",
         description="Constant reclaiming-rate control of a bucket/disk reclaimer over CAN.",
+        epilog="reclaimer-gateway COMMAND --help shows a command's options.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     chosen = next((a for a in argv if not a.startswith("-")), None)
-    for name in SUBCOMMANDS:
+    for name, (_, summary) in SUBCOMMANDS.items():
         if name == chosen:
             module = _load(name)
             p = sub.add_parser(name, help=module.HELP, description=module.HELP)
             module.add_arguments(p)
             p.set_defaults(_run=module.run)
         else:
-            sub.add_parser(name, help=f"see: reclaimer-gateway {name} --help", add_help=False)
+            sub.add_parser(name, help=summary, add_help=False)
     return parser
 
 

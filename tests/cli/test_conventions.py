@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from gateway.cli.main import _load, main
+from gateway.cli.main import SUBCOMMANDS, _load, main
 
 #: Every command that takes a duration.
 DURATION_COMMANDS = ("run", "decode", "demo", "face", "sim", "panel")
@@ -112,3 +112,28 @@ def test_another_interface_needs_its_channel(
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert "'socketcan' needs a channel (--channel)" in err and "Traceback" not in err
+
+
+def test_top_level_help_has_a_summary_per_command(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``--help`` lists every command with its one-line summary, not "see --help"."""
+    monkeypatch.setenv("COLUMNS", "80")
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "see:" not in out
+    lines = out.splitlines()
+    for name, (_, summary) in SUBCOMMANDS.items():
+        assert len(summary) <= 60 and "\n" not in summary, name
+        (i,) = [k for k, line in enumerate(lines) if line.split()[:1] == [name]]
+        # the summary follows the name on its line, or alone on the next (a long name)
+        row = lines[i] if len(lines[i].split()) > 1 else lines[i + 1]
+        assert row.strip().removeprefix(name).strip() == summary, name
+
+
+def test_every_summary_names_an_importable_command() -> None:
+    for name in SUBCOMMANDS:
+        module = _load(name)
+        assert module.HELP and callable(module.run) and callable(module.add_arguments)
