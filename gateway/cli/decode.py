@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import sys
 import time
-from enum import Enum
+from enum import Enum, Flag
 from typing import TYPE_CHECKING, TextIO
 
 from drivers.contracts import Device
@@ -40,8 +41,44 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_duration_argument(parser, help="stop after this many seconds")
 
 
+#: Width of the device column: the longest device name, so that no name overflows it.
+NAME_WIDTH = max(len(d.value) for d in Device)
+#: Width of the data column: 8 bytes in hex (classic CAN); longer (FD) payloads are cut.
+DATA_WIDTH = 8 * 3 - 1
+
+
+@functools.cache
+def _enum_fields() -> dict[tuple[str, str], type[Enum]]:
+    """(reading class name, field) -> the enum its integer stands for. The readings carry
+    the DBC's raw integers for these; their names are :mod:`gateway.safety`'s (State's
+    agree with the DBC's VAL_ table, TripCode and Alarm have none in the DBC)."""
+    from gateway.safety import Alarm, State, TripCode
+
+    return {
+        ("GatewayStatus", "state"): State,
+        ("GatewayStatus", "trip_code"): TripCode,
+        ("GatewayStatus2", "alarms"): Alarm,
+    }
+
+
+def named(reading: object, field: str, value: object) -> object:
+    """``value`` of ``reading.field`` as its enum member when the field is an enum's
+    integer (an unknown integer stays a number); otherwise ``value`` unchanged."""
+    enum = _enum_fields().get((type(reading).__name__, field))
+    if enum is None or isinstance(value, bool) or not isinstance(value, int):
+        return value
+    try:
+        return enum(value)
+    except ValueError:
+        return value
+
+
 def format_value(value: object) -> str:
-    """One signal value for display: floats to 4 decimals, enums by name."""
+    """One signal value for display: floats to 4 decimals, enums by name (flags as
+    ``A|B``, none set as ``0``)."""
+    if isinstance(value, Flag):
+        names = [m.name for m in type(value) if m in value and m.name]
+        return "|".join(names) if names else "0"
     if isinstance(value, Enum):
         return value.name
     if isinstance(value, bool):
@@ -51,20 +88,41 @@ def format_value(value: object) -> str:
     return str(value)
 
 
+def format_data(data: bytes) -> str:
+    """The payload in hex, one byte per pair, padded to :data:`DATA_WIDTH`; a payload longer
+    than 8 bytes (CAN FD) shows its first 7 bytes and ``..``."""
+    text = data.hex(" ")
+    if len(text) > DATA_WIDTH:
+        text = data[:7].hex(" ") + " .."
+    return f"{text:<{DATA_WIDTH}}"
+
+
 def format_frame(msg: can.Message, name: str, reading: object) -> str:
-    """One line: timestamp, id, device and its decoded signals (or the invalid reason)."""
+    """One line of fixed-width columns: timestamp (s), id, [dlc], data bytes in hex, device,
+    then its decoded signals (enums by name) or the invalid reason."""
     from drivers.common import Invalid
 
-    head = f"{msg.timestamp:17.6f}  {msg.arbitration_id:03X}  [{msg.dlc}]  {name:<16}"
+    fid = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
+    dev = name if len(name) <= NAME_WIDTH else name[: NAME_WIDTH - 1] + "~"
+    head = (
+        f"{msg.timestamp:17.6f}  {fid:<8}  {'[' + str(msg.dlc) + ']':<4}  "
+        f"{format_data(bytes(msg.data))}  {dev:<{NAME_WIDTH}}  "
+    )
     if isinstance(reading, Invalid):
-        return f"{head}INVALID: {reading.reason}  data={bytes(msg.data).hex(' ')}"
+        return f"{head}INVALID: {reading.reason}"
     assert dataclasses.is_dataclass(reading)
     fields = [
-        f"{f.name}={format_value(getattr(reading, f.name))}"
+        f"{f.name}={format_value(named(reading, f.name, getattr(reading, f.name)))}"
         for f in dataclasses.fields(reading)
         if f.name != "timestamp_s"
     ]
     return head + " ".join(fields)
+
+
+def table_key(msg: can.Message, reading: object) -> tuple[bool, int, str]:
+    """The table row of a frame: its id and, for a multiplexed frame such as GATEWAY_DIAG's
+    pages, its page (the reading's kind), so that one page does not overwrite another."""
+    return (msg.is_extended_id, msg.arbitration_id, type(reading).__name__)
 
 
 def view(
@@ -82,7 +140,7 @@ def view(
     Returns the number of frames shown. Never raises on a frame.
     """
     shown = 0
-    latest: dict[int, str] = {}
+    latest: dict[tuple[bool, int, str], str] = {}
     end = None if duration_s is None else time.monotonic() + duration_s
     last_draw = 0.0
     while count is None or shown < count:
@@ -98,7 +156,7 @@ def view(
         line = format_frame(msg, name, reading)
         shown += 1
         if table:
-            latest[msg.arbitration_id] = line
+            latest[table_key(msg, reading)] = line
             now = time.monotonic()
             if now - last_draw > 0.2 or (count is not None and shown >= count):
                 out.write("\x1b[H\x1b[2J" + "\n".join(latest[k] for k in sorted(latest)) + "\n")
