@@ -39,12 +39,12 @@ XDIST ?= -n auto --dist loadfile
 # (natively, or in a QEMU guest, or skipped; the last line says which and why).
 test: $(STAMP) $(MF4STAMP)
 	$(PY) -m pytest -q -m "not hil" $(XDIST) $(PYTEST_ARGS)
-	$(MF4VENV)/bin/python -m pytest -q -p no:cacheprovider tests/analysis/test_foreign_inputs.py -k mf4
+	$(MF4VENV)/bin/python -m pytest -q -p no:cacheprovider tests/analysis/test_foreign_inputs.py tests/recording/test_export_formats.py -k mf4
 	PY=$(PY) tests/hil/run-hil
 
 # The MF4 tests, with asammdf (the overlay venv).
 test-mf4: $(MF4STAMP)
-	$(MF4VENV)/bin/python -m pytest -q -p no:cacheprovider tests/analysis/test_foreign_inputs.py -k mf4
+	$(MF4VENV)/bin/python -m pytest -q -p no:cacheprovider tests/analysis/test_foreign_inputs.py tests/recording/test_export_formats.py -k mf4
 
 # Everything but hil (for development).
 test-quick: $(STAMP)

@@ -9,7 +9,13 @@ from pathlib import Path
 
 from gateway.cli.common import EXIT_BAD_INPUT
 
-HELP = "inspect (info), export to CSV (export --csv) or repair (recover) an MCAP recording"
+#: ``log export --format`` choices (gateway.recording.export.FORMATS, without its import).
+FORMATS = ("csv", "analyze-csv", "blf", "asc", "trc", "candump", "mf4")
+
+HELP = (
+    "inspect (info), export (export --format csv|analyze-csv|blf|asc|trc|candump|mf4) or "
+    "repair (recover) an MCAP recording"
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -19,11 +25,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("file", help="the .mcap recording")
     p.add_argument("--gap-s", type=float, default=1.0, help="report gaps longer than this, s")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
-    p = sub.add_parser("export", help="export topics to CSV files (one per topic)")
+    p = sub.add_parser(
+        "export",
+        help="export to CSV (one file per topic), the analysis's CSV form or a CAN frame log",
+    )
     p.add_argument("file", help="the .mcap recording")
-    p.add_argument("--csv", action="store_true", required=True, help="CSV output (required)")
+    how = p.add_mutually_exclusive_group(required=True)
+    how.add_argument(
+        "--format",
+        "-f",
+        choices=FORMATS,
+        default=None,
+        help="csv: one CSV per topic; analyze-csv: one CSV in analyze's form "
+        "(time_s,current_ma,speed_deg_s,angle_deg,rate_tph); blf, asc, trc, candump (.log), "
+        "mf4 (needs the mf4 extra): the CAN frames through python-can's writers",
+    )
+    how.add_argument(
+        "--csv", dest="format", action="store_const", const="csv", help="same as --format csv"
+    )
     p.add_argument("--out", "-o", default=None, help="output directory (default: beside FILE)")
-    p.add_argument("--topic", "-t", action="append", default=None, help="only this topic")
+    p.add_argument(
+        "--topic", "-t", action="append", default=None, help="only this topic (csv only)"
+    )
     p = sub.add_parser("recover", help="rewrite an unfinished recording with summary/index")
     p.add_argument("file", help="the .mcap recording")
     p.add_argument("--output", "-o", default=None, help="write here instead of in place")
@@ -50,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
         if args.log_command == "info":
             return _info(path, args.gap_s, args.json)
         if args.log_command == "export":
-            return _export(path, args.out, args.topic)
+            return _export(path, args.format, args.out, args.topic)
         return _recover(path, args.output, args.force)
     except RecordingError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -72,16 +95,51 @@ def _info(path: Path, gap_s: float, as_json: bool) -> int:
     return 0
 
 
-def _export(path: Path, out: str | None, topics: list[str] | None) -> int:
-    from gateway.recording.export import export_csv
+def _export(path: Path, fmt: str, out: str | None, topics: list[str] | None) -> int:
+    from gateway.errors import AnalysisError
+    from gateway.recording.export import (
+        MissingExtraError,
+        check_format_available,
+        export_analyze_csv,
+        export_csv,
+        export_frames,
+    )
 
-    result = export_csv(path, Path(out) if out else None, topics)
-    for topic, (p, rows) in result.files.items():
-        print(f"{topic}: {rows} rows -> {p}")
-    if not result.files:
-        print("no messages to export", file=sys.stderr)
-    if result.problem:
-        print(f"warning: {result.problem}", file=sys.stderr)
+    out_dir = Path(out) if out else None
+    if fmt != "csv" and topics:
+        print(f"--topic: only with --format csv (not {fmt})", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        check_format_available(fmt)
+    except MissingExtraError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if fmt == "csv":
+        result = export_csv(path, out_dir, topics)
+        for topic, (p, rows) in result.files.items():
+            print(f"{topic}: {rows} rows -> {p}")
+        if not result.files:
+            print("no messages to export", file=sys.stderr)
+        problem = result.problem
+    else:
+        try:
+            done = export_analyze_csv(path, out_dir) if fmt == "analyze-csv" else None
+        except AnalysisError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        if done is None:
+            done = export_frames(path, fmt, out_dir)
+        unit = "rows" if fmt == "analyze-csv" else "frames"
+        print(f"{fmt}: {done.count} {unit} -> {done.path}")
+        if done.skipped:
+            print(
+                f"warning: {done.skipped} frames not written: {fmt} holds classic data frames "
+                "only (FD, remote and error frames left out)",
+                file=sys.stderr,
+            )
+        problem = done.problem
+    if problem:
+        print(f"warning: {problem}", file=sys.stderr)
     return 0
 
 
