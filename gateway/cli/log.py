@@ -47,9 +47,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--topic", "-t", action="append", default=None, help="only this topic (csv only)"
     )
-    p = sub.add_parser("recover", help="rewrite an unfinished recording with summary/index")
+    p = sub.add_parser(
+        "recover",
+        help="write a copy of an unfinished recording with summary and index "
+        "(FILE is left as it is unless --in-place)",
+    )
     p.add_argument("file", help="the .mcap recording")
-    p.add_argument("--output", "-o", default=None, help="write here instead of in place")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--output",
+        "-o",
+        default=None,
+        help="the recovered file (default: <stem>.recovered.mcap beside FILE; never overwritten)",
+    )
+    where.add_argument(
+        "--in-place", action="store_true", help="rewrite FILE itself instead of writing a copy"
+    )
     p.add_argument(
         "--force", action="store_true", help="rewrite even a finished file (drop a corrupt tail)"
     )
@@ -74,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
             return _info(path, args.gap_s, args.json)
         if args.log_command == "export":
             return _export(path, args.format, args.out, args.topic)
-        return _recover(path, args.output, args.force)
+        return _recover(path, args.output, args.force, in_place=args.in_place)
     except RecordingError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -143,9 +156,26 @@ def _export(path: Path, fmt: str, out: str | None, topics: list[str] | None) -> 
     return 0
 
 
-def _recover(path: Path, output: str | None, force: bool) -> int:
-    from gateway.recording.recover import recover
+def recovered_path(path: Path) -> Path:
+    """Where ``log recover`` writes by default: ``<stem>.recovered.mcap`` beside ``path``."""
+    return path.with_name(f"{path.stem}.recovered{path.suffix or '.mcap'}")
 
-    report = recover(path, Path(output) if output else None, force=force)
+
+def _recover(path: Path, output: str | None, force: bool, *, in_place: bool = False) -> int:
+    from gateway.recording.reader import is_finished
+    from gateway.recording.recover import RecoveryReport, recover
+
+    dst = path if in_place else Path(output) if output else recovered_path(path)
+    same = dst.resolve() == path.resolve()
+    if is_finished(path) and not force:  # nothing to do: write nothing
+        print(RecoveryReport(path, path, True, 0, 0, path.stat().st_size, 0, None).summary())
+        return 0
+    if not same and dst.exists():
+        print(
+            f"{dst}: exists, not overwritten (remove it, or give another --output)",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
+    report = recover(path, None if same else dst, force=force)
     print(report.summary())
     return 0

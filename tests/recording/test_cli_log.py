@@ -69,10 +69,42 @@ def test_log_info_json_and_truncated(
     assert info["finished"] is False and "data ends early" in info["problem"]
     frames = next(t for t in info["topics"] if t["topic"] == "/can/frames")
     assert 0 < frames["count"] < 1000
+    damaged = cut.read_bytes()
     assert main(["log", "recover", str(cut)]) == 0
-    assert "recovered" in capsys.readouterr().out and is_finished(cut)
-    assert main(["log", "recover", str(cut)]) == 0
+    out = tmp_path / "cut.recovered.mcap"
+    assert f"-> {out}" in capsys.readouterr().out and is_finished(out)
+    assert cut.read_bytes() == damaged  # the damaged file is left as it was
+    assert main(["log", "recover", str(cut)]) == 2  # the copy is never overwritten
+    assert f"{out}: exists, not overwritten" in capsys.readouterr().err
+    assert main(["log", "recover", str(out)]) == 0
     assert "already finished" in capsys.readouterr().out
+    assert not (tmp_path / "cut.recovered.recovered.mcap").exists()
+    assert main(["log", "recover", str(cut), "--in-place"]) == 0
+    assert "recovered" in capsys.readouterr().out and is_finished(cut)
+    assert cut.read_bytes() != damaged
+    assert main(["log", "recover", str(cut), "--in-place"]) == 0
+    assert "already finished" in capsys.readouterr().out
+
+
+def test_log_recover_output(
+    settings: RecordingSettings,
+    clocks: tuple[FakeClock, FakeClock],
+    capsys: pytest.CaptureFixture[str],
+    tmp_path: Path,
+) -> None:
+    path = _recording(settings, clocks)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    dst = tmp_path / "sub" / "fixed.mcap"
+    dst.parent.mkdir()
+    assert main(["log", "recover", str(cut), "-o", str(dst)]) == 0
+    assert is_finished(dst) and not is_finished(cut)
+    assert not (tmp_path / "cut.recovered.mcap").exists()
+    with pytest.raises(SystemExit):  # one or the other
+        main(["log", "recover", str(cut), "-o", str(dst), "--in-place"])
+    # -o naming FILE itself is --in-place
+    assert main(["log", "recover", str(cut), "-o", str(cut)]) == 0
+    assert is_finished(cut)
 
 
 def test_log_export_csv(
