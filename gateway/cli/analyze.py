@@ -62,21 +62,16 @@ def run(args: argparse.Namespace) -> int:
     otherwise."""
     from gateway.analysis.pipeline import AnalysisOptions
     from gateway.analysis.run import run as run_analysis
-    from gateway.cli.common import load_or_report
+    from gateway.cli.common import load_or_report, say_writing
     from gateway.errors import AnalysisError
 
-    cfg = None
-    if args.config is not None:
-        cfg = load_or_report(args.config)
-        if cfg is None:
-            return EXIT_BAD_INPUT
-    else:
-        from gateway.sim.composed import load_sim_config
-
-        cfg = load_sim_config()
+    cfg = load_or_report(args.config)
+    if cfg is None:
+        return EXIT_BAD_INPUT
     if not (1 <= args.p <= 20 and 2 <= args.m <= 500):
         print("analyze: need 1 <= p <= 20 and 2 <= m <= 500", file=sys.stderr)
         return EXIT_BAD_INPUT
+    say_writing("analyze", Path(args.out))
     opts = AnalysisOptions(p=args.p, m=args.m, retune=not args.no_retune, seed=args.seed)
     try:
         outcome = run_analysis(

@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_checked_or_report
+from gateway.cli.common import (
+    EXIT_BAD_INPUT,
+    add_config_argument,
+    config_source,
+    load_checked_or_report,
+)
 
 HELP = "validate a config file; print the effective config (defaults included) or its errors"
 
@@ -25,7 +31,14 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_checked_or_report(path)
     if cfg is None:
         return EXIT_BAD_INPUT
-    sys.stdout.write(f"# effective config of {path or 'the shipped config/reclaimer.yaml'}\n")
+    source = config_source(path)
+    if source is None:
+        from gateway.config import DEFAULT_CONFIG_PATH
+
+        shown = f"the shipped {DEFAULT_CONFIG_PATH} (output directories in {Path.cwd()})"
+    else:
+        shown = str(source)
+    sys.stdout.write(f"# effective config of {shown}\n")
     from drivers.bus import in_process_note
 
     note = in_process_note(cfg.bus.interface)

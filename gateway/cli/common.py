@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -11,15 +12,19 @@ if TYPE_CHECKING:
 
 EXIT_BAD_INPUT = 2
 
+#: The config a command reads when none is given: ``config/reclaimer.yaml`` in the current
+#: working directory (the shipped one is the fallback, see :func:`load_or_report`).
+LOCAL_CONFIG = Path("config") / "reclaimer.yaml"
+
 
 def add_config_argument(parser: argparse.ArgumentParser, *, positional: bool = False) -> None:
-    """Add the config file argument (default: the shipped config/reclaimer.yaml)."""
+    """Add the config file argument (default: ``config/reclaimer.yaml`` in the current
+    directory, else the shipped one)."""
+    text = "config YAML (default: ./config/reclaimer.yaml, else the shipped one)"
     if positional:
-        parser.add_argument("config", nargs="?", default=None, help="config YAML file")
+        parser.add_argument("config", nargs="?", default=None, help=text)
     else:
-        parser.add_argument(
-            "--config", default=None, help="config YAML (default: config/reclaimer.yaml)"
-        )
+        parser.add_argument("--config", default=None, help=text)
 
 
 def _channel(value: str) -> str:
@@ -85,8 +90,48 @@ def report(problems: list[str]) -> None:
         print(line, file=sys.stderr)
 
 
-def load_or_report(path: str | None) -> SimGatewayConfig | None:
+def _outputs_here(cfg: SimGatewayConfig) -> SimGatewayConfig:
+    """The shipped config with the directories it writes into (recordings, the face's PKI and
+    cache) resolved as if it were ``./config/reclaimer.yaml``: in the current directory, not
+    the install tree (``recording.directory: ../logs`` becomes ``./logs``). Its inputs (the
+    DBC) stay where they ship."""
+    here = Path.cwd() / LOCAL_CONFIG.parent
+
+    def out(d: str) -> str:
+        return d if Path(d).is_absolute() else str((here / d).resolve())
+
+    o = cfg.face.opcua
+    face = cfg.face.model_copy(
+        update={
+            "opcua": o.model_copy(
+                update={
+                    "pki_directory": out(o.pki_directory),
+                    "address_space_cache": None
+                    if o.address_space_cache is None
+                    else out(o.address_space_cache),
+                }
+            )
+        }
+    )
+    recording = cfg.recording.model_copy(update={"directory": out(cfg.recording.directory)})
+    return cfg.model_copy(update={"recording": recording, "face": face})
+
+
+def config_source(path: str | None) -> Path | None:
+    """The file a command reads: ``path`` (relative to the current directory), else
+    ``./config/reclaimer.yaml`` if there is one, else None (the shipped config)."""
+    if path is not None:
+        return Path(path)
+    local = Path.cwd() / LOCAL_CONFIG
+    return local if local.is_file() else None
+
+
+def load_or_report(path: str | None, *, quiet: bool = False) -> SimGatewayConfig | None:
     """Load the config; on failure print one line per problem to stderr and return None.
+
+    ``path`` None reads ``./config/reclaimer.yaml`` or, if the current directory has none,
+    the shipped config, saying so in one line on stderr (unless ``quiet``) with its output
+    directories moved into the current directory (:func:`_outputs_here`).
 
     The whole file is validated: the production sections and its ``sim:`` section (the file
     format carries the simulated reclaimer; see :mod:`gateway.sim.composed`).
@@ -94,11 +139,30 @@ def load_or_report(path: str | None) -> SimGatewayConfig | None:
     from gateway.errors import ConfigError
     from gateway.sim.composed import load_sim_config
 
+    source = config_source(path)
     try:
-        return load_sim_config(path)
+        cfg = load_sim_config(source)
     except ConfigError as e:
         report(e.problems)
         return None
+    if source is None:
+        from gateway.config import DEFAULT_CONFIG_PATH
+
+        cfg = _outputs_here(cfg)
+        if not quiet:
+            print(
+                f"config: no {LOCAL_CONFIG} in {Path.cwd()}; using the shipped "
+                f"{DEFAULT_CONFIG_PATH} (recordings into {cfg.recording_dir})",
+                file=sys.stderr,
+            )
+    return cfg
+
+
+def say_writing(command: str, where: Path | str, *, file: bool = False) -> None:
+    """The one line a command that writes files prints (stdout) at its start: the folder
+    they go into (or the ``file``). Problems alone go to stderr."""
+    into = "" if file else "into "
+    print(f"{command}: writing {into}{where}", flush=True)
 
 
 def load_checked_or_report(

@@ -14,6 +14,7 @@ from gateway.cli.common import (
     add_config_argument,
     add_duration_argument,
     load_or_report,
+    say_writing,
 )
 
 HELP = (
@@ -48,6 +49,7 @@ def run(args: argparse.Namespace) -> int:
     if cfg.recording.enabled and not args.no_record:
         from gateway.recording.sink import open_recorder
 
+        say_writing("demo", cfg.recording_dir)
         recorder = open_recorder(cfg)
     stop = threading.Event()
 

@@ -18,6 +18,7 @@ from gateway.cli.common import (
     add_bus_arguments,
     add_config_argument,
     load_or_report,
+    say_writing,
 )
 
 HELP = (
@@ -95,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.sim:
         out = Path(args.out) if args.out else cfg.recording_dir
+        say_writing("experiment", out)
         res = run_sim(
             cfg,
             exc,
@@ -109,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         from gateway.errors import GatewayError
 
+        say_writing("experiment", cfg.recording_dir)
         try:
             res = run_bus(cfg, exc, args.duration_s, interface=args.interface, channel=args.channel)
         except GatewayError as e:

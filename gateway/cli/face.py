@@ -22,6 +22,7 @@ from gateway.cli.common import (
     add_config_argument,
     add_duration_argument,
     load_or_report,
+    say_writing,
 )
 
 if TYPE_CHECKING:
@@ -95,6 +96,10 @@ def run(args: argparse.Namespace) -> int:
     except GatewayError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if cfg.face.opcua.enabled:  # the server certificate is made on first start
+        say_writing("face", cfg.face_pki_dir)
+        if cfg.face_address_space_cache is not None:
+            say_writing("face", cfg.face_address_space_cache)
     try:
         return asyncio.run(_serve(cfg, bus, codecs, args.duration_s))
     except GatewayError as e:

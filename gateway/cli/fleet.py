@@ -46,15 +46,15 @@ def run(args: argparse.Namespace) -> int:
     """Run the job; 0 clean, 1 flags raised, 2 bad input."""
     from gateway.analysis.fleet import FleetOptions, fleet_job
     from gateway.analysis.fleet.engine import FleetError
-    from gateway.cli.common import load_or_report
-    from gateway.sim.composed import load_sim_config
+    from gateway.cli.common import load_or_report, say_writing
 
     if args.workers is not None and args.workers < 1:
         print("fleet: --workers must be >= 1", file=sys.stderr)
         return EXIT_BAD_INPUT
-    cfg = load_or_report(args.config) if args.config is not None else load_sim_config()
+    cfg = load_or_report(args.config)
     if cfg is None:
         return EXIT_BAD_INPUT
+    say_writing("fleet", Path(args.out))
     opts = FleetOptions(config=cfg, identify=not args.no_identify)
     try:
         job = fleet_job(

@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from gateway.cli.common import EXIT_BAD_INPUT
+from gateway.cli.common import EXIT_BAD_INPUT, say_writing
 
 #: ``log export --format`` choices (gateway.recording.export.FORMATS, without its import).
 FORMATS = ("csv", "analyze-csv", "blf", "asc", "trc", "candump", "mf4")
@@ -127,6 +127,7 @@ def _export(path: Path, fmt: str, out: str | None, topics: list[str] | None) -> 
     except MissingExtraError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    say_writing("log export", out_dir or path.parent)
     if fmt == "csv":
         result = export_csv(path, out_dir, topics)
         for topic, (p, rows) in result.files.items():
@@ -176,6 +177,7 @@ def _recover(path: Path, output: str | None, force: bool, *, in_place: bool = Fa
             file=sys.stderr,
         )
         return EXIT_BAD_INPUT
+    say_writing("log recover", dst, file=True)
     report = recover(path, None if same else dst, force=force)
     print(report.summary())
     return 0

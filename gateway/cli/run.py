@@ -16,6 +16,7 @@ from gateway.cli.common import (
     add_config_argument,
     add_duration_argument,
     load_checked_or_report,
+    say_writing,
 )
 
 HELP = "run the gateway: control the reclaimer over CAN until SIGTERM/SIGINT"
@@ -66,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         if cfg.recording.enabled and not args.no_record:
             from gateway.recording.sink import open_recorder
 
+            say_writing("run", cfg.recording_dir)
             try:
                 recorder = open_recorder(cfg)
             except OSError as e:
