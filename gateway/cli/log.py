@@ -35,8 +35,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--format",
         "-f",
         choices=FORMATS,
+        metavar="FORMAT",
         default=None,
-        help="csv: one CSV per topic; analyze-csv: one CSV in analyze's form "
+        help="one of "
+        + ", ".join(FORMATS)
+        + ". csv: one CSV per topic; analyze-csv: one CSV in analyze's form "
         "(time_s,current_ma,speed_deg_s,angle_deg,rate_tph); blf, asc, trc, candump (.log), "
         "mf4 (needs the mf4 extra): the CAN frames through python-can's writers",
     )
@@ -64,7 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--in-place", action="store_true", help="rewrite FILE itself instead of writing a copy"
     )
     p.add_argument(
-        "--force", action="store_true", help="rewrite even a finished file (drop a corrupt tail)"
+        "--force", action="store_true", help="recover even a finished file (drop a corrupt tail)"
     )
 
 
