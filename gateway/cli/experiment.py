@@ -13,7 +13,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
+from gateway.cli.common import (
+    EXIT_BAD_INPUT,
+    add_bus_arguments,
+    add_config_argument,
+    load_or_report,
+    say_writing,
+)
 
 HELP = (
     "identification experiment: the gateway in MANUAL with a multisine or PRBS excitation "
@@ -49,8 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--out", default=None, help="--sim: recording folder (default: the config's)"
     )
     parser.add_argument("--seed", type=int, default=None, help="--sim: simulator seed")
-    parser.add_argument("--interface", default=None, help="override bus.interface")
-    parser.add_argument("--channel", default=None, help="override bus.channel")
+    add_bus_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -91,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.sim:
         out = Path(args.out) if args.out else cfg.recording_dir
+        say_writing("experiment", out)
         res = run_sim(
             cfg,
             exc,
@@ -105,6 +111,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         from gateway.errors import GatewayError
 
+        say_writing("experiment", cfg.recording_dir)
         try:
             res = run_bus(cfg, exc, args.duration_s, interface=args.interface, channel=args.channel)
         except GatewayError as e:

@@ -16,7 +16,14 @@ import signal
 import sys
 from typing import TYPE_CHECKING
 
-from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_or_report
+from gateway.cli.common import (
+    EXIT_BAD_INPUT,
+    add_bus_arguments,
+    add_config_argument,
+    add_duration_argument,
+    load_or_report,
+    say_writing,
+)
 
 if TYPE_CHECKING:
     import can
@@ -32,14 +39,13 @@ log = logging.getLogger("gateway.face")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments: config, bus overrides, --hash-password."""
     add_config_argument(parser)
-    parser.add_argument("--interface", "-i", default=None, help="python-can interface override")
-    parser.add_argument("--channel", default=None, help="python-can channel override")
+    add_bus_arguments(parser)
     parser.add_argument(
         "--hash-password",
         action="store_true",
         help="read a password from stdin (prompted on a terminal), print its hash, exit",
     )
-    parser.add_argument("--duration", type=float, default=None, help="stop after this many s")
+    add_duration_argument(parser, help="stop after this many seconds")
     parser.add_argument(
         "--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"]
     )
@@ -90,8 +96,12 @@ def run(args: argparse.Namespace) -> int:
     except GatewayError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if cfg.face.opcua.enabled:  # the server certificate is made on first start
+        say_writing("face", cfg.face_pki_dir)
+        if cfg.face_address_space_cache is not None:
+            say_writing("face", cfg.face_address_space_cache)
     try:
-        return asyncio.run(_serve(cfg, bus, codecs, args.duration))
+        return asyncio.run(_serve(cfg, bus, codecs, args.duration_s))
     except GatewayError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -10,7 +10,14 @@ import threading
 import time
 from types import FrameType
 
-from gateway.cli.common import EXIT_BAD_INPUT, add_config_argument, load_checked_or_report
+from gateway.cli.common import (
+    EXIT_BAD_INPUT,
+    add_bus_arguments,
+    add_config_argument,
+    add_duration_argument,
+    load_checked_or_report,
+    say_writing,
+)
 
 HELP = "run the gateway: control the reclaimer over CAN until SIGTERM/SIGINT"
 
@@ -20,9 +27,8 @@ log = logging.getLogger("gateway.run")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments: config, bus overrides, a run duration and recording switch."""
     add_config_argument(parser)
-    parser.add_argument("--interface", "-i", default=None, help="python-can interface override")
-    parser.add_argument("--channel", default=None, help="python-can channel override")
-    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    add_bus_arguments(parser)
+    add_duration_argument(parser, help="stop this many seconds after the first tick")
     parser.add_argument("--no-record", action="store_true", help="do not record to MCAP")
     parser.add_argument(
         "--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"]
@@ -61,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         if cfg.recording.enabled and not args.no_record:
             from gateway.recording.sink import open_recorder
 
+            say_writing("run", cfg.recording_dir)
             try:
                 recorder = open_recorder(cfg)
             except OSError as e:
@@ -94,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         period_ns = round(1e9 / cfg.loop.rate_hz)
         policy = None if interval is None else WatchdogPolicy(interval, period_ns)
         state = {"ready": False, "next_status": 0.0}
-        end: float | None = None  # --duration counts from the first tick (READY)
+        end: float | None = None  # --duration-s counts from the first tick (READY)
 
         gateway: Gateway
 
@@ -104,8 +111,8 @@ def run(args: argparse.Namespace) -> int:
             if not state["ready"]:
                 notifier.ready(status=f"state {report.state.name}")
                 state["ready"] = True
-                if args.duration is not None:
-                    end = time.monotonic() + args.duration
+                if args.duration_s is not None:
+                    end = time.monotonic() + args.duration_s
             if policy is not None and policy.due(now_ns, gateway.loop.last):
                 notifier.watchdog()
             if report.time_s >= state["next_status"]:
