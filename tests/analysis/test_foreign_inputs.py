@@ -489,3 +489,43 @@ def test_suffixes_and_folders(logs: dict[str, Path], tmp_path: Path) -> None:
     assert sorted(p.suffix for p in found) == sorted(logs)
     with pytest.raises(AnalysisError, match=r"unknown file type \(need .mcap, .csv, .blf"):
         inputs.read_any(tmp_path / "x.txt")
+
+
+def test_mf4_export_decodes_with_asammdf_like_the_recordings_devices(
+    truth: Truth, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``log export --format mf4`` and asammdf's own bus-logging decoder with the DBC give the
+    values the gateway recorded on ``/devices/*`` (the plant's MF4 tools read our frames)."""
+    if not HAVE_ASAMMDF:
+        pytest.skip("asammdf is not installed (the 'mf4' extra): MF4 cannot be written")
+    from asammdf import MDF
+
+    from gateway.recording.reader import RecordingReader
+
+    out = tmp_path / "out"
+    assert main(["log", "export", str(truth.mcap), "--format", "mf4", "-o", str(out)]) == 0
+    capsys.readouterr()
+    (mf4,) = sorted(out.glob("*.mf4"))
+    dbc = truth.cfg.dbc_path
+    with MDF(mf4) as mdf:
+        decoded = mdf.extract_bus_logging({"CAN": [(str(dbc), 0)]})
+        by_name = {name: decoded.get(name) for name in
+                   ("MassFlow", "BeltSpeed", "BeltLoad", "ActualCurrent", "Enabled")}  # fmt: skip
+    recorded: dict[str, list[dict[str, Any]]] = {"/devices/loadcell": [], "/devices/valve": []}
+    for ch, _, payload in RecordingReader(truth.mcap).decoded(list(recorded)):
+        recorded[ch.topic].append(payload)
+    pairs = {
+        "MassFlow": ("/devices/loadcell", "mass_flow_t_h"),
+        "BeltSpeed": ("/devices/loadcell", "belt_speed_m_s"),
+        "BeltLoad": ("/devices/loadcell", "belt_load_kg_m"),
+        "ActualCurrent": ("/devices/valve", "current_ma"),
+        "Enabled": ("/devices/valve", "enabled"),
+    }
+    for name, (topic, key) in pairs.items():
+        sig = by_name[name]
+        want = np.array([float(p[key]) for p in recorded[topic]])
+        assert len(sig.samples) == len(want) > 100, name
+        np.testing.assert_allclose(np.asarray(sig.samples, dtype=float), want, atol=1e-9)
+        # the same instants: the MF4's relative times against the recorded frame stamps
+        t_rec = np.array([float(p["timestamp_s"]) for p in recorded[topic]])
+        np.testing.assert_allclose(sig.timestamps - sig.timestamps[0], t_rec - t_rec[0], atol=2e-6)
