@@ -28,8 +28,12 @@ unencrypted channel is refused: without the channel's certificate there is no us
 from __future__ import annotations
 
 import datetime
+import hmac
 import logging
+import socket
+import weakref
 from collections.abc import Sequence
+from contextvars import ContextVar
 from dataclasses import dataclass
 from enum import IntEnum
 from importlib.metadata import version
@@ -39,14 +43,20 @@ from typing import Any
 from asyncua import Server, ua
 from asyncua.common.node import Node
 from asyncua.common.utils import ServiceError
+from asyncua.crypto import uacrypto
 from asyncua.crypto.permission_rules import PermissionRuleset, User, UserRole
+from asyncua.crypto.security_policies import SecurityPolicyNone
+from asyncua.server.binary_server_asyncio import BinaryServer, OPCUAProtocol
 from asyncua.server.event_generator import EventGenerator
+from asyncua.server.internal_session import SessionState
+from asyncua.server.uaprocessor import UaProcessor
+from asyncua.ua.ua_binary import nodeid_from_binary, struct_from_binary, uatcp_to_binary
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes
 
 from drivers.heartbeat import NmtState
 from drivers.plc import PlcMode
-from gateway.face.auth import UserTable
+from gateway.face.auth import LoginThrottle, PasswordChecker, RefusalLog, UserTable
 from gateway.face.model import DEVICES, FaceEvent, FaceState, Kind, Quality, VarSpec, View
 from gateway.face.pki import Pki, load_certificate, private_dir, write_private
 from gateway.safety import State, TripCode
@@ -170,28 +180,109 @@ class TrustList:
             write_private(path, cert.public_bytes(Encoding.DER))
         return path
 
+    def refusal(self, cert: x509.Certificate, app: Any) -> str | None:
+        """None if ``cert`` is trusted; else save it in ``pki/rejected`` and say why (one line)."""
+        if self.is_trusted(cert):
+            return None
+        path = self.reject(cert)
+        return (
+            f"refused client certificate {cert.subject.rfc4514_string()} "
+            f"({getattr(app, 'ApplicationUri', '?')}); saved as {path} - move it to "
+            f"{self.pki.trusted} to trust it"
+        )
+
     async def validate(self, cert: x509.Certificate, app: ua.ApplicationDescription) -> None:
         """asyncua's certificate validator hook (CreateSession). Raises ServiceError."""
-        if not self.is_trusted(cert):
-            path = self.reject(cert)
-            subject = cert.subject.rfc4514_string()
-            log.warning(
-                "refused client certificate %s (%s); saved as %s - move it to %s to trust it",
-                subject,
-                getattr(app, "ApplicationUri", "?"),
-                path,
-                self.pki.trusted,
-            )
+        why = self.refusal(cert, app)
+        if why is not None:
+            log.warning("%s", why)
             raise ServiceError(ua.StatusCodes.BadCertificateUntrusted)
+
+
+@dataclass(frozen=True)
+class Login:
+    """The outcome of one ActivateSession's login, decided before asyncua's (synchronous)
+    activation runs: ``user`` is None when refused, with the status code to answer."""
+
+    username: str | None
+    password: str | None
+    user: User | None
+    refusal: int = ua.StatusCodes.Good
+
+
+_LOGIN: ContextVar[Login | None] = ContextVar("face_login", default=None)
+"""The login decided for the ActivateSession being processed (per connection task)."""
 
 
 class FaceUserManager:
     """asyncua user manager: a known user with the right password, on a channel whose peer
-    certificate is trusted (so never on an unencrypted channel). Passwords are never logged."""
+    certificate is trusted (so never on an unencrypted channel). Passwords are never logged.
 
-    def __init__(self, users: UserTable, trust: TrustList) -> None:
+    The decision is made by :meth:`authenticate` (a coroutine: scrypt runs on a worker thread,
+    after the client's throttle); asyncua's synchronous :meth:`get_user` only returns it.
+    """
+
+    def __init__(
+        self,
+        users: UserTable,
+        trust: TrustList,
+        *,
+        throttle: LoginThrottle | None = None,
+        refusals: RefusalLog | None = None,
+    ) -> None:
         self.users = users
         self.trust = trust
+        self.passwords = PasswordChecker(
+            users, throttle if throttle is not None else LoginThrottle(0.5, 30.0)
+        )
+        self.refusals = refusals if refusals is not None else RefusalLog(log)
+
+    async def authenticate(
+        self,
+        client: str,
+        username: str | None,
+        password: str | None,
+        certificate: bytes | x509.Certificate | None,
+    ) -> Login:
+        """Decide a login from ``client`` (its peer address), never blocking the event loop."""
+        refuse = self.refusals.refuse
+        denied = Login(username, password, None, ua.StatusCodes.BadUserAccessDenied)
+        if not certificate:
+            refuse(
+                "login",
+                "refused login %r from %s: no client certificate (unencrypted channel)",
+                username,
+                client,
+            )
+            return denied
+        try:
+            cert = (
+                certificate
+                if isinstance(certificate, x509.Certificate)
+                else x509.load_der_x509_certificate(bytes(certificate))
+            )
+        except ValueError:
+            refuse("login", "refused login %r from %s: unreadable certificate", username, client)
+            return denied
+        if not self.trust.is_trusted(cert):
+            refuse(
+                "login", "refused login %r from %s: untrusted client certificate", username, client
+            )
+            return denied
+        if not await self.passwords.check(client, username, password):
+            failures = self.passwords.throttle.failures(client)
+            refuse(
+                "login",
+                "refused login %r from %s: wrong user name or password "
+                "(%d in a row; next login from there waits %.1f s)",
+                username,
+                client,
+                failures,
+                self.passwords.throttle.delay_s(failures),
+            )
+            return denied
+        log.info("login %r from %s", username, client)
+        return Login(username, password, User(role=UserRole.User, name=username))
 
     def get_user(
         self,
@@ -200,27 +291,311 @@ class FaceUserManager:
         password: str | None = None,
         certificate: Any = None,
     ) -> User | None:
-        """The user, or None (BadUserAccessDenied)."""
-        del iserver
-        if certificate is None:
-            log.warning("refused login %r: no client certificate (unencrypted channel)", username)
+        """The user :meth:`authenticate` let in for this activation, or None
+        (BadUserAccessDenied). Never checks a password itself (that would block the loop)."""
+        del iserver, certificate
+        login = _LOGIN.get()
+        if login is None or login.user is None or login.username != username:
             return None
+        if password is None or login.password is None:
+            return None
+        if not hmac.compare_digest(password.encode(), login.password.encode()):
+            return None
+        return login.user
+
+    def close(self) -> None:
+        """Stop the password worker thread."""
+        self.passwords.close()
+
+
+def _peer_host(name: Any) -> str:
+    """The address of a transport's peer name (``(host, port, ...)``)."""
+    if isinstance(name, tuple) and name:
+        return str(name[0])
+    return str(name)
+
+
+_CREATE_SESSION = ua.NodeId(ua.ObjectIds.CreateSessionRequest_Encoding_DefaultBinary)
+_ACTIVATE_SESSION = ua.NodeId(ua.ObjectIds.ActivateSessionRequest_Encoding_DefaultBinary)
+_NO_SESSION_NEEDED = frozenset(
+    ua.NodeId(i)
+    for i in (
+        ua.ObjectIds.CreateSessionRequest_Encoding_DefaultBinary,
+        ua.ObjectIds.CloseSessionRequest_Encoding_DefaultBinary,
+        ua.ObjectIds.ActivateSessionRequest_Encoding_DefaultBinary,
+        ua.ObjectIds.FindServersRequest_Encoding_DefaultBinary,
+        ua.ObjectIds.GetEndpointsRequest_Encoding_DefaultBinary,
+        ua.ObjectIds.RegisterServerRequest_Encoding_DefaultBinary,
+        ua.ObjectIds.RegisterServer2Request_Encoding_DefaultBinary,
+        ua.ObjectIds.CloseSecureChannelRequest_Encoding_DefaultBinary,
+    )
+)
+
+
+class SessionGuard:
+    """What the face's connections share: the user manager, the session limit and the live
+    sessions, and the refusal log.
+
+    Args:
+        users: the user manager (decides logins).
+        max_sessions: sessions (created, not yet closed) allowed at once.
+    """
+
+    def __init__(self, users: FaceUserManager, max_sessions: int) -> None:
+        self.users = users
+        self.max_sessions = max_sessions
+        self.refusals = users.refusals
+        self._sessions: weakref.WeakSet[Any] = weakref.WeakSet()
+
+    def live_sessions(self) -> int:
+        """Sessions created and not closed (activated or not)."""
+        return sum(1 for s in self._sessions if s.state != SessionState.Closed)
+
+    def track(self, session: Any) -> None:
+        """Count a new session against the limit."""
+        self._sessions.add(session)
+
+
+class FaceProcessor(UaProcessor):  # type: ignore[misc]
+    """asyncua's per-connection processor, guarded: a session limit at CreateSession; logins
+    decided off the event loop (throttled per client) before asyncua's synchronous
+    ActivateSession; secure channels with a policy or mode not offered refused with an OPC UA
+    Error message (not left hanging); every refusal one WARNING line."""
+
+    def __init__(self, iserver: Any, transport: Any, limits: Any, guard: SessionGuard) -> None:
+        super().__init__(iserver, transport, limits)
+        self.guard = guard
+        self.client = _peer_host(self.name)
+        self._factories: list[Any] = []
+
+    def set_policies(self, policies: list[Any]) -> None:
+        """The offered policies (kept to check what a client asks for)."""
+        self._factories = list(policies)
+        super().set_policies(policies)
+
+    def _offered(self, uri: str, mode: Any = None) -> bool:
+        if uri == SecurityPolicyNone.URI and mode in (None, ua.MessageSecurityMode.None_):
+            return True  # discovery (GetEndpoints); a session there never gets a user
+        return any(f.matches(uri, mode) for f in self._factories)
+
+    def _refuse_channel(self, code: int, reason: str) -> bool:
+        self.guard.refusals.refuse(
+            "secure channel", "refused secure channel from %s: %s", self.client, reason
+        )
+        err = ua.ErrorMessage(ua.StatusCode(code), reason)
+        self._transport.write(uatcp_to_binary(ua.MessageType.Error, err))
+        return False  # the connection is closed
+
+    async def process(self, header: Any, body: Any) -> bool:
+        """One message; an OpenSecureChannel the face cannot accept is answered with an Error
+        message and the connection closed (no traceback, no client left hanging)."""
+        if header.MessageType != ua.MessageType.SecureOpen or self._connection.is_open():
+            return bool(await super().process(header, body))
         try:
-            cert = (
-                certificate
-                if isinstance(certificate, x509.Certificate)
-                else x509.load_der_x509_certificate(bytes(certificate))
+            algo = struct_from_binary(ua.AsymmetricAlgorithmHeader, body.copy(header.body_size))
+            uri = algo.SecurityPolicyURI
+        except Exception:
+            return self._refuse_channel(
+                ua.StatusCodes.BadDecodingError, "malformed OpenSecureChannel"
             )
-        except ValueError:
-            return None
-        if not self.trust.is_trusted(cert):
-            log.warning("refused login %r: untrusted client certificate", username)
-            return None
-        if not self.users.check(username, password):
-            log.warning("refused login %r: wrong user name or password", username)
-            return None
-        log.info("login %r", username)
-        return User(role=UserRole.User, name=username)
+        if not self._offered(uri):
+            return self._refuse_channel(
+                ua.StatusCodes.BadSecurityPolicyRejected, f"security policy {uri} not offered"
+            )
+        try:
+            return bool(await super().process(header, body))
+        except _ModeRefusedError as e:
+            return self._refuse_channel(
+                ua.StatusCodes.BadSecurityModeRejected,
+                f"security mode {e.mode} of {uri} not offered (only SignAndEncrypt)",
+            )
+        except Exception as e:
+            return self._refuse_channel(
+                ua.StatusCodes.BadSecurityChecksFailed, f"{type(e).__name__}: {e}"
+            )
+
+    def open_secure_channel(self, algohdr: Any, seqhdr: Any, body: Any) -> None:
+        """asyncua's, after checking the requested security mode is offered."""
+        if not self._connection.is_open():
+            request = struct_from_binary(ua.OpenSecureChannelRequest, body.copy())
+            mode = request.Parameters.SecurityMode
+            if not self._offered(algohdr.SecurityPolicyURI, mode):
+                raise _ModeRefusedError(getattr(mode, "name", str(mode)))
+        super().open_secure_channel(algohdr, seqhdr, body)
+
+    def _fault(self, requesthdr: Any, seqhdr: Any, code: int) -> None:
+        response = ua.ServiceFault()
+        response.ResponseHeader.ServiceResult = ua.StatusCode(code)
+        self.send_response(requesthdr.RequestHandle, seqhdr, response)
+
+    async def process_message(self, seqhdr: Any, body: Any) -> bool:
+        """One service request; CreateSession and ActivateSession are guarded first."""
+        peek = body.copy()
+        try:
+            typeid = nodeid_from_binary(peek)
+            requesthdr = struct_from_binary(ua.RequestHeader, peek)
+        except Exception:
+            return bool(await super().process_message(seqhdr, body))
+        if typeid == _CREATE_SESSION:
+            return await self._create_session(requesthdr, seqhdr, body, peek)
+        if typeid == _ACTIVATE_SESSION:
+            return await self._activate_session(requesthdr, seqhdr, body, peek)
+        session = self.session
+        if typeid not in _NO_SESSION_NEEDED and session is not None and not session.is_activated():
+            self.guard.refusals.refuse(
+                "session", "refused request from %s: session not activated (no login)", self.client
+            )
+            self._fault(requesthdr, seqhdr, ua.StatusCodes.BadSessionNotActivated)
+            return True
+        return bool(await super().process_message(seqhdr, body))
+
+    async def _create_session(self, requesthdr: Any, seqhdr: Any, body: Any, peek: Any) -> bool:
+        guard = self.guard
+        try:
+            params = struct_from_binary(ua.CreateSessionParameters, peek)
+        except Exception:
+            return bool(await super().process_message(seqhdr, body))
+        if params.ClientCertificate:
+            try:
+                cert = x509.load_der_x509_certificate(params.ClientCertificate)
+            except ValueError:
+                guard.refusals.refuse(
+                    "certificate", "refused session from %s: unreadable certificate", self.client
+                )
+                self._fault(requesthdr, seqhdr, ua.StatusCodes.BadCertificateInvalid)
+                return True
+            why = guard.users.trust.refusal(cert, params.ClientDescription)
+            if why is not None:
+                guard.refusals.refuse("certificate", "%s (from %s)", why, self.client)
+                self._fault(requesthdr, seqhdr, ua.StatusCodes.BadCertificateUntrusted)
+                return True
+        live = guard.live_sessions()
+        if live >= guard.max_sessions:
+            guard.refusals.refuse(
+                "session",
+                "refused session from %s: %d sessions open (face.opcua.max_sessions)",
+                self.client,
+                live,
+            )
+            self._fault(requesthdr, seqhdr, ua.StatusCodes.BadTooManySessions)
+            return True
+        before = self.session
+        result = bool(await super().process_message(seqhdr, body))
+        if self.session is not None and self.session is not before:
+            guard.track(self.session)
+        return result
+
+    async def _activate_session(self, requesthdr: Any, seqhdr: Any, body: Any, peek: Any) -> bool:
+        try:
+            params = struct_from_binary(ua.ActivateSessionParameters, peek)
+        except Exception:
+            return bool(await super().process_message(seqhdr, body))
+        session = self.session or self.iserver.lookup_external_session(
+            requesthdr.AuthenticationToken
+        )
+        token = params.UserIdentityToken
+        refusals = self.guard.refusals
+        if session is None:
+            refusals.refuse("login", "refused login from %s: no such session", self.client)
+            self._fault(requesthdr, seqhdr, ua.StatusCodes.BadSessionIdInvalid)
+            return True
+        if not isinstance(token, ua.UserNameIdentityToken):
+            refusals.refuse(
+                "login",
+                "refused login from %s: %s (only user name and password)",
+                self.client,
+                "anonymous" if _is_anonymous(token) else type(token).__name__,
+            )
+            self._fault(requesthdr, seqhdr, ua.StatusCodes.BadIdentityTokenRejected)
+            return True
+        try:
+            username, password = self.iserver.decrypt_user_token(session, token)
+        except Exception:
+            refusals.refuse("login", "refused login from %s: unreadable user token", self.client)
+            self._fault(requesthdr, seqhdr, ua.StatusCodes.BadIdentityTokenInvalid)
+            return True
+        peer_cert = self._connection.security_policy.peer_certificate
+        login = await self.guard.users.authenticate(self.client, username, password, peer_cert)
+        if login.user is None:
+            self._fault(requesthdr, seqhdr, login.refusal)
+            if not session.is_activated():
+                await session.close_session(True)  # a refused session holds no slot
+            return True
+        ctx = _LOGIN.set(login)
+        try:
+            return bool(await super().process_message(seqhdr, body))
+        finally:
+            _LOGIN.reset(ctx)
+
+
+class _ModeRefusedError(Exception):
+    def __init__(self, mode: str) -> None:
+        super().__init__(mode)
+        self.mode = mode
+
+
+def _is_anonymous(token: Any) -> bool:
+    if isinstance(token, ua.AnonymousIdentityToken):
+        return True
+    return isinstance(token, ua.ExtensionObject) and token.TypeId == ua.NodeId(ua.ObjectIds.Null)
+
+
+class _FaceProtocol(OPCUAProtocol):  # type: ignore[misc]
+    """asyncua's connection protocol with a :class:`FaceProcessor`."""
+
+    processor: Any
+
+    def __init__(self, guard: SessionGuard, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        self.guard = guard
+
+    def connection_made(self, transport: Any) -> None:
+        super().connection_made(transport)
+        if self.processor is not None:  # None: refused at asyncua's max_connections
+            guarded = FaceProcessor(self.iserver, self.transport, self.limits, self.guard)
+            guarded.set_policies(self.policies)
+            self.processor = guarded
+
+
+class _FaceBinaryServer(BinaryServer):  # type: ignore[misc]
+    def __init__(self, guard: SessionGuard, *args: Any) -> None:
+        super().__init__(*args)
+        self.guard = guard
+
+    def _make_protocol(self) -> _FaceProtocol:
+        return _FaceProtocol(
+            self.guard,
+            iserver=self.iserver,
+            policies=self._policies,
+            clients=self.clients,
+            closing_tasks=self.closing_tasks,
+            limits=self.limits,
+        )
+
+
+class FaceServer(Server):  # type: ignore[misc]
+    """asyncua's Server whose connections go through a :class:`SessionGuard`."""
+
+    def __init__(self, guard: SessionGuard) -> None:
+        super().__init__(user_manager=guard.users)
+        self.guard = guard
+
+    async def start(self) -> None:
+        """Listen (asyncua 2.1's ``Server.start`` with the guarded binary server)."""
+        if self.iserver.certificate is not None:
+            uacrypto.check_certificate(
+                self.iserver.certificate, self._application_uri, socket.gethostname()
+            )
+        await self._setup_server_nodes()
+        await self.iserver.start()
+        try:
+            host, port = self._get_bind_socket_info()
+            self.bserver = _FaceBinaryServer(self.guard, self.iserver, host, port, self.limits)
+            self.bserver.set_policies(self._policies)
+            await self.bserver.start()
+        except Exception:
+            await self.iserver.stop()
+            raise
 
 
 def _status(q: Quality) -> ua.StatusCode:
@@ -292,6 +667,10 @@ class OpcUaFace:
         policies: security policy names (SignAndEncrypt only).
         pki: the PKI directory (own certificate made already).
         users: the user table.
+        max_sessions: sessions allowed at once (more are refused, BadTooManySessions).
+        login_delay_initial_s: a client's delay after its first failed login, s (doubling
+            with each further failure in a row).
+        login_delay_max_s: the cap on that delay, s.
     """
 
     def __init__(
@@ -305,6 +684,9 @@ class OpcUaFace:
         pki: Pki,
         users: UserTable,
         address_space_cache: Path | None = None,
+        max_sessions: int = 20,
+        login_delay_initial_s: float = 0.5,
+        login_delay_max_s: float = 30.0,
     ) -> None:
         self.state = state
         self.specs = list(specs)
@@ -315,6 +697,10 @@ class OpcUaFace:
         self.trust = TrustList(pki)
         self.users = users
         self.address_space_cache = address_space_cache
+        self.max_sessions = max_sessions
+        self.throttle = LoginThrottle(login_delay_initial_s, login_delay_max_s)
+        self.refusals = RefusalLog(log)
+        self.guard: SessionGuard | None = None
         self.server: Server | None = None
         self._served: list[_Served] = []
         self._events: list[tuple[EventGenerator, EventGenerator]] = []
@@ -324,7 +710,11 @@ class OpcUaFace:
 
     async def start(self) -> None:
         """Build the address space and listen."""
-        server = Server(user_manager=FaceUserManager(self.users, self.trust))
+        manager = FaceUserManager(
+            self.users, self.trust, throttle=self.throttle, refusals=self.refusals
+        )
+        self.guard = SessionGuard(manager, self.max_sessions)
+        server = FaceServer(self.guard)
         await server.init(self._shelf())
         server.set_endpoint(self.endpoint)
         server.set_server_name("reclaimer-gateway face")
@@ -492,6 +882,9 @@ class OpcUaFace:
         if self.server is not None:
             await self.server.stop()
             self.server = None
+        if self.guard is not None:
+            self.guard.users.close()
+            self.guard = None
 
     @property
     def port(self) -> int | None:

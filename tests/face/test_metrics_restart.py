@@ -14,7 +14,7 @@ from asyncua import ua
 from prometheus_client.parser import text_string_to_metric_families
 
 from gateway.face.auth import UserTable
-from gateway.face.opcua import FaceUserManager, TrustList
+from gateway.face.opcua import _LOGIN, FaceUserManager, TrustList
 from gateway.face.pki import Pki
 from gateway.safety import State
 from tests.face.conftest import (
@@ -137,22 +137,38 @@ async def _state_is(node: Any, want: State) -> bool:
 
 def test_no_certificate_means_no_user(tmp_path: Path, password_hash: str) -> None:
     """The user manager refuses a right password on a channel without a client certificate
-    (SecurityPolicy#None), and any certificate outside the trust list."""
+    (SecurityPolicy#None), and any certificate outside the trust list; asyncua's synchronous
+    get_user only hands out what authenticate decided, never checking a password itself."""
     pki = Pki(tmp_path)
     for d in (pki.own, pki.trusted, pki.rejected):
         d.mkdir(parents=True)
     users = FaceUserManager(UserTable({"scada": password_hash}), TrustList(pki))
-    from tests.face.conftest import PASSWORD
-
-    assert users.get_user(None, "scada", PASSWORD, certificate=None) is None
-    from tests.face.conftest import make_client_cert
+    from tests.face.conftest import PASSWORD, make_client_cert
 
     cert = make_client_cert(tmp_path / "c", "c")
-    assert users.get_user(None, "scada", PASSWORD, certificate=cert.der) is None
-    (pki.trusted / "c.der").write_bytes(cert.der)
-    user = users.get_user(None, "scada", PASSWORD, certificate=cert.der)
-    assert user is not None and user.name == "scada"
-    assert users.get_user(None, "scada", "nope", certificate=cert.der) is None
+
+    async def scenario() -> None:
+        auth = users.authenticate
+        assert (await auth("10.0.0.1", "scada", PASSWORD, None)).user is None
+        assert (await auth("10.0.0.1", "scada", PASSWORD, cert.der)).user is None
+        (pki.trusted / "c.der").write_bytes(cert.der)
+        login = await auth("10.0.0.1", "scada", PASSWORD, cert.der)
+        assert login.user is not None and login.user.name == "scada"
+        assert (await auth("10.0.0.1", "scada", "nope", cert.der)).user is None
+        # Without a decided login (or with another user's), get_user lets nobody in.
+        assert users.get_user(None, "scada", PASSWORD, certificate=cert.der) is None
+        token = _LOGIN.set(login)
+        try:
+            assert users.get_user(None, "scada", PASSWORD, certificate=cert.der) is login.user
+            assert users.get_user(None, "scada", "nope", certificate=cert.der) is None
+            assert users.get_user(None, "other", PASSWORD, certificate=cert.der) is None
+        finally:
+            _LOGIN.reset(token)
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        users.close()
 
 
 @pytest.mark.parametrize("missing", ["users"])

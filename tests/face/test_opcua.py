@@ -307,5 +307,5 @@ def test_refusals(
             assert USER  # the configured user is the one that got in
 
     asyncio.run(scenario())
-    assert "refused login 'scada': wrong user name or password" in caplog.text
+    assert "refused login 'scada' from 127.0.0.1: wrong user name or password" in caplog.text
     assert PASSWORD not in caplog.text and (PASSWORD + "x") not in caplog.text
