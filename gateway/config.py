@@ -917,6 +917,27 @@ class FaceOpcUaConfig(_Section):
         description="file of more users, one 'name:password_hash' a line (relative to the "
         "config file); null = none",
     )
+    max_sessions: int = Field(
+        20,
+        ge=1,
+        le=1000,
+        description="OPC UA sessions open at once (logged in or not); more are refused "
+        "with BadTooManySessions",
+    )
+    login_delay_initial_s: float = Field(
+        0.5,
+        gt=0.0,
+        le=60.0,
+        description="after a failed login, the next login from the same address waits this "
+        "long, doubling with each further failure in a row, in s",
+    )
+    login_delay_max_s: float = Field(
+        30.0,
+        gt=0.0,
+        le=3600.0,
+        description="the cap on that delay, in s (a good login or a quiet spell of "
+        "max(2 x this, 60 s) clears it)",
+    )
 
     @field_validator("security_policies")
     @classmethod
@@ -924,6 +945,14 @@ class FaceOpcUaConfig(_Section):
         if len(set(v)) != len(v):
             raise ValueError("face.opcua.security_policies: a policy is listed twice")
         return v
+
+    @model_validator(mode="after")
+    def _login_delays(self) -> FaceOpcUaConfig:
+        if self.login_delay_max_s < self.login_delay_initial_s:
+            raise ValueError(
+                "face.opcua.login_delay_max_s: must be >= face.opcua.login_delay_initial_s"
+            )
+        return self
 
 
 class FacePrometheusConfig(_Section):

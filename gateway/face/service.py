@@ -156,6 +156,9 @@ class Face:
                 pki=pki,
                 users=users,
                 address_space_cache=self.cfg.face_address_space_cache,
+                max_sessions=o.max_sessions,
+                login_delay_initial_s=o.login_delay_initial_s,
+                login_delay_max_s=o.login_delay_max_s,
             )
             await self.opcua.start()
             self.ports.opcua = port
