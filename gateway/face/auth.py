@@ -277,7 +277,7 @@ class RefusalLog:
             k = self._kinds[kind] = _Kind(now)
         if k.logged < self.burst:
             k.logged += 1
-            self.logger.warning(message, *args)
+            self.logger.warning(message, *args, stacklevel=2)
             if k.logged == self.burst:
                 self.logger.warning(
                     "%s refusals: at most %d lines per %.0f s; the rest are counted",

@@ -1,0 +1,283 @@
+"""The face's OPC UA server under attack by real asyncua clients: wrong passwords, too many
+sessions, security policies and modes it does not offer. Refusals are quick and clean (an
+OPC UA status to the client, one WARNING line in the log, never an error or a traceback),
+and the value refresh goes on."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import logging
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import can
+import pytest
+from asyncua import Client, ua
+from asyncua.crypto.security_policies import (
+    SecurityPolicyAes128Sha256RsaOaep,
+    SecurityPolicyBasic256Sha256,
+)
+
+from gateway.face.service import Face
+from gateway.sim.composed import SimGatewayConfig
+from tests.face.conftest import (
+    PASSWORD,
+    ClientCert,
+    face_config,
+    make_client,
+    secure,
+    trust,
+)
+
+_channels = itertools.count()
+
+
+def channel() -> str:
+    return f"face-attack-{next(_channels)}"
+
+
+@contextlib.asynccontextmanager
+async def face_with_refreshes(cfg: SimGatewayConfig) -> AsyncIterator[tuple[Face, list[float]]]:
+    """The face on a virtual bus, running its refresh loop; yields it and the monotonic times
+    of its refreshes (s)."""
+    bus = can.Bus(interface="virtual", channel=channel(), ignore_config=True)
+    face = Face(cfg, bus)
+    stamps: list[float] = []
+    stop = asyncio.Event()
+    try:
+        await face.start()
+        task = asyncio.create_task(
+            face.run(stop, on_refresh=lambda: stamps.append(time.monotonic()))
+        )
+        try:
+            yield face, stamps
+        finally:
+            stop.set()
+            await task
+    finally:
+        await face.stop()
+        bus.shutdown()
+
+
+def attack_cfg(tmp_path: Path, password_hash: str, cache: Path, **opcua: Any) -> SimGatewayConfig:
+    """The test face config with ``face.opcua`` keys overridden."""
+    base = {
+        "port": 0,
+        "pki_directory": str(tmp_path / "pki"),
+        "address_space_cache": str(cache),
+        "users": [{"name": "scada", "password_hash": password_hash}],
+    }
+    return face_config(tmp_path, password_hash, {"opcua": {**base, **opcua}})
+
+
+async def refused_code(client: Client) -> tuple[int | None, float]:
+    """Connect ``client`` expecting a refusal: the status code (None if not an OPC UA status)
+    and how long the refusal took, s."""
+    t0 = time.monotonic()
+    with pytest.raises((ua.UaError, ua.UaStatusCodeError, OSError, TimeoutError)) as exc:
+        await client.connect()
+    with contextlib.suppress(Exception):
+        await client.disconnect()
+    return getattr(exc.value, "code", None), time.monotonic() - t0
+
+
+def server_problems(records: list[logging.LogRecord]) -> list[str]:
+    """Server-side records above WARNING, or with a traceback (the client's own are not ours)."""
+    return [
+        f"{r.name}: {r.levelname}: {r.getMessage()}"
+        for r in records
+        if not r.name.startswith("asyncua.client")
+        and (r.levelno > logging.WARNING or r.exc_info is not None)
+    ]
+
+
+def test_sign_only_and_unoffered_policies_are_refused_at_once_without_traceback(
+    tmp_path: Path,
+    password_hash: str,
+    address_space_cache: Path,
+    client_cert: ClientCert,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """A client asking for Sign only (of an offered policy) or for a policy not offered gets
+    BadSecurityModeRejected / BadSecurityPolicyRejected in well under its timeout; the log has
+    one WARNING line each and no traceback."""
+    caplog.set_level(logging.INFO)
+    cfg = attack_cfg(tmp_path, password_hash, address_space_cache)
+    server_cert = str(cfg.face_pki_dir / "own" / "cert.der")
+
+    async def scenario() -> None:
+        async with face_with_refreshes(cfg) as (face, _):
+            trust(cfg, client_cert)
+            sign_only = make_client(face, client_cert)
+            await sign_only.set_security(
+                SecurityPolicyBasic256Sha256,
+                str(client_cert.cert),
+                str(client_cert.key),
+                server_certificate=server_cert,
+                mode=ua.MessageSecurityMode.Sign,
+            )
+            code, took = await refused_code(sign_only)
+            assert code == ua.StatusCodes.BadSecurityModeRejected
+            assert took < 3.0, took  # the client's timeout is 10 s
+            other = make_client(face, client_cert)
+            await other.set_security(
+                SecurityPolicyAes128Sha256RsaOaep,  # not in face.opcua.security_policies
+                str(client_cert.cert),
+                str(client_cert.key),
+                server_certificate=server_cert,
+                mode=ua.MessageSecurityMode.SignAndEncrypt,
+            )
+            code, took = await refused_code(other)
+            assert code == ua.StatusCodes.BadSecurityPolicyRejected
+            assert took < 3.0, took
+            # The face still serves a well-behaved client.
+            ok = make_client(face, client_cert)
+            await secure(ok, cfg, client_cert)
+            async with ok:
+                await ok.nodes.server_state.read_value()
+
+    asyncio.run(scenario())
+    assert server_problems(caplog.records) == []
+    refusals = [
+        r.getMessage() for r in caplog.records if "refused secure channel" in r.getMessage()
+    ]
+    assert len(refusals) == 2, refusals
+    assert (
+        "security mode Sign of http://opcfoundation.org/UA/SecurityPolicy#Basic256Sha256 "
+        "not offered (only SignAndEncrypt)"
+    ) in refusals[0]
+    assert "SecurityPolicy#Aes128_Sha256_RsaOaep not offered" in refusals[1]
+    assert all(r.levelno == logging.WARNING for r in caplog.records if "refused" in r.getMessage())
+
+
+def test_session_limit_refuses_extra_sessions_cleanly(
+    tmp_path: Path,
+    password_hash: str,
+    address_space_cache: Path,
+    client_cert: ClientCert,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """With face.opcua.max_sessions = 2, a third session is refused with BadTooManySessions
+    (before any password is checked); once one closes, a new one gets in."""
+    caplog.set_level(logging.INFO)
+    cfg = attack_cfg(tmp_path, password_hash, address_space_cache, max_sessions=2)
+
+    async def scenario() -> None:
+        async with face_with_refreshes(cfg) as (face, _):
+            trust(cfg, client_cert)
+            first, second = make_client(face, client_cert), make_client(face, client_cert)
+            for c in (first, second):
+                await secure(c, cfg, client_cert)
+                await c.connect()
+            assert face.opcua is not None and face.opcua.guard is not None
+            passwords = face.opcua.guard.users.passwords
+            checks = passwords.checks
+            third = make_client(face, client_cert)
+            await secure(third, cfg, client_cert)
+            code, took = await refused_code(third)
+            assert code == ua.StatusCodes.BadTooManySessions
+            assert took < 3.0
+            assert passwords.checks == checks  # refused before scrypt
+            # The two sessions still read.
+            for c in (first, second):
+                await c.nodes.server_state.read_value()
+            await first.disconnect()
+            fourth = make_client(face, client_cert)
+            await secure(fourth, cfg, client_cert)
+            async with fourth:
+                await fourth.nodes.server_state.read_value()
+            await second.disconnect()
+
+    asyncio.run(scenario())
+    assert server_problems(caplog.records) == []
+    lines = [r for r in caplog.records if "refused session" in r.getMessage()]
+    assert len(lines) == 1 and lines[0].levelno == logging.WARNING
+    assert "2 sessions open (face.opcua.max_sessions)" in lines[0].getMessage()
+
+
+def test_wrong_passwords_are_throttled_and_the_refresh_goes_on(
+    tmp_path: Path,
+    password_hash: str,
+    address_space_cache: Path,
+    client_cert: ClientCert,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """Wrong passwords in a row from one address: each refusal comes later (0.4 s, then 0.8 s
+    of throttle), the value refresh keeps its interval meanwhile, a good login from the same
+    address after the delay gets in, and no password reaches the log."""
+    caplog.set_level(logging.INFO)
+    cfg = attack_cfg(
+        tmp_path,
+        password_hash,
+        address_space_cache,
+        login_delay_initial_s=0.4,
+        login_delay_max_s=0.8,
+    )
+    interval = cfg.face.update_interval_s
+
+    async def scenario() -> tuple[list[float], list[float]]:
+        async with face_with_refreshes(cfg) as (face, stamps):
+            trust(cfg, client_cert)
+            took: list[float] = []
+            t_start = time.monotonic()
+            for _ in range(4):
+                wrong = make_client(face, client_cert, password=PASSWORD + "!")
+                await secure(wrong, cfg, client_cert)
+                code, t = await refused_code(wrong)
+                assert code == ua.StatusCodes.BadUserAccessDenied
+                took.append(t)
+            good = make_client(face, client_cert)
+            await secure(good, cfg, client_cert)
+            async with good:
+                await good.nodes.server_state.read_value()
+            during = [s for s in stamps if s >= t_start]
+            return took, [b - a for a, b in itertools.pairwise(during)]
+
+    took, gaps = asyncio.run(scenario())
+    # The first refusal is not delayed; the second waits 0.4 s, the third and fourth 0.8 s.
+    assert took[1] >= 0.4 and took[2] >= 0.8 and took[3] >= 0.8, took
+    assert took[1] >= took[0] + 0.2, took
+    assert gaps and max(gaps) < interval + 0.3, (max(gaps), interval)
+    lines = [
+        r.getMessage() for r in caplog.records if "wrong user name or password" in r.getMessage()
+    ]
+    assert [line.split("(")[1].split(" in a row")[0] for line in lines] == ["1", "2", "3", "4"]
+    assert all(PASSWORD not in r.getMessage() for r in caplog.records)
+    assert server_problems(caplog.records) == []
+
+
+def test_concurrent_logins_do_not_stall_the_refresh(
+    tmp_path: Path,
+    password_hash: str,
+    address_space_cache: Path,
+    client_cert: ClientCert,
+) -> None:
+    """Eight clients logging in at once (eight scrypt checks): the refresh loop's gaps stay near
+    its interval, where checks on the event loop stalled it for all of them in a row."""
+    cfg = attack_cfg(tmp_path, password_hash, address_space_cache, max_sessions=8)
+    interval = cfg.face.update_interval_s
+
+    async def scenario() -> tuple[list[float], int]:
+        async with face_with_refreshes(cfg) as (face, stamps):
+            trust(cfg, client_cert)
+            clients = [make_client(face, client_cert) for _ in range(8)]
+            for c in clients:
+                await secure(c, cfg, client_cert)
+            t_start = time.monotonic()
+            await asyncio.gather(*(c.connect() for c in clients))
+            t_end = time.monotonic()
+            for c in clients:
+                await c.nodes.server_state.read_value()
+            await asyncio.gather(*(c.disconnect() for c in clients))
+            assert face.opcua is not None and face.opcua.guard is not None
+            during = [s for s in stamps if t_start <= s <= t_end + interval]
+            checks = face.opcua.guard.users.passwords.checks
+            return [b - a for a, b in itertools.pairwise(during)], checks
+
+    gaps, checks = asyncio.run(scenario())
+    assert checks == 8
+    assert gaps and max(gaps) < interval + 0.3, (max(gaps), interval)
