@@ -27,12 +27,14 @@ unencrypted channel is refused: without the channel's certificate there is no us
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import datetime
 import hmac
 import logging
 import socket
 import weakref
-from collections.abc import Sequence
+from collections.abc import AsyncIterator, Sequence
 from contextvars import ContextVar
 from dataclasses import dataclass
 from enum import IntEnum
@@ -334,7 +336,7 @@ _NO_SESSION_NEEDED = frozenset(
 
 class SessionGuard:
     """What the face's connections share: the user manager, the session limit and the live
-    sessions, and the refusal log.
+    sessions, the handshake turn, and the refusal log.
 
     Args:
         users: the user manager (decides logins).
@@ -346,6 +348,17 @@ class SessionGuard:
         self.max_sessions = max_sessions
         self.refusals = users.refusals
         self._sessions: weakref.WeakSet[Any] = weakref.WeakSet()
+        self._handshake = asyncio.Lock()
+
+    @contextlib.asynccontextmanager
+    async def handshake_turn(self) -> AsyncIterator[None]:
+        """Take the face's handshake turn: the RSA work of opening a channel or a session
+        (several ms each, on the event loop inside asyncua) is done one at a time, each in an
+        event-loop iteration of its own, so a burst of new connections cannot hold the loop
+        (the value refresh, every other client) for all of their handshakes in a row."""
+        async with self._handshake:
+            await asyncio.sleep(0)  # holding the turn: the others queue up, the loop goes round
+            yield
 
     def live_sessions(self) -> int:
         """Sessions created and not closed (activated or not)."""
@@ -387,9 +400,16 @@ class FaceProcessor(UaProcessor):  # type: ignore[misc]
         return False  # the connection is closed
 
     async def process(self, header: Any, body: Any) -> bool:
-        """One message; an OpenSecureChannel the face cannot accept is answered with an Error
-        message and the connection closed (no traceback, no client left hanging)."""
-        if header.MessageType != ua.MessageType.SecureOpen or self._connection.is_open():
+        """One message; an OpenSecureChannel takes its handshake turn (see
+        :meth:`SessionGuard.handshake_turn`), and one the face cannot accept is answered with an
+        Error message and the connection closed (no traceback, no client left hanging)."""
+        if header.MessageType != ua.MessageType.SecureOpen:
+            return bool(await super().process(header, body))
+        async with self.guard.handshake_turn():
+            return await self._open_channel(header, body)
+
+    async def _open_channel(self, header: Any, body: Any) -> bool:
+        if self._connection.is_open():  # a renewal: the policy was chosen at the first open
             return bool(await super().process(header, body))
         try:
             algo = struct_from_binary(ua.AsymmetricAlgorithmHeader, body.copy(header.body_size))
@@ -469,20 +489,27 @@ class FaceProcessor(UaProcessor):  # type: ignore[misc]
                 guard.refusals.refuse("certificate", "%s (from %s)", why, self.client)
                 self._fault(requesthdr, seqhdr, ua.StatusCodes.BadCertificateUntrusted)
                 return True
-        live = guard.live_sessions()
-        if live >= guard.max_sessions:
-            guard.refusals.refuse(
-                "session",
-                "refused session from %s: %d sessions open (face.opcua.max_sessions)",
-                self.client,
-                live,
-            )
-            self._fault(requesthdr, seqhdr, ua.StatusCodes.BadTooManySessions)
-            return True
-        before = self.session
-        result = bool(await super().process_message(seqhdr, body))
-        if self.session is not None and self.session is not before:
-            guard.track(self.session)
+        # In the handshake turn (the server signs the client's nonce): the count and the new
+        # session are one step, so sessions opened at once cannot all pass the limit.
+        async with guard.handshake_turn():
+            before = self.session
+            if before is not None and before.state == SessionState.Created:
+                # asyncua keeps one session per channel: a second CreateSession would orphan
+                # a first never activated (no timeout then: never closed, holding a slot).
+                await before.close_session(True)
+            live = guard.live_sessions()
+            if live >= guard.max_sessions:
+                guard.refusals.refuse(
+                    "session",
+                    "refused session from %s: %d sessions open (face.opcua.max_sessions)",
+                    self.client,
+                    live,
+                )
+                self._fault(requesthdr, seqhdr, ua.StatusCodes.BadTooManySessions)
+                return True
+            result = bool(await super().process_message(seqhdr, body))
+            if self.session is not None and self.session is not before:
+                guard.track(self.session)
         return result
 
     async def _activate_session(self, requesthdr: Any, seqhdr: Any, body: Any, peek: Any) -> bool:

@@ -281,3 +281,110 @@ def test_concurrent_logins_do_not_stall_the_refresh(
     gaps, checks = asyncio.run(scenario())
     assert checks == 8
     assert gaps and max(gaps) < interval + 0.3, (max(gaps), interval)
+
+
+def test_handshakes_take_turns_so_the_loop_goes_round(tmp_path: Path) -> None:
+    """Ten handshakes arriving together, each holding the loop 20 ms (the RSA work inside
+    asyncua): taken one per loop iteration, a timer due meanwhile waits for one of them, not
+    for all ten in a row."""
+    from gateway.face.auth import UserTable
+    from gateway.face.opcua import FaceUserManager, SessionGuard, TrustList
+    from gateway.face.pki import Pki
+
+    manager = FaceUserManager(UserTable({}), TrustList(Pki(tmp_path)))
+    guard = SessionGuard(manager, max_sessions=20)
+
+    async def handshake() -> None:
+        async with guard.handshake_turn():
+            time.sleep(0.02)  # blocking, like asyncua's RSA calls
+
+    async def scenario() -> float:
+        ticks: list[float] = []
+
+        async def ticker() -> None:
+            while True:
+                ticks.append(time.monotonic())
+                await asyncio.sleep(0.005)
+
+        t = asyncio.create_task(ticker())
+        await asyncio.sleep(0.02)
+        await asyncio.gather(*(handshake() for _ in range(10)))
+        await asyncio.sleep(0.02)  # a tick after the handshakes closes the last gap
+        t.cancel()
+        return max(b - a for a, b in itertools.pairwise(ticks))
+
+    try:
+        worst = asyncio.run(scenario())
+    finally:
+        manager.close()
+    assert worst < 0.1, worst  # all ten in a row: >= 0.2 s
+
+
+def test_sessions_opened_at_once_respect_the_limit(
+    tmp_path: Path,
+    password_hash: str,
+    address_space_cache: Path,
+    client_cert: ClientCert,
+) -> None:
+    """Six clients opening sessions at the same moment against max_sessions = 3: exactly
+    three get in, three get BadTooManySessions (the count and the new session are one step)."""
+    cfg = attack_cfg(tmp_path, password_hash, address_space_cache, max_sessions=3)
+
+    async def scenario() -> list[int | None]:
+        async with face_with_refreshes(cfg) as (face, _):
+            trust(cfg, client_cert)
+            clients = [make_client(face, client_cert) for _ in range(6)]
+            for c in clients:
+                await secure(c, cfg, client_cert)
+
+            async def attempt(c: Client) -> int | None:
+                try:
+                    await c.connect()
+                except ua.UaStatusCodeError as e:
+                    return int(e.code)
+                return int(ua.StatusCodes.Good)
+
+            codes = await asyncio.gather(*(attempt(c) for c in clients))
+            for c, code in zip(clients, codes, strict=True):
+                if code == ua.StatusCodes.Good:
+                    await c.disconnect()
+            return list(codes)
+
+    codes = asyncio.run(scenario())
+    assert sorted(codes, key=lambda c: c or 0) == sorted(
+        [ua.StatusCodes.Good] * 3 + [ua.StatusCodes.BadTooManySessions] * 3
+    ), codes
+
+
+def test_a_second_create_session_on_a_channel_holds_no_extra_slot(
+    tmp_path: Path,
+    password_hash: str,
+    address_space_cache: Path,
+    client_cert: ClientCert,
+) -> None:
+    """asyncua keeps one session per channel: a client creating a second one before logging
+    in replaces the first, which is closed, so one channel never holds two slots."""
+    cfg = attack_cfg(tmp_path, password_hash, address_space_cache, max_sessions=1)
+
+    async def scenario() -> None:
+        async with face_with_refreshes(cfg) as (face, _):
+            trust(cfg, client_cert)
+            assert face.opcua is not None and face.opcua.guard is not None
+            guard = face.opcua.guard
+            c = make_client(face, client_cert)
+            await secure(c, cfg, client_cert)
+            await c.connect_socket()
+            try:
+                await c.send_hello()
+                await c.open_secure_channel()
+                await c.create_session()
+                assert guard.live_sessions() == 1
+                await c.create_session()  # refused if the first still held the only slot
+                assert guard.live_sessions() == 1
+                await c.activate_session(username="scada", password=PASSWORD)
+                await c.nodes.server_state.read_value()
+                await c.close_session()
+            finally:
+                c.disconnect_socket()
+
+    asyncio.run(scenario())
