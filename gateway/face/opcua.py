@@ -23,6 +23,15 @@ Security: only SignAndEncrypt endpoints of the configured policies; only user-na
 (refused ones are saved in ``pki/rejected``); the permission ruleset lets a logged-in user
 browse, read and subscribe, never write, call or change the address space. A session on an
 unencrypted channel is refused: without the channel's certificate there is no user.
+
+Under attack (:class:`FaceProcessor`, one per connection): passwords are checked on a worker
+thread, never on the event loop, one login at a time per client address, which waits
+``face.opcua.login_delay_initial_s`` after a failure, doubling with each further one up to
+``login_delay_max_s``; at most ``max_sessions`` sessions (BadTooManySessions beyond); the
+RSA work of new channels and sessions is done one per loop iteration; a channel asking for a
+policy or mode not offered gets an OPC UA Error (BadSecurityPolicyRejected /
+BadSecurityModeRejected) at once. Every refusal is one WARNING line, at most 10 a minute for
+each kind (the rest counted).
 """
 
 from __future__ import annotations
@@ -249,11 +258,12 @@ class FaceUserManager:
         """Decide a login from ``client`` (its peer address), never blocking the event loop."""
         refuse = self.refusals.refuse
         denied = Login(username, password, None, ua.StatusCodes.BadUserAccessDenied)
+        shown = _shown(username)
         if not certificate:
             refuse(
                 "login",
-                "refused login %r from %s: no client certificate (unencrypted channel)",
-                username,
+                "refused login %s from %s: no client certificate (unencrypted channel)",
+                shown,
                 client,
             )
             return denied
@@ -264,26 +274,24 @@ class FaceUserManager:
                 else x509.load_der_x509_certificate(bytes(certificate))
             )
         except ValueError:
-            refuse("login", "refused login %r from %s: unreadable certificate", username, client)
+            refuse("login", "refused login %s from %s: unreadable certificate", shown, client)
             return denied
         if not self.trust.is_trusted(cert):
-            refuse(
-                "login", "refused login %r from %s: untrusted client certificate", username, client
-            )
+            refuse("login", "refused login %s from %s: untrusted client certificate", shown, client)
             return denied
         if not await self.passwords.check(client, username, password):
             failures = self.passwords.throttle.failures(client)
             refuse(
                 "login",
-                "refused login %r from %s: wrong user name or password "
+                "refused login %s from %s: wrong user name or password "
                 "(%d in a row; next login from there waits %.1f s)",
-                username,
+                shown,
                 client,
                 failures,
                 self.passwords.throttle.delay_s(failures),
             )
             return denied
-        log.info("login %r from %s", username, client)
+        log.info("login %s from %s", shown, client)
         return Login(username, password, User(role=UserRole.User, name=username))
 
     def get_user(
@@ -308,6 +316,15 @@ class FaceUserManager:
     def close(self) -> None:
         """Stop the password worker thread."""
         self.passwords.close()
+
+
+def _shown(username: str | None) -> str:
+    """A user name as logs show it: quoted, escaped, at most 64 characters (a client's
+    choice, so never trusted to be short or printable)."""
+    if username is None:
+        return "(no user name)"
+    text = repr(username[:64])
+    return text if len(username) <= 64 else text + "..."
 
 
 def _peer_host(name: Any) -> str:

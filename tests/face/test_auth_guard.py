@@ -205,3 +205,27 @@ def test_refusal_log_is_one_warning_a_refusal_and_rate_limited(
         "refused login 'late'",
     ]
     assert rl.total == {"login": 9, "session": 1}
+
+
+def test_config_bounds_the_session_limit_and_login_delays() -> None:
+    from gateway.errors import ConfigError
+    from gateway.sim.composed import load_sim_config, parse_sim_config
+
+    def parse(**opcua: object) -> object:
+        data = load_sim_config().model_dump(mode="json")
+        data["face"]["opcua"].update(opcua)
+        return parse_sim_config(data)
+
+    cfg: Any = parse()
+    o = cfg.face.opcua
+    assert (o.max_sessions, o.login_delay_initial_s, o.login_delay_max_s) == (20, 0.5, 30.0)
+    for bad in (
+        {"max_sessions": 0},
+        {"max_sessions": 1001},
+        {"login_delay_initial_s": 0.0},
+        {"login_delay_max_s": 3601.0},
+        {"login_delay_initial_s": 2.0, "login_delay_max_s": 1.0},
+    ):
+        with pytest.raises(ConfigError) as e:
+            parse(**bad)
+        assert any("face.opcua" in p for p in e.value.problems), (bad, e.value.problems)
