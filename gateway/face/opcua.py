@@ -318,6 +318,12 @@ class FaceUserManager:
         self.passwords.close()
 
 
+def _clip(text: str, limit: int = 200) -> str:
+    """``text`` for a log line: control characters escaped, at most ``limit`` characters."""
+    text = text.encode("unicode_escape").decode("ascii")
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
 def _shown(username: str | None) -> str:
     """A user name as logs show it: quoted, escaped, at most 64 characters (a client's
     choice, so never trusted to be short or printable)."""
@@ -421,7 +427,14 @@ class FaceProcessor(UaProcessor):  # type: ignore[misc]
         :meth:`SessionGuard.handshake_turn`), and one the face cannot accept is answered with an
         Error message and the connection closed (no traceback, no client left hanging)."""
         if header.MessageType != ua.MessageType.SecureOpen:
-            return bool(await super().process(header, body))
+            try:
+                return bool(await super().process(header, body))
+            except Exception as e:  # unreadable (asyncua answers what it can read itself)
+                log.debug("message from %s not processed", self.client, exc_info=True)
+                return self._refuse_channel(
+                    ua.StatusCodes.BadSecurityChecksFailed,
+                    f"unreadable message ({_clip(f'{type(e).__name__}: {e}')})",
+                )
         async with self.guard.handshake_turn():
             return await self._open_channel(header, body)
 
@@ -437,7 +450,8 @@ class FaceProcessor(UaProcessor):  # type: ignore[misc]
             )
         if not self._offered(uri):
             return self._refuse_channel(
-                ua.StatusCodes.BadSecurityPolicyRejected, f"security policy {uri} not offered"
+                ua.StatusCodes.BadSecurityPolicyRejected,
+                f"security policy {_clip(str(uri))} not offered",
             )
         try:
             return bool(await super().process(header, body))
@@ -447,8 +461,9 @@ class FaceProcessor(UaProcessor):  # type: ignore[misc]
                 f"security mode {e.mode} of {uri} not offered (only SignAndEncrypt)",
             )
         except Exception as e:
+            log.debug("OpenSecureChannel from %s not processed", self.client, exc_info=True)
             return self._refuse_channel(
-                ua.StatusCodes.BadSecurityChecksFailed, f"{type(e).__name__}: {e}"
+                ua.StatusCodes.BadSecurityChecksFailed, _clip(f"{type(e).__name__}: {e}")
             )
 
     def open_secure_channel(self, algohdr: Any, seqhdr: Any, body: Any) -> None:

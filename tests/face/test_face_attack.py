@@ -388,3 +388,98 @@ def test_a_second_create_session_on_a_channel_holds_no_extra_slot(
                 c.disconnect_socket()
 
     asyncio.run(scenario())
+
+
+async def _raw_exchange(face: Face, messages: list[bytes]) -> tuple[bytes, bool]:
+    """Send raw bytes to the face's endpoint; return all it answers until it closes (or 5 s)
+    and whether it closed the connection."""
+    assert face.ports.opcua is not None
+    reader, writer = await asyncio.open_connection("127.0.0.1", face.ports.opcua)
+    try:
+        for m in messages:
+            writer.write(m)
+        await writer.drain()
+        data = b""
+        closed = False
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(5.0):
+                while chunk := await reader.read(65536):
+                    data += chunk
+                closed = True
+        return data, closed
+    finally:
+        writer.close()
+
+
+def _hello(url: str) -> bytes:
+    from asyncua.ua.ua_binary import uatcp_to_binary
+
+    hello = ua.Hello()
+    hello.EndpointUrl = url
+    return bytes(uatcp_to_binary(ua.MessageType.Hello, hello))
+
+
+def _errors(data: bytes) -> list[int]:
+    """The status codes of the OPC UA Error messages in ``data`` (after the Acknowledge)."""
+    from asyncua.common.utils import Buffer
+    from asyncua.ua.ua_binary import header_from_binary, struct_from_binary
+
+    buf = Buffer(data)
+    codes: list[int] = []
+    while len(buf) >= 8:
+        header = header_from_binary(buf)
+        body = buf.copy(header.body_size)
+        buf.skip(header.body_size)
+        if header.MessageType == ua.MessageType.Error:
+            codes.append(int(struct_from_binary(ua.ErrorMessage, body).Error.value))
+    return codes
+
+
+def test_garbage_secure_channel_requests_get_an_error_and_no_traceback(
+    tmp_path: Path,
+    password_hash: str,
+    address_space_cache: Path,
+    client_cert: ClientCert,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """An OpenSecureChannel naming an offered policy but carrying garbage, one that cannot be
+    decoded, and a garbage message after an accepted Hello: each answered with an OPC UA Error
+    and the connection closed; one WARNING line each, no traceback."""
+    import os
+    import struct
+
+    from asyncua.ua.ua_binary import struct_to_binary
+
+    caplog.set_level(logging.INFO)
+    cfg = attack_cfg(tmp_path, password_hash, address_space_cache)
+
+    def opn(payload: bytes) -> bytes:
+        return b"OPNF" + struct.pack("<II", 12 + len(payload), 0) + payload
+
+    algo = ua.AsymmetricAlgorithmHeader()
+    algo.SecurityPolicyURI = SecurityPolicyBasic256Sha256.URI
+    algo.SenderCertificate = client_cert.der
+    algo.ReceiverCertificateThumbPrint = b"\x00" * 20
+    forged = opn(bytes(struct_to_binary(algo)) + os.urandom(256))
+    undecodable = opn(b"\xff\xff\xff\x7f" + os.urandom(16))  # a 2 GiB policy URI
+    stray = b"MSGF" + struct.pack("<II", 12 + 64, 7) + os.urandom(64)
+
+    async def scenario() -> list[tuple[list[int], bool]]:
+        async with face_with_refreshes(cfg) as (face, _):
+            trust(cfg, client_cert)
+            assert face.endpoint_url is not None
+            out = []
+            for m in (forged, undecodable, stray):
+                data, closed = await _raw_exchange(face, [_hello(face.endpoint_url), m])
+                out.append((_errors(data), closed))
+            return out
+
+    results = asyncio.run(scenario())
+    for codes, closed in results:
+        assert len(codes) == 1 and closed, results
+        assert ua.StatusCode(codes[0]).is_bad()
+    assert server_problems(caplog.records) == []
+    lines = [r for r in caplog.records if "refused secure channel" in r.getMessage()]
+    assert len(lines) == 3 and all(r.levelno == logging.WARNING for r in lines), [
+        r.getMessage() for r in lines
+    ]
