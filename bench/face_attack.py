@@ -608,6 +608,13 @@ def main(argv: Sequence[str] | None = None) -> None:
         ),
         "face": {k: measured[k] for k in ("interval_s", "max_sessions")}
         | {k: measured[k] for k in ("login_delay_initial_s", "login_delay_max_s")},
+        "reported_before_the_fix": {
+            "source": "issue 20, finding 7 (not measured in this run)",
+            "wrong_passwords_50_in_a_row_s": 16.0,
+            "refresh_interval_during_wrong_passwords_s": 0.41,
+            "refresh_stall_during_50_sessions_s": 9.3,
+            "loop_lag_max_during_50_sessions_s": 6.9,
+        },
         "windows": windows,
         "attacks": {n: p["attack"] for n, p in phases.items() if n != "baseline"},
         "server_counters": {n: p["server"] for n, p in phases.items()},

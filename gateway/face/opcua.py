@@ -45,7 +45,7 @@ import socket
 import weakref
 from collections.abc import AsyncIterator, Sequence
 from contextvars import ContextVar
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import IntEnum
 from importlib.metadata import version
 from pathlib import Path
@@ -216,7 +216,7 @@ class Login:
     activation runs: ``user`` is None when refused, with the status code to answer."""
 
     username: str | None
-    password: str | None
+    password: str | None = field(repr=False)  # never in a log line or a traceback
     user: User | None
     refusal: int = ua.StatusCodes.Good
 
