@@ -169,6 +169,9 @@ face:                           # plant-floor face: `reclaimer-gateway face` (OP
     certificate_key_bits: 2048  # RSA key size of the server certificate, bits
     users: []                   # [{name: scada, password_hash: "$scrypt$..."}] from `reclaimer-gateway face --hash-password`
     users_file: null            # or a file of 'name:password_hash' lines (relative to this file)
+    max_sessions: 20            # sessions open at once; more are refused (BadTooManySessions)
+    login_delay_initial_s: 0.5  # after a failed login, the same address's next one waits this, doubling, in s
+    login_delay_max_s: 30.0     # the cap on that delay, in s
   prometheus:                   # /metrics for a monitoring stack (plain HTTP, read-only)
     enabled: true               # serve /metrics when face.enabled
     port: 9464                  # TCP port (0 = any free port)
