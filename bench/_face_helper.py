@@ -29,8 +29,12 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import can
+
+if TYPE_CHECKING:
+    from gateway.sim.composed import SimGatewayConfig
 
 FRAME = struct.Struct("<IB8s")
 """One relayed frame: arbitration id, DLC, data."""
@@ -53,20 +57,17 @@ def relay(sock: socket.socket, bus: can.BusABC, stop: threading.Event, count: li
         count[0] += 1
 
 
-async def main(directory: Path) -> dict[str, float]:
-    from asyncua import Client, ua
-    from asyncua.crypto.security_policies import SecurityPolicyAes256Sha256RsaPss
-
+def face_config(
+    directory: Path, password: str, channel: str, prometheus: dict[str, object]
+) -> SimGatewayConfig:
+    """The shipped config with the face on 127.0.0.1: OPC UA on a free port, its PKI and cache
+    in ``directory``, one user ``bench`` with ``password``, ``prometheus`` as its section, the
+    bus on the virtual ``channel`` (the benchmarks' face, :mod:`bench.face_attack` too)."""
     from gateway.face.auth import hash_password
-    from gateway.face.opcua import OBJECT_NAMES
-    from gateway.face.pki import make_certificate, write_private
-    from gateway.face.service import Face
     from gateway.sim.composed import load_sim_config, parse_sim_config
 
-    logging.basicConfig(level=logging.ERROR)
     shipped = load_sim_config()  # config/reclaimer.yaml carries the simulated plant's section
     data = shipped.model_dump(mode="json")
-    password = "bench-password"
     data["face"] = {
         "enabled": True,
         "bind_address": "127.0.0.1",
@@ -76,10 +77,23 @@ async def main(directory: Path) -> dict[str, float]:
             "address_space_cache": str(directory / "cache"),
             "users": [{"name": "bench", "password_hash": hash_password(password)}],
         },
-        "prometheus": {"port": 0},
+        "prometheus": prometheus,
     }
-    data["bus"]["channel"] = "bench-face"
-    cfg = parse_sim_config(data, base_dir=shipped.base_dir)
+    data["bus"]["channel"] = channel
+    return parse_sim_config(data, base_dir=shipped.base_dir)
+
+
+async def main(directory: Path) -> dict[str, float]:
+    from asyncua import Client, ua
+    from asyncua.crypto.security_policies import SecurityPolicyAes256Sha256RsaPss
+
+    from gateway.face.opcua import OBJECT_NAMES
+    from gateway.face.pki import make_certificate, write_private
+    from gateway.face.service import Face
+
+    logging.basicConfig(level=logging.ERROR)
+    password = "bench-password"
+    cfg = face_config(directory, password, "bench-face", {"port": 0})
     der, key = make_certificate("bench client", "urn:bench:client", server=False, days=2)
     (directory / "client").mkdir(parents=True, exist_ok=True)
     (directory / "client" / "c.der").write_bytes(der)

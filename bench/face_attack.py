@@ -70,26 +70,11 @@ async def serve(directory: Path) -> None:
     everything measured."""
     import can
 
-    from gateway.face.auth import hash_password
+    from bench._face_helper import face_config
     from gateway.face.service import Face
-    from gateway.sim.composed import load_sim_config, parse_sim_config
 
     logging.basicConfig(level=logging.ERROR, stream=sys.stderr)
-    shipped = load_sim_config()
-    data = shipped.model_dump(mode="json")
-    data["face"] = {
-        "enabled": True,
-        "bind_address": "127.0.0.1",
-        "opcua": {
-            "port": 0,
-            "pki_directory": str(directory / "pki"),
-            "address_space_cache": str(directory / "cache"),
-            "users": [{"name": "bench", "password_hash": hash_password(PASSWORD)}],
-        },
-        "prometheus": {"enabled": False},
-    }
-    data["bus"]["channel"] = "bench-face-attack"
-    cfg = parse_sim_config(data, base_dir=shipped.base_dir)
+    cfg = face_config(directory, PASSWORD, "bench-face-attack", {"enabled": False})
     bus = can.Bus(interface="virtual", channel="bench-face-attack", ignore_config=True)
     face = Face(cfg, bus)
     stamps: list[float] = []
