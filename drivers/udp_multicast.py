@@ -42,6 +42,7 @@ developers on one LAN with the same group do not drive each other's simulated ma
 from __future__ import annotations
 
 import contextlib
+import logging
 import socket
 import struct
 import time
@@ -50,6 +51,8 @@ from typing import Any
 import can
 from can.interfaces.udp_multicast import UdpMulticastBus
 from can.interfaces.udp_multicast.utils import pack_message, unpack_message
+
+_log = logging.getLogger(__name__)
 
 HOST_ONLY_HOP_LIMIT = 0
 """Multicast hop limit / TTL 0: delivered to the members on this host, never transmitted."""
@@ -117,6 +120,8 @@ class HostUdpMulticastBus(UdpMulticastBus):
                 f"cannot open the sending socket to {channel} port {port}: {e}"
             ) from e
         self._tx = tx
+        self.malformed_datagrams = 0
+        """Datagrams on the group port that were no CAN frame: dropped, counted."""
         self.own_address: tuple[str, int] = (str(name[0]), int(name[1]))
         """This bus's sending address (host address, UDP port): what its frames come from."""
         self.channel_info = f"udp_multicast {channel} port {port} (hop limit {hop_limit})"
@@ -143,8 +148,20 @@ class HostUdpMulticastBus(UdpMulticastBus):
                 msg = unpack_message(
                     data, replace={"timestamp": stamp, "is_rx": not own}, check=True
                 )
-            except Exception as e:  # python-can's own reaction to a datagram it cannot read
-                raise can.CanOperationError("could not unpack received message") from e
+            except Exception as e:  # anything on the group port may send anything
+                # A datagram that is no frame is dropped and counted, as a malformed frame is:
+                # python-can raises here, which would end the receive thread (and trip).
+                self.malformed_datagrams += 1
+                n = self.malformed_datagrams
+                if n & (n - 1) == 0:  # the 1st, 2nd, 4th, ...: a flood logs a few lines
+                    _log.warning(
+                        "udp_multicast: dropped %d datagram(s) that are no CAN frame "
+                        "(last from %s: %s)",
+                        n,
+                        sender[:2],
+                        e,
+                    )
+                continue
             if self._can_protocol is not can.CanProtocol.CAN_FD and msg.is_fd:
                 continue
             return msg, False

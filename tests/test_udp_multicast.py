@@ -111,6 +111,36 @@ def test_a_bus_never_reads_its_own_frames_and_every_other_member_does(
     assert len(set(ports)) == 3  # a sending port of its own per bus
 
 
+def case_garbage_datagrams() -> dict[str, Any]:
+    """Datagrams that are no CAN frame on the group port (truncated, random, empty), then a
+    frame: the bus drops and counts them and reads the frame."""
+    import socket as so
+
+    b = _bus()
+    sender = _bus()
+    raw = so.socket(so.AF_INET, so.SOCK_DGRAM)
+    try:
+        port = b._multicast.port  # type: ignore[attr-defined]  # python-can's group port
+        good = can.Message(arbitration_id=0x321, data=b"\x07\x08", is_extended_id=False)
+        from can.interfaces.udp_multicast.utils import pack_message
+
+        for junk in (b"", b"\x00" * 3, bytes(range(256)), pack_message(good)[:-2]):
+            raw.sendto(junk, (GROUP, port))
+        sender.send(good)
+        got = _frames(b)
+        return {"got": got, "malformed": b.malformed_datagrams}  # type: ignore[attr-defined]
+    finally:
+        raw.close()
+        b.shutdown()
+        sender.shutdown()
+
+
+def test_a_datagram_that_is_no_frame_is_dropped_and_counted_not_fatal() -> None:
+    r = call_in_netns(f"{__name__}:case_garbage_datagrams")
+    assert r["got"] == [[0x321, "0708", True]]
+    assert r["malformed"] == 4  # empty, 3 bytes, 256 random bytes, a frame cut short
+
+
 def case_gateway_receiver() -> dict[str, Any]:
     """The gateway's receive path on udp_multicast: its own valve commands, then a second
     master's (an exact replay of one, and another command)."""
