@@ -61,24 +61,25 @@ def face_config(
     directory: Path, password: str, channel: str, prometheus: dict[str, object]
 ) -> SimGatewayConfig:
     """The shipped config with the face on 127.0.0.1: OPC UA on a free port, its PKI and cache
-    in ``directory``, one user ``bench`` with ``password``, ``prometheus`` as its section, the
-    bus on the virtual ``channel`` (the benchmarks' face, :mod:`bench.face_attack` too)."""
+    in ``directory``, one user ``bench`` with ``password``, ``prometheus`` over its section,
+    the bus on the virtual ``channel`` (the benchmarks' face, :mod:`bench.face_attack` too)."""
     from gateway.face.auth import hash_password
     from gateway.sim.composed import load_sim_config, parse_sim_config
 
     shipped = load_sim_config()  # config/reclaimer.yaml carries the simulated plant's section
     data = shipped.model_dump(mode="json")
-    data["face"] = {
-        "enabled": True,
-        "bind_address": "127.0.0.1",
-        "opcua": {
-            "port": 0,
-            "pki_directory": str(directory / "pki"),
-            "address_space_cache": str(directory / "cache"),
-            "users": [{"name": "bench", "password_hash": hash_password(password)}],
-        },
-        "prometheus": prometheus,
+    # The shipped face section with only what the benchmark needs changed (its session limit,
+    # login delays and refresh interval stay the shipped ones).
+    face = data["face"]
+    face |= {"enabled": True, "bind_address": "127.0.0.1"}
+    face["opcua"] |= {
+        "port": 0,
+        "pki_directory": str(directory / "pki"),
+        "address_space_cache": str(directory / "cache"),
+        "users": [{"name": "bench", "password_hash": hash_password(password)}],
+        "users_file": None,
     }
+    face["prometheus"] |= prometheus
     data["bus"]["channel"] = channel
     return parse_sim_config(data, base_dir=shipped.base_dir)
 

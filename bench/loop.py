@@ -661,15 +661,11 @@ class Deployment:
     config_path: Path
     face_unit_path: Path
     gateway_unit_path: Path
-
-    @property
-    def feeder_cpus(self) -> tuple[int, ...]:
-        """Where the feeder runs (SCHED_OTHER): a thread of the gateway's process in the
-        benchmark, so on the CPUs the gateway unit's ``CPUAffinity=`` gives that process (all
-        CPUs without one); so placed, the face's CPUs cannot delay it while it holds the GIL,
-        as they cannot delay the bus it stands for."""
-        cpus = self.gateway.cpus
-        return tuple(sorted(os.sched_getaffinity(0))) if cpus is None else cpus
+    feeder_cpus: tuple[int, ...]
+    """Where the feeder runs (SCHED_OTHER): a thread of the gateway's process in the
+    benchmark, so on the CPUs the gateway unit's ``CPUAffinity=`` gives that process (all
+    CPUs without one, read before any option is applied); so placed, the face's CPUs cannot
+    delay it while it holds the GIL, as they cannot delay the bus it stands for."""
 
     def as_dict(self) -> dict[str, object]:
         """JSON-ready."""
@@ -700,13 +696,17 @@ def load_deployment(
     Raises :class:`gateway.errors.ConfigError`, OSError, ValueError or KeyError (no
     ``[Service]`` section) on a bad file."""
     cfg = load_config(config)
+    gateway = unit_placement(gateway_unit)
     return Deployment(
         options=options_from_config(cfg.loop.realtime, cfg.loop.switch_interval_s),
         face=unit_placement(face_unit),
-        gateway=unit_placement(gateway_unit),
+        gateway=gateway,
         config_path=config,
         face_unit_path=face_unit,
         gateway_unit_path=gateway_unit,
+        feeder_cpus=(
+            tuple(sorted(os.sched_getaffinity(0))) if gateway.cpus is None else gateway.cpus
+        ),
     )
 
 
@@ -1155,18 +1155,31 @@ def face_configs() -> list[Config]:
     ]
 
 
+def _deployed_switch_s(deployment: Deployment | None) -> float | None:
+    """The switch interval the deployed gateway runs with, s (None: CPython's 5 ms default);
+    without a deployment read, the shipped fix."""
+    if deployment is None:
+        return FIX_SWITCH_INTERVAL_S
+    return deployment.options.switch_interval_s
+
+
+def deployed_gateway_name(deployment: Deployment | None) -> str:
+    """The deployed gateway's configuration name, labelled with the switch interval it runs."""
+    switch = _deployed_switch_s(deployment)
+    label = "5ms" if switch is None else f"{switch * 1e3:g}ms"
+    return f"sut_can_rx_switch_{label}_deployed"
+
+
 def deployed_configs(deployment: Deployment | None = None) -> list[Config]:
     """The isolation as deployed: the bare loop and the gateway with the production config's
     realtime options, and the face pair (gateway as deployed, our frames forwarded) with the
     face helper placed as its unit places it. ``deployment`` gives the switch interval shown
     (the applied one comes from it in any case)."""
-    switch = FIX_SWITCH_INTERVAL_S
-    if deployment is not None and deployment.options.switch_interval_s is not None:
-        switch = deployment.options.switch_interval_s
+    switch = _deployed_switch_s(deployment)
     return [
         Config("baseline_time_sleep_deployed", "baseline", deployed=True),
         Config(
-            f"sut_can_rx_switch_{FIX_SWITCH_INTERVAL_S * 1e3:g}ms_deployed",
+            deployed_gateway_name(deployment),
             "sut",
             switch_interval_s=switch,
             deployed=True,
@@ -1519,7 +1532,7 @@ def _deployed_report(
         main = threads.get(str(seen.get("pid"))) if isinstance(threads, dict) else None
         if not isinstance(main, dict) or main.get("policy") != "fifo":
             problems.append(f"witness {name}: its loop thread does not run SCHED_FIFO: {seen}")
-    gateway_name = f"sut_can_rx_switch_{FIX_SWITCH_INTERVAL_S * 1e3:g}ms_deployed"
+    gateway_name = deployed_gateway_name(deployment)
     out: dict[str, object] = {
         "setup": deployment.as_dict(),
         "realtime_by_config": {

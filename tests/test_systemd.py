@@ -376,10 +376,13 @@ def test_unit_exposure_is_at_most_the_limit(unit: Path) -> None:
 
 def test_gateway_unit_filters_system_calls_and_keeps_what_the_loop_needs() -> None:
     svc = parse_unit(UNIT)["Service"]
-    assert svc["SystemCallFilter"][0] == "@system-service"
-    denied = set(words(svc, "SystemCallFilter")) - {"@system-service"}
-    assert {"~@privileged", "@mount", "@debug", "@module", "@raw-io"} <= denied
+    lines = svc["SystemCallFilter"]
+    assert lines[0] == "@system-service"
+    denied = {w for v in lines if v.startswith("~") for w in v[1:].split()}
+    allowed = {w for v in lines if not v.startswith("~") for w in v.split()}
+    assert {"@privileged", "@mount", "@debug", "@module", "@raw-io"} <= denied
+    assert not denied & allowed
     # SCHED_FIFO, affinity and mlockall live in @resources and @memlock: never denied here.
-    assert not {"@resources", "@memlock", "~@resources", "~@memlock"} & denied
+    assert not {"@resources", "@memlock"} & denied
     assert one(svc, "MemoryDenyWriteExecute") == "yes"
     assert one(svc, "ProtectProc") == "invisible"
