@@ -507,20 +507,47 @@ class FaceProcessor(UaProcessor):  # type: ignore[misc]
             params = struct_from_binary(ua.CreateSessionParameters, peek)
         except Exception:
             return bool(await super().process_message(seqhdr, body))
-        if params.ClientCertificate:
-            try:
-                cert = x509.load_der_x509_certificate(params.ClientCertificate)
-            except ValueError:
-                guard.refusals.refuse(
-                    "certificate", "refused session from %s: unreadable certificate", self.client
-                )
-                self._fault(requesthdr, seqhdr, ua.StatusCodes.BadCertificateInvalid)
-                return True
-            why = guard.users.trust.refusal(cert, params.ClientDescription)
-            if why is not None:
-                guard.refusals.refuse("certificate", "%s (from %s)", why, self.client)
-                self._fault(requesthdr, seqhdr, ua.StatusCodes.BadCertificateUntrusted)
-                return True
+        # A session needs the channel's own certificate, trusted: the one the client proved it
+        # holds the key of when the channel opened. ClientCertificate is only a claim (anyone
+        # can paste a trusted client's public certificate there), and an unencrypted channel
+        # (offered for discovery) has no certificate: either would hold a slot of
+        # max_sessions without a login.
+        peer = getattr(self._connection.security_policy, "peer_certificate", None)
+        if not peer:
+            guard.refusals.refuse(
+                "session",
+                "refused session from %s: its channel carries no client certificate "
+                "(unencrypted channels are for discovery only)",
+                self.client,
+            )
+            self._fault(requesthdr, seqhdr, ua.StatusCodes.BadSecurityModeInsufficient)
+            return True
+        try:
+            cert = x509.load_der_x509_certificate(bytes(peer))
+            claimed = (
+                x509.load_der_x509_certificate(bytes(params.ClientCertificate))
+                if params.ClientCertificate
+                else cert
+            )
+        except ValueError:
+            guard.refusals.refuse(
+                "certificate", "refused session from %s: unreadable certificate", self.client
+            )
+            self._fault(requesthdr, seqhdr, ua.StatusCodes.BadCertificateInvalid)
+            return True
+        if claimed != cert:
+            guard.refusals.refuse(
+                "certificate",
+                "refused session from %s: its ClientCertificate is not its channel's",
+                self.client,
+            )
+            self._fault(requesthdr, seqhdr, ua.StatusCodes.BadCertificateInvalid)
+            return True
+        why = guard.users.trust.refusal(cert, params.ClientDescription)
+        if why is not None:
+            guard.refusals.refuse("certificate", "%s (from %s)", why, self.client)
+            self._fault(requesthdr, seqhdr, ua.StatusCodes.BadCertificateUntrusted)
+            return True
         # In the handshake turn (the server signs the client's nonce): the count and the new
         # session are one step, so sessions opened at once cannot all pass the limit.
         async with guard.handshake_turn():

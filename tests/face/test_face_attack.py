@@ -483,3 +483,52 @@ def test_garbage_secure_channel_requests_get_an_error_and_no_traceback(
     assert len(lines) == 3 and all(r.levelno == logging.WARNING for r in lines), [
         r.getMessage() for r in lines
     ]
+
+
+def test_a_pasted_trusted_certificate_gets_no_session_slot(
+    tmp_path: Path,
+    password_hash: str,
+    address_space_cache: Path,
+    client_cert: ClientCert,
+) -> None:
+    """A client whose channel carries an untrusted certificate, claiming a trusted client's
+    (public) certificate in CreateSession, is refused there; it holds no slot: with
+    face.opcua.max_sessions = 1 the trusted client still gets in."""
+    import os
+
+    from tests.face.conftest import make_client_cert
+
+    cfg = attack_cfg(tmp_path, password_hash, address_space_cache, max_sessions=1)
+    stranger = make_client_cert(tmp_path / "stranger", "stranger")
+
+    async def scenario() -> int:
+        async with face_with_refreshes(cfg) as (face, _):
+            trust(cfg, client_cert)
+            intruder = make_client(face, stranger)
+            await secure(intruder, cfg, stranger)
+            await intruder.connect_socket()
+            try:
+                await intruder.send_hello()
+                await intruder.open_secure_channel()
+                params = ua.CreateSessionParameters()
+                params.ClientDescription = ua.ApplicationDescription()
+                params.ClientDescription.ApplicationUri = intruder.application_uri
+                params.ClientDescription.ApplicationType = ua.ApplicationType.Client
+                params.EndpointUrl = face.endpoint_url
+                params.SessionName = "intruder"
+                params.RequestedSessionTimeout = 30_000
+                params.MaxResponseMessageSize = 0
+                params.ClientNonce = os.urandom(32)
+                params.ClientCertificate = client_cert.der  # the trusted client's, pasted
+                with pytest.raises(ua.UaStatusCodeError) as exc:
+                    await intruder.uaclient.create_session(params)
+                code = int(exc.value.code)
+            finally:
+                intruder.disconnect_socket()
+            ok = make_client(face, client_cert)
+            await secure(ok, cfg, client_cert)
+            async with ok:
+                await ok.nodes.server_state.read_value()
+            return code
+
+    assert asyncio.run(scenario()) == ua.StatusCodes.BadCertificateInvalid

@@ -213,25 +213,19 @@ async def _forced_unencrypted_login(face: Any) -> None:
         params.RequestedSessionTimeout = 30_000
         params.MaxResponseMessageSize = 0
         params.ClientNonce = b"\x00" * 32
-        await client.uaclient.create_session(params)
-        token = ua.UserNameIdentityToken()
-        token.PolicyId = "username"
-        token.UserName = USER
-        token.Password = PASSWORD.encode()
-        activate = ua.ActivateSessionParameters()
-        activate.LocaleIds = ["en"]
-        activate.UserIdentityToken = token
+        # No session on a channel without a certificate: not even one never logged in,
+        # which would hold a slot of face.opcua.max_sessions.
         with pytest.raises(ua.UaStatusCodeError) as exc:
-            await client.uaclient.activate_session(activate)
-        assert exc.value.code == ua.StatusCodes.BadUserAccessDenied
+            await client.uaclient.create_session(params)
+        assert exc.value.code == ua.StatusCodes.BadSecurityModeInsufficient
         read = ua.ReadParameters()
         rv = ua.ReadValueId()
         rv.NodeId = ua.NodeId(ua.ObjectIds.Server_ServerStatus_State)
         rv.AttributeId = ua.AttributeIds.Value
         read.NodesToRead = [rv]
-        with pytest.raises(ua.UaStatusCodeError) as exc:
+        with pytest.raises(ua.UaStatusCodeError) as exc:  # and no read without a session
             await client.uaclient.read(read)
-        assert exc.value.code == ua.StatusCodes.BadSessionNotActivated
+        assert exc.value.code == ua.StatusCodes.BadUserAccessDenied
     finally:
         client.disconnect_socket()
 
@@ -291,11 +285,12 @@ def test_refusals(
             assert code(await refused(untrusted)) == ua.StatusCodes.BadCertificateUntrusted
             rejected = list((face_cfg.face_pki_dir / "rejected").iterdir())
             assert [p.read_bytes() for p in rejected] == [stranger.der]
-            # A well-behaved client finds no unencrypted endpoint to use ...
+            # A client without security gets no session on the unencrypted channel (offered
+            # for discovery only) ...
             plain = make_client(face, None)
-            assert "No matching endpoints" in str(await refused(plain))
-            # ... and a client forcing one (SecurityPolicy#None, password in the clear) is
-            # refused by the server itself: no session, no read.
+            assert code(await refused(plain)) == ua.StatusCodes.BadSecurityModeInsufficient
+            # ... nor does a client forcing one (SecurityPolicy#None, password in the clear):
+            # no session, no read.
             await _forced_unencrypted_login(face)
             # The trusted user gets in (the refusals above were not a broken server).
             ok = make_client(face, client_cert)
