@@ -37,7 +37,7 @@ import can
 from drivers.codecs import Codecs, build_codecs
 from drivers.common import Invalid
 from drivers.contracts import Device, Direction, EventKind
-from drivers.diag import DiagCounters
+from drivers.diag import DiagCounters, DiagPage
 from drivers.e2e import next_counter
 from drivers.heartbeat import Heartbeat, NmtState
 from drivers.plc import GatewayStatus, GatewayStatus2
@@ -81,8 +81,8 @@ log = logging.getLogger(__name__)
 STATUS_RATE_HZ = 10.0
 HEARTBEAT_RATE_HZ = 5.0
 DIAG_RATE_HZ = 1.0
-DIAG_PAGES = 4
-"""GATEWAY_DIAG's pages (timing, histogram, counters, lateness sum), one per tick."""
+DIAG_PAGES = len(DiagPage)
+"""GATEWAY_DIAG's pages (:class:`drivers.diag.DiagPage`), one per tick."""
 
 ALARM_RECORDING_DEGRADED = Alarm.RECORDING_DEGRADED
 ALARM_RECORDER_OVERFLOW = Alarm.RECORDER_OVERFLOW
@@ -618,13 +618,14 @@ class Gateway:
         )
 
     def _send_diag(self, page: int) -> None:
-        """One page of GATEWAY_DIAG (0 timing, 1 histogram, 2 counters, 3 lateness sum)."""
+        """One page of GATEWAY_DIAG (:class:`drivers.diag.DiagPage`: timing, histogram,
+        counters, lateness sum)."""
         now = self.snapshot.now_s
-        if page == 0:
+        if page == DiagPage.TIMING:
             diag = self.codecs.gateway_diag.encode(self.diag.timing(now))
-        elif page == 1:
+        elif page == DiagPage.HISTOGRAM:
             diag = self.codecs.gateway_diag.encode(self.diag.histogram(now))
-        elif page == 3:
+        elif page == DiagPage.LATENESS_SUM:
             diag = self.codecs.gateway_diag.encode(self.diag.lateness_sum(now))
         else:
             rec = self.recorder

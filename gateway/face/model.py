@@ -258,7 +258,9 @@ def eu_ranges(cfg: GatewayConfig, codecs: Codecs) -> dict[str, EuRange]:
     setpoint = EuRange(0.0, s.loadcell_max_t_h, "0 .. safety.loadcell_max_t_h")
     if p.belt_speed_m_s > 0.0:
         belt_v = EuRange(
-            0.0, BELT_SPEED_MAX_FACTOR * p.belt_speed_m_s, "0 .. 4 x plant.belt_speed_m_s"
+            0.0,
+            BELT_SPEED_MAX_FACTOR * p.belt_speed_m_s,
+            f"0 .. {BELT_SPEED_MAX_FACTOR:g} x plant.belt_speed_m_s",
         )
     else:
         lo, hi = _signal_range(codecs, "LOADCELL_TPDO1", "BeltSpeed")
