@@ -167,20 +167,18 @@ def recovered_path(path: Path) -> Path:
 
 def _recover(path: Path, output: str | None, force: bool, *, in_place: bool = False) -> int:
     from gateway.recording.reader import is_finished
-    from gateway.recording.recover import RecoveryReport, recover
+    from gateway.recording.recover import recover
 
     dst = path if in_place else Path(output) if output else recovered_path(path)
     same = dst.resolve() == path.resolve()
-    if is_finished(path) and not force:  # nothing to do: write nothing
-        print(RecoveryReport(path, path, True, 0, 0, path.stat().st_size, 0, None).summary())
-        return 0
-    if not same and dst.exists():
-        print(
-            f"{dst}: exists, not overwritten (remove it, or give another --output)",
-            file=sys.stderr,
-        )
-        return EXIT_BAD_INPUT
-    say_writing("log recover", dst, file=True)
+    if force or not is_finished(path):  # else recover() writes nothing and says so
+        if not same and dst.exists():
+            print(
+                f"{dst}: exists, not overwritten (remove it, or give another --output)",
+                file=sys.stderr,
+            )
+            return EXIT_BAD_INPUT
+        say_writing("log recover", dst, file=True)
     report = recover(path, None if same else dst, force=force)
     print(report.summary())
     return 0

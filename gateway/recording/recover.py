@@ -118,16 +118,16 @@ def recover(
 ) -> RecoveryReport:
     """Rewrite an unfinished recording with a summary and index (in place by default).
 
-    A finished file is left alone unless ``force`` (e.g. ``log info`` reported a corrupt
-    chunk in it: the rewrite keeps the chunks before the damage). Raises RecordingError if
-    ``path`` is not an MCAP file or cannot be read/written.
+    A finished file is left alone (nothing written, to ``output`` either) unless ``force``
+    (e.g. ``log info`` reported a corrupt chunk in it: the rewrite keeps the chunks before the
+    damage). Raises RecordingError if ``path`` is not an MCAP file or cannot be read/written.
     """
     src = Path(path)
     dst = Path(output) if output is not None else src
     size = src.stat().st_size if src.exists() else 0
     if not src.exists():
         raise RecordingError(f"{src}: no such file")
-    if is_finished(src) and dst == src and not force:
+    if is_finished(src) and not force:  # nothing to recover: nothing is written anywhere
         return RecoveryReport(src, src, True, 0, 0, size, 0, None)
     tmp = dst.with_name(dst.name + ".recovering")
     scanner = McapScanner(src)
