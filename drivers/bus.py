@@ -65,6 +65,21 @@ class BusSettings(Protocol):
         """SO_RCVBUF to request, in bytes."""
 
 
+def missing_channel_problem(
+    cfg: BusSettings, interface: str | None, channel: str | None
+) -> str | None:
+    """The one line why an ``interface`` override needs its ``channel``, or None: the config's
+    channel belongs to the config's interface (``--interface socketcan`` alone would open the
+    virtual bus's channel name as a kernel device)."""
+    iface = interface or cfg.interface
+    if channel is None and iface != cfg.interface:
+        return (
+            f"interface {iface!r} needs a channel (--channel): the config's channel "
+            f"{cfg.channel!r} is for its interface {cfg.interface!r}"
+        )
+    return None
+
+
 def open_bus(
     cfg: BusSettings,
     *,
@@ -85,12 +100,10 @@ def open_bus(
         BusError: the interface is unknown or the device is missing, naming both; or another
             interface than the config's without a channel.
     """
+    problem = missing_channel_problem(cfg, interface, channel)
+    if problem is not None:
+        raise BusError(problem)
     iface = interface or cfg.interface
-    if channel is None and iface != cfg.interface:
-        raise BusError(
-            f"interface {iface!r} needs a channel (--channel): the config's channel "
-            f"{cfg.channel!r} is for its interface {cfg.interface!r}"
-        )
     chan = channel or cfg.channel
     kwargs: dict[str, Any] = {
         "interface": iface,

@@ -73,15 +73,11 @@ def bus_arguments_problem(
     cfg: SimGatewayConfig, interface: str | None, channel: str | None
 ) -> str | None:
     """The usage error of ``-i`` without ``-c`` (another interface than the config's needs its
-    own channel), as the one line :func:`drivers.bus.open_bus` raises; None if none. For the
+    own channel), the one line :func:`drivers.bus.open_bus` raises; None if none. For the
     commands whose bus failures exit 1, so that this bad input exits 2 as everywhere."""
-    iface = interface or cfg.bus.interface
-    if channel is None and iface != cfg.bus.interface:
-        return (
-            f"interface {iface!r} needs a channel (--channel): the config's channel "
-            f"{cfg.bus.channel!r} is for its interface {cfg.bus.interface!r}"
-        )
-    return None
+    from drivers.bus import missing_channel_problem
+
+    return missing_channel_problem(cfg.bus, interface, channel)
 
 
 def report(problems: list[str]) -> None:
