@@ -142,6 +142,10 @@ def fingerprint(cert: x509.Certificate) -> bytes:
     return cert.fingerprint(hashes.SHA256())
 
 
+MAX_REJECTED = 100
+"""Refused client certificates kept in ``pki/rejected`` for review; beyond, none is saved."""
+
+
 class TrustList:
     """The trusted client certificates of ``pki/trusted`` (re-read when the directory changes);
     refused certificates are saved in ``pki/rejected`` as ``<sha256>.der``."""
@@ -182,13 +186,18 @@ class TrustList:
         now = datetime.datetime.now(datetime.UTC)
         return bool(cert.not_valid_before_utc <= now <= cert.not_valid_after_utc)
 
-    def reject(self, cert: x509.Certificate) -> Path:
-        """Save a refused certificate for review; return its path."""
+    def reject(self, cert: x509.Certificate) -> Path | None:
+        """Save a refused certificate for review; return its path, or None when
+        ``pki/rejected`` already holds :data:`MAX_REJECTED` files (self-signed certificates
+        cost an attacker nothing: they must not fill the disk)."""
         from cryptography.hazmat.primitives.serialization import Encoding
 
         path = self.pki.rejected / f"{fingerprint(cert).hex()}.der"
-        if not path.exists():
-            write_private(path, cert.public_bytes(Encoding.DER))
+        if path.exists():
+            return path
+        if sum(1 for _ in self.pki.rejected.glob("*.der")) >= MAX_REJECTED:
+            return None
+        write_private(path, cert.public_bytes(Encoding.DER))
         return path
 
     def refusal(self, cert: x509.Certificate, app: Any) -> str | None:
@@ -196,10 +205,14 @@ class TrustList:
         if self.is_trusted(cert):
             return None
         path = self.reject(cert)
+        where = (
+            f"saved as {path} - move it to {self.pki.trusted} to trust it"
+            if path is not None
+            else f"not saved: {self.pki.rejected} holds {MAX_REJECTED} certificates already"
+        )
         return (
             f"refused client certificate {cert.subject.rfc4514_string()} "
-            f"({getattr(app, 'ApplicationUri', '?')}); saved as {path} - move it to "
-            f"{self.pki.trusted} to trust it"
+            f"({getattr(app, 'ApplicationUri', '?')}); {where}"
         )
 
     async def validate(self, cert: x509.Certificate, app: ua.ApplicationDescription) -> None:

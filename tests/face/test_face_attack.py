@@ -532,3 +532,31 @@ def test_a_pasted_trusted_certificate_gets_no_session_slot(
             return code
 
     assert asyncio.run(scenario()) == ua.StatusCodes.BadCertificateInvalid
+
+
+def test_refused_certificates_do_not_fill_the_disk(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each refused certificate is saved for review once, up to MAX_REJECTED files; beyond,
+    the refusal says it was not saved (an attacker's self-signed certificates are free)."""
+    from cryptography import x509
+
+    import gateway.face.opcua as opcua
+    from gateway.face.pki import Pki, make_certificate
+
+    monkeypatch.setattr(opcua, "MAX_REJECTED", 3)
+    pki = Pki(tmp_path / "pki")
+    for d in (pki.trusted, pki.rejected):
+        d.mkdir(parents=True)
+    trust_list = opcua.TrustList(pki)
+    certs = [
+        x509.load_der_x509_certificate(make_certificate(f"c{i}", "urn:x", server=False, days=1)[0])
+        for i in range(5)
+    ]
+    reasons = [trust_list.refusal(c, None) for c in certs]
+    assert all(r is not None for r in reasons)
+    assert len(list(pki.rejected.glob("*.der"))) == 3
+    assert all("saved as" in str(r) for r in reasons[:3])
+    assert all("not saved" in str(r) for r in reasons[3:])
+    assert trust_list.refusal(certs[0], None) is not None  # a saved one again: still one file
+    assert len(list(pki.rejected.glob("*.der"))) == 3
